@@ -1,0 +1,49 @@
+# Every target does its own set-up on a fresh Debian machine: Debian packages, the virtual
+# environment, the project with its extras. The README names two of them: `make demo`, `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+DATA ?= $(or $(DANCEBOX_DATA),../shared/data)
+export DANCEBOX_DATA := $(abspath $(DATA))
+
+# Debian packages: systemd-python builds against libsystemd; EGL/GLES from Mesa for the display
+# (offscreen here, KMS on the box); portaudio for sounddevice; ffmpeg for MP4 renders; OpenSSH for
+# deployment and its loopback tests; SDL2 for the HDMI (kmsdrm) and window backends.
+DEBIAN_PACKAGES := libsystemd-dev pkg-config ffmpeg openssh-server openssh-client \
+	libportaudio2 libegl1 libegl-mesa0 libgles2 libgl1-mesa-dri libgbm1 libsdl2-2.0-0 \
+	libsndfile1 systemd
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: setup debian venv test demo bench clean
+setup: debian venv
+
+debian: .stamp-debian
+.stamp-debian: Makefile
+	@missing=$$(for p in $(DEBIAN_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
+		| grep -q '^install ok installed' || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages: $$missing"; \
+		$(SUDO) apt-get update -q && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
+	fi
+	@touch $@
+
+venv: .stamp-venv
+.stamp-venv: pyproject.toml .stamp-debian
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[offline,device,test]'
+	@touch $@
+
+test: setup
+	$(BIN)/python -m pytest -n 2 -q
+
+demo: setup
+	$(BIN)/python -m offline_tools.demo --data "$(DANCEBOX_DATA)" --out out
+
+bench: setup
+	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .stamp-* out .cache

@@ -1,0 +1,1 @@
+"""dancebox appliance: the real-time box (numpy, device libraries, PyOpenGL)."""

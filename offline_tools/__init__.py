@@ -1,0 +1,1 @@
+"""dancebox workstation tools: motion and music analysis, database building."""
