@@ -1,0 +1,435 @@
+"""BVH reading and writing.
+
+Reads the BVH found in the wild: any rotation order per joint, 3 or 6 channels (or any subset of
+the six) on any joint, ``End Site`` in any letter case, tabs, CRLF, blank lines, scientific
+notation. Every malformed file raises :class:`BvhError` naming the file, the line and what was
+expected.
+
+Position channels are meant two ways in the wild: *added* to the joint's OFFSET (the root OFFSET
+holds the hip height and the channels are small) or *replacing* it (Blender's importer, Mixamo,
+exporters writing position channels on every joint equal to the OFFSET). ``position_mode="auto"``
+decides per joint by which reading keeps the channel values closest to the OFFSET; ``"add"`` and
+``"replace"`` force one. :func:`save_bvh` writes zero OFFSETs on every joint that has position
+channels, so that both readings of the saved file agree.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BvhError
+from . import quaternions as quat
+from .motion import Motion
+
+_CHANNELS = {
+    "xposition": ("pos", 0), "yposition": ("pos", 1), "zposition": ("pos", 2),
+    "xrotation": ("rot", "X"), "yrotation": ("rot", "Y"), "zrotation": ("rot", "Z"),
+}
+POSITION_MODES = ("auto", "add", "replace")
+
+
+@dataclass
+class _Joint:
+    name: str
+    parent: int
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    channels: list[str] = field(default_factory=list)
+
+
+class _Tokens:
+    """Whitespace tokens of the HIERARCHY section, each with its line number."""
+
+    def __init__(self, lines: list[str], path: str):
+        self.path = path
+        self.items: list[tuple[str, int]] = []
+        self.motion_line: int | None = None
+        for number, line in enumerate(lines, start=1):
+            stripped = line.strip()
+            if stripped.upper() == "MOTION":
+                self.motion_line = number
+                break
+            for token in stripped.replace("{", " { ").replace("}", " } ").split():
+                self.items.append((token, number))
+        self.pos = 0
+
+    def error(self, message: str) -> BvhError:
+        line = self.items[min(self.pos, len(self.items) - 1)][1] if self.items else 1
+        return BvhError(message, self.path, line)
+
+    def peek(self) -> str | None:
+        return self.items[self.pos][0] if self.pos < len(self.items) else None
+
+    def line(self) -> int:
+        return self.items[min(self.pos, len(self.items) - 1)][1] if self.items else 1
+
+    def take(self, what: str) -> str:
+        if self.pos >= len(self.items):
+            last = self.items[-1][1] if self.items else 1
+            raise BvhError(f"expected {what} but the hierarchy ends", self.path, last)
+        token = self.items[self.pos][0]
+        self.pos += 1
+        return token
+
+    def expect(self, literal: str) -> None:
+        token = self.take(f"'{literal}'")
+        if token.upper() != literal.upper():
+            self.pos -= 1
+            raise self.error(f"expected '{literal}', found '{token}'")
+
+    def number(self, what: str) -> float:
+        token = self.take(what)
+        try:
+            value = float(token)
+        except ValueError:
+            self.pos -= 1
+            raise self.error(f"expected {what} (a number), found '{token}'") from None
+        if not np.isfinite(value):
+            self.pos -= 1
+            raise self.error(f"expected {what} (a finite number), found '{token}'")
+        return value
+
+
+# ---------------------------------------------------------------------------------- reading
+def load_bvh(path: str | os.PathLike, position_mode: str = "auto") -> Motion:
+    """Read a BVH file.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file.
+    position_mode : {"auto", "add", "replace"}
+        How position channels combine with OFFSETs (see the module docstring).
+
+    Returns
+    -------
+    Motion
+
+    Raises
+    ------
+    BvhError
+        The file is missing, unreadable or malformed; the message names file, line and expectation.
+    """
+    if position_mode not in POSITION_MODES:
+        raise BvhError(f"position_mode must be one of {', '.join(POSITION_MODES)}, not {position_mode!r}")
+    path = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise BvhError(f"cannot read the file: {exc.strerror or exc}", path) from None
+    text = raw.decode("utf-8", errors="replace")
+    lines = text.splitlines()
+    tokens = _Tokens(lines, path)
+    joints, end_parents, end_offsets = _parse_hierarchy(tokens)
+    if tokens.motion_line is None:
+        raise BvhError("expected a MOTION section after the hierarchy, but the file ends", path, len(lines))
+    num_frames, frame_time, first_data = _parse_motion_header(lines, tokens.motion_line, path)
+    num_channels = sum(len(j.channels) for j in joints)
+    data = _parse_frames(lines, first_data, num_frames, num_channels, path)
+    return _build_motion(joints, end_parents, end_offsets, data, frame_time, position_mode, path)
+
+
+def _parse_hierarchy(tokens: _Tokens) -> tuple[list[_Joint], list[int], list[np.ndarray]]:
+    first = tokens.peek()
+    if first is None:
+        raise BvhError("expected 'HIERARCHY' but the file is empty", tokens.path, 1)
+    tokens.expect("HIERARCHY")
+    joints: list[_Joint] = []
+    end_parents: list[int] = []
+    end_offsets: list[np.ndarray] = []
+    keyword = tokens.take("'ROOT'")
+    if keyword.upper() != "ROOT":
+        tokens.pos -= 1
+        raise tokens.error(f"expected 'ROOT', found '{keyword}'")
+    _parse_joint(tokens, -1, joints, end_parents, end_offsets)
+    if tokens.peek() is not None:
+        extra = tokens.peek()
+        if extra.upper() == "ROOT":
+            raise tokens.error("a second ROOT: files with several skeletons are not supported")
+        raise tokens.error(f"expected 'MOTION' after the hierarchy, found '{extra}'")
+    return joints, end_parents, end_offsets
+
+
+def _parse_joint(tokens: _Tokens, parent: int, joints: list[_Joint],
+                 end_parents: list[int], end_offsets: list[np.ndarray]) -> None:
+    name_line = tokens.line()
+    name_parts = []
+    while tokens.peek() is not None and tokens.peek() != "{" and tokens.items[tokens.pos][1] == name_line:
+        name_parts.append(tokens.take("a joint name"))
+    if not name_parts:
+        raise tokens.error("expected a joint name")
+    index = len(joints)
+    joint = _Joint(" ".join(name_parts), parent)
+    joints.append(joint)
+    tokens.expect("{")
+    while True:
+        keyword = tokens.take("'OFFSET', 'CHANNELS', 'JOINT', 'End Site' or '}'")
+        upper = keyword.upper()
+        if upper == "OFFSET":
+            joint.offset = np.array([tokens.number(f"OFFSET {axis} of joint '{joint.name}'") for axis in "xyz"])
+        elif upper == "CHANNELS":
+            count_token = tokens.take("a channel count")
+            if not count_token.isdigit():
+                tokens.pos -= 1
+                raise tokens.error(f"expected a channel count after CHANNELS, found '{count_token}'")
+            for _ in range(int(count_token)):
+                channel = tokens.take(f"a channel name of joint '{joint.name}'")
+                if channel.lower() not in _CHANNELS:
+                    tokens.pos -= 1
+                    raise tokens.error(
+                        f"unknown channel name '{channel}' on joint '{joint.name}' "
+                        "(expected Xposition, Yposition, Zposition, Xrotation, Yrotation or Zrotation)")
+                joint.channels.append(channel.lower())
+            _check_channels(tokens, joint)
+        elif upper == "JOINT":
+            _parse_joint(tokens, index, joints, end_parents, end_offsets)
+        elif upper == "END":
+            site = tokens.take("'Site'")
+            if site.upper() != "SITE":
+                tokens.pos -= 1
+                raise tokens.error(f"expected 'Site' after 'End', found '{site}'")
+            end_parents.append(index)
+            end_offsets.append(_parse_end_site(tokens, joint.name))
+        elif upper == "}":
+            return
+        else:
+            tokens.pos -= 1
+            raise tokens.error(
+                f"expected 'OFFSET', 'CHANNELS', 'JOINT', 'End Site' or '}}' in joint '{joint.name}', "
+                f"found '{keyword}'")
+
+
+def _check_channels(tokens: _Tokens, joint: _Joint) -> None:
+    if len(set(joint.channels)) != len(joint.channels):
+        raise tokens.error(f"joint '{joint.name}' names a channel twice: {' '.join(joint.channels)}")
+
+
+def _parse_end_site(tokens: _Tokens, owner: str) -> np.ndarray:
+    tokens.expect("{")
+    offset = np.zeros(3)
+    while True:
+        keyword = tokens.take("'OFFSET' or '}' in an End Site")
+        if keyword.upper() == "OFFSET":
+            offset = np.array([tokens.number(f"End Site OFFSET {a} of joint '{owner}'") for a in "xyz"])
+        elif keyword == "}":
+            return offset
+        else:
+            tokens.pos -= 1
+            raise tokens.error(f"expected 'OFFSET' or '}}' in the End Site of '{owner}', found '{keyword}'")
+
+
+def _parse_motion_header(lines: list[str], motion_line: int, path: str) -> tuple[int, float, int]:
+    """Frames and Frame Time after MOTION; returns them and the index of the first data line."""
+    values: dict[str, tuple[str, int]] = {}
+    index = motion_line  # lines[motion_line] is the line after MOTION (0-based)
+    while index < len(lines) and len(values) < 2:
+        stripped = lines[index].strip()
+        index += 1
+        if not stripped:
+            continue
+        key, sep, value = stripped.partition(":")
+        key = " ".join(key.lower().split())
+        if not sep or key not in ("frames", "frame time"):
+            break_line = index
+            missing = "Frames:" if "frames" not in values else "Frame Time:"
+            raise BvhError(f"expected '{missing}' after MOTION, found '{stripped[:40]}'", path, break_line)
+        values[key] = (value.strip(), index)
+    for key, label in (("frames", "Frames:"), ("frame time", "Frame Time:")):
+        if key not in values:
+            raise BvhError(f"missing '{label}' line after MOTION", path, index)
+    frames_text, frames_line = values["frames"]
+    time_text, time_line = values["frame time"]
+    try:
+        num_frames = int(frames_text)
+    except ValueError:
+        raise BvhError(f"expected a whole number after 'Frames:', found '{frames_text}'", path, frames_line) from None
+    try:
+        frame_time = float(time_text)
+    except ValueError:
+        raise BvhError(f"expected seconds after 'Frame Time:', found '{time_text}'", path, time_line) from None
+    if num_frames < 1:
+        raise BvhError(f"expected at least one frame, 'Frames:' says {num_frames}", path, frames_line)
+    if not np.isfinite(frame_time) or frame_time <= 0.0:
+        raise BvhError(f"expected a positive 'Frame Time:', found '{time_text}'", path, time_line)
+    return num_frames, frame_time, index
+
+
+def _parse_frames(lines: list[str], first: int, num_frames: int, num_channels: int, path: str) -> np.ndarray:
+    """The motion block as ``(frames, channels)`` float64, checked line by line."""
+    data_lines: list[str] = []
+    numbers: list[int] = []
+    index = first
+    while index < len(lines) and len(data_lines) < num_frames:
+        line = lines[index]
+        index += 1
+        if line.strip():
+            data_lines.append(line)
+            numbers.append(index)
+    if len(data_lines) < num_frames:
+        raise BvhError(
+            f"truncated motion block: 'Frames:' declares {num_frames} frames but only "
+            f"{len(data_lines)} frame lines follow (the file may have been cut off while copying)",
+            path, len(lines))
+    if num_channels == 0:
+        return np.zeros((num_frames, 0))
+    for line, number in zip(data_lines, numbers):
+        count = len(line.split())
+        if count != num_channels:
+            raise BvhError(
+                f"wrong number of values on a frame line: expected {num_channels} (the hierarchy's "
+                f"channel count), found {count}", path, number)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        flat = np.fromstring(" ".join(data_lines), dtype=np.float64, sep=" ")
+    if flat.size != num_frames * num_channels or not np.all(np.isfinite(flat)):
+        _raise_bad_value(data_lines, numbers, path)
+    return flat.reshape(num_frames, num_channels)
+
+
+def _raise_bad_value(data_lines: list[str], numbers: list[int], path: str) -> None:
+    for line, number in zip(data_lines, numbers):
+        for column, token in enumerate(line.split(), start=1):
+            try:
+                value = float(token)
+            except ValueError:
+                raise BvhError(f"expected a number in column {column}, found '{token}'", path, number) from None
+            if not np.isfinite(value):
+                raise BvhError(f"expected a finite number in column {column}, found '{token}'", path, number)
+    raise BvhError("the motion block could not be read as numbers", path)
+
+
+def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: list[np.ndarray],
+                  data: np.ndarray, frame_time: float, position_mode: str, path: str) -> Motion:
+    num_frames = data.shape[0]
+    num_joints = len(joints)
+    offsets = np.array([j.offset for j in joints])
+    rotations = np.empty((num_frames, num_joints, 4))
+    local_translation = np.broadcast_to(offsets, (num_frames, num_joints, 3)).copy()
+    animated_joints = []
+    orders = []
+    column = 0
+    for index, joint in enumerate(joints):
+        rot_columns, order, pos_columns = [], "", {}
+        for channel in joint.channels:
+            kind, axis = _CHANNELS[channel]
+            if kind == "rot":
+                rot_columns.append(column)
+                order += axis
+            else:
+                pos_columns[axis] = column
+            column += 1
+        if len(order) not in (0, 3) or (order and len(set(order)) != 3):
+            raise BvhError(f"joint '{joint.name}' has rotation channels '{order}': expected none or all "
+                           "three axes once each", path)
+        orders.append(order or "ZXY")
+        if order:
+            rotations[:, index] = quat.from_euler(np.radians(data[:, rot_columns]), order)
+        else:
+            rotations[:, index] = quat.identity((num_frames,))
+        if pos_columns:
+            axes = sorted(pos_columns)
+            channel_values = data[:, [pos_columns[a] for a in axes]]
+            mode = position_mode if position_mode != "auto" else _guess_position_mode(
+                offsets[index, axes], channel_values)
+            if mode == "add":
+                local_translation[:, index, axes] += channel_values
+            else:  # axes without a channel keep their OFFSET under either reading
+                local_translation[:, index, axes] = channel_values
+            if index != 0:
+                animated_joints.append(index)
+    translations = None
+    if animated_joints:
+        moving = [j for j in animated_joints
+                  if np.ptp(local_translation[:, j], axis=0).max() > 1e-9 * max(1.0, np.abs(offsets).max())]
+        # Joints whose channels only restate a constant offset fold into the skeleton.
+        for j in animated_joints:
+            offsets[j] = local_translation[0, j]
+        if moving:
+            translations = local_translation
+    return Motion(
+        joint_names=[j.name for j in joints],
+        parents=np.array([j.parent for j in joints]),
+        offsets=offsets,
+        rotations=quat.make_continuous(quat.qnormalize(rotations), axis=0),
+        root_translation=local_translation[:, 0].copy(),
+        frame_time=frame_time,
+        translations=translations,
+        end_site_parents=np.array(end_parents, dtype=np.int64),
+        end_site_offsets=np.array(end_offsets).reshape(-1, 3),
+        rotation_orders=orders,
+        name=os.path.basename(path),
+    )
+
+
+def _guess_position_mode(offset: np.ndarray, values: np.ndarray) -> str:
+    """'replace' when the channel values sit around the OFFSET, 'add' when they sit around zero.
+
+    ``offset`` is ``(A,)`` for the animated axes, ``values`` ``(F, A)``.
+    """
+    if np.linalg.norm(offset) < 1e-9:
+        return "add"  # both readings agree
+    median = np.median(values, axis=0)
+    return "replace" if np.linalg.norm(median - offset) < np.linalg.norm(median) else "add"
+
+
+# ---------------------------------------------------------------------------------- writing
+def save_bvh(motion: Motion, path: str | os.PathLike, *, precision: int = 6) -> None:
+    """Write ``motion`` as BVH.
+
+    Every joint that carries position channels (the root, and joints with animated translations)
+    gets a zero OFFSET and channels holding its whole local translation, so readers that add the
+    channels to the OFFSET and readers that replace it (Blender, Mixamo tools) see the same dancer.
+    Euler angles are written in each joint's original channel order, unwrapped over time.
+    """
+    positioned = {0} | (set(range(1, motion.num_joints)) if motion.translations is not None else set())
+    children: dict[int, list[int]] = {j: [] for j in range(motion.num_joints)}
+    for j, p in enumerate(motion.parents):
+        if p >= 0:
+            children[int(p)].append(j)
+    ends: dict[int, list[np.ndarray]] = {}
+    for parent, offset in zip(motion.end_site_parents, motion.end_site_offsets):
+        ends.setdefault(int(parent), []).append(offset)
+    fmt = f"{{:.{precision}f}}"
+    out: list[str] = ["HIERARCHY"]
+    columns: list[np.ndarray] = []
+    local = motion.local_translations()
+
+    def write_joint(j: int, depth: int) -> None:
+        pad = "\t" * depth
+        keyword = "ROOT" if j == 0 else "JOINT"
+        out.append(f"{pad}{keyword} {motion.joint_names[j]}")
+        out.append(pad + "{")
+        offset = np.zeros(3) if j in positioned else motion.offsets[j]
+        out.append(pad + "\tOFFSET " + " ".join(fmt.format(v) for v in offset))
+        order = motion.rotation_orders[j]
+        names = [f"{a}rotation" for a in order]
+        if j in positioned:
+            names = ["Xposition", "Yposition", "Zposition"] + names
+            columns.append(local[:, j])
+        euler = np.degrees(np.unwrap(quat.to_euler(motion.rotations[:, j], order), axis=0))
+        columns.append(euler)
+        out.append(pad + f"\tCHANNELS {len(names)} " + " ".join(names))
+        for child in children[j]:
+            write_joint(child, depth + 1)
+        for end in ends.get(j, []):
+            out.append(pad + "\tEnd Site")
+            out.append(pad + "\t{")
+            out.append(pad + "\t\tOFFSET " + " ".join(fmt.format(v) for v in end))
+            out.append(pad + "\t}")
+        out.append(pad + "}")
+
+    write_joint(0, 0)
+    out.append("MOTION")
+    out.append(f"Frames: {motion.num_frames}")
+    out.append(f"Frame Time: {motion.frame_time:.7f}")
+    table = np.concatenate(columns, axis=1)
+    row_fmt = " ".join([f"%.{precision}f"] * table.shape[1])
+    body = "\n".join(row_fmt % tuple(row) for row in table)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", newline="\n") as handle:
+        handle.write("\n".join(out) + "\n" + body + "\n")
+    os.replace(tmp, path)

@@ -1,0 +1,131 @@
+"""What a skeleton is, whatever its naming: families, body-part roles, scale and up axis.
+
+Libraries come in many skeletons (CMU, Mixamo, Character Creator, Daz/SecondLife, ...). The code
+that needs a hand, a foot or the head asks for a *role* and this module finds the joint by name
+conventions, so no stage hard-codes one skeleton's joint names.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import replace
+
+import numpy as np
+
+from . import quaternions as quat
+from .motion import Motion
+
+_PREFIXES = re.compile(r"^(mixamorig\d*[:_]|cc_base_|bip\d*[ _]|def[-_]|b_|j_|bn_)", re.IGNORECASE)
+ROLES = ("hips", "spine", "chest", "neck", "head", "left_hand", "right_hand", "left_foot",
+         "right_foot", "left_toe", "right_toe", "left_forearm", "right_forearm", "left_shin",
+         "right_shin")
+_PARTS = {
+    "hips": ("hips", "hip", "pelvis"),
+    "spine": ("spine", "abdomen", "spine1", "waist"),
+    "chest": ("chest", "spine2", "spine3", "upperchest", "chest2", "thorax"),
+    "neck": ("neck", "neck1", "neck2"),
+    "head": ("head",),
+    "hand": ("hand", "wrist"),
+    "foot": ("foot", "ankle"),
+    "toe": ("toe", "toes", "toebase", "toe_base", "ball"),
+    "forearm": ("forearm", "lowerarm", "elbow", "forearm1", "lowarm"),
+    "shin": ("shin", "calf", "leg", "lowerleg", "knee", "lowleg"),
+}
+
+
+def split_side(name: str) -> tuple[str | None, str]:
+    """``('left'|'right'|None, part)`` of a joint name, e.g. ``'CC_Base_L_Hand' -> ('left', 'hand')``."""
+    bare = _PREFIXES.sub("", name.strip())
+    lower = bare.lower()
+    for side, word, letter in (("left", "left", "l"), ("right", "right", "r")):
+        if lower.startswith(word):
+            return side, lower[len(word):].lstrip("_. ")
+        if re.match(rf"^{letter}[_. ]", lower) or re.match(rf"^[{letter}{letter.upper()}][A-Z]", bare):
+            return side, lower[1:].lstrip("_. ")
+        if re.search(rf"[_. ]{letter}$", lower) or lower.endswith(word):
+            return side, re.sub(rf"([_. ]{letter}|{word})$", "", lower)
+    return None, lower
+
+
+def find_joint(motion: Motion, role: str) -> int:
+    """Index of the joint that plays ``role`` (one of :data:`ROLES`).
+
+    Raises
+    ------
+    KeyError
+        No joint matches; the message lists the joint names.
+    """
+    if role not in ROLES:
+        raise KeyError(f"unknown role {role!r}; roles are {', '.join(ROLES)}")
+    side, _, part = role.rpartition("_")
+    side = side or None
+    if role in ("hips", "spine", "chest", "neck", "head"):
+        side, part = None, role
+    wanted = _PARTS[part]
+    matches = [j for j, n in enumerate(motion.joint_names) if split_side(n) == (side, split_side(n)[1])
+               and split_side(n)[1] in wanted]
+    if role == "hips" and not matches:
+        return 0
+    if not matches:
+        raise KeyError(f"no joint for role {role!r} in {motion.name or 'the skeleton'} "
+                       f"(joints: {', '.join(motion.joint_names)})")
+    # Prefer the name earliest in the part's synonym list, then the one nearest the root.
+    return min(matches, key=lambda j: (wanted.index(split_side(motion.joint_names[j])[1]), j))
+
+
+def skeleton_signature(motion: Motion) -> str:
+    """Short hash of joint names and hierarchy: equal for files of the same skeleton."""
+    text = "|".join(f"{n}<{p}" for n, p in zip(motion.joint_names, motion.parents))
+    return hashlib.sha1(text.encode()).hexdigest()[:8]
+
+
+def skeleton_family(motion: Motion) -> str:
+    """A readable family name, e.g. ``'cc_base-100-1a2b3c4d'``: naming convention, joints, signature."""
+    names = motion.joint_names
+    lowered = [n.lower() for n in names]
+    if any(n.startswith("cc_base_") for n in lowered):
+        convention = "cc_base"
+    elif any(n.startswith("mixamorig") for n in lowered):
+        convention = "mixamo"
+    elif "abdomen" in lowered or "lhand" in lowered:
+        convention = "daz"
+    elif "leftupleg" in lowered or "lhipjoint" in lowered:
+        convention = "cmu"
+    else:
+        convention = re.sub(r"[^a-z0-9]+", "", lowered[0]) or "skeleton"
+    return f"{convention}-{len(names)}-{skeleton_signature(motion)}"
+
+
+def up_axis(motion: Motion) -> int:
+    """Index (0=X, 1=Y, 2=Z) of the axis along which the rest pose stands tallest."""
+    rest = motion.rest_positions()
+    return int(np.argmax(np.ptp(rest, axis=0)))
+
+
+def figure_height(motion: Motion) -> float:
+    """Standing height of the figure in the file's units (rest pose extent along the up axis)."""
+    rest = motion.rest_positions()
+    height = float(np.ptp(rest[:, up_axis(motion)]))
+    if height <= 0.0:
+        height = float(np.ptp(motion.world_positions()[0], axis=0).max()) or 1.0
+    return height
+
+
+def to_y_up(motion: Motion) -> Motion:
+    """The same motion with Y up: a Z-up (or X-up) library is rotated as a whole, limbs untouched."""
+    axis = up_axis(motion)
+    if axis == 1:
+        return motion
+    # Rotate the world so that the detected up axis maps onto +Y.
+    if axis == 2:
+        q = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.array(-np.pi / 2))
+    else:
+        q = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(np.pi / 2))
+    rest = motion.rest_positions()
+    head_side = rest[:, axis].max() - rest[0, axis] < rest[0, axis] - rest[:, axis].min()
+    if head_side:  # the figure stands along the negative axis
+        q = quat.qmul(quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(np.pi)), q)
+    rotations = motion.rotations.copy()
+    rotations[:, 0] = quat.qmul(q, rotations[:, 0])
+    return replace(motion, rotations=rotations, root_translation=quat.qrot(q, motion.root_translation))
