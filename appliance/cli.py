@@ -1,0 +1,80 @@
+"""``dancebox``: the box's command line.
+
+Each command group lives in its own module with a ``register(subparsers)`` function; heavy imports
+happen inside the handlers so that ``dancebox --help`` and the daemon start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from .errors import DanceboxError
+
+# Modules that add command groups; each defines register(subparsers).
+COMMAND_MODULES = (
+    "appliance.sensors.cli",      # dancebox sensor record|dump
+    "appliance.engine.render",    # dancebox render
+    "appliance.daemon",           # dancebox run
+    "appliance.control",          # dancebox ctl ...
+)
+
+
+def _register_db(subparsers: argparse._SubParsersAction) -> None:
+    db = subparsers.add_parser("db", help="inspect and verify song databases")
+    actions = db.add_subparsers(dest="db_command", required=True)
+    for name, help_text in (("verify", "check a database's checksum and structure"),
+                            ("info", "print a database's song, skeleton and sizes")):
+        p = actions.add_parser(name, help=help_text)
+        p.add_argument("path", help="the .dbx file")
+        p.add_argument("--json", action="store_true", help="print one JSON object")
+        p.set_defaults(handler=_db_command)
+
+
+def _db_command(args: argparse.Namespace) -> int:
+    from .database import load_database
+
+    summary = load_database(args.path, verify=True).summary()
+    summary["ok"] = True
+    if args.json:
+        print(json.dumps(summary))
+    elif args.db_command == "verify":
+        print(f"{args.path}: OK (sha256 {summary['sha256']})")
+    else:
+        for key, value in summary.items():
+            print(f"{key:30s} {value}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dancebox", description="dancebox: live music-driven dance on a small box")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    _register_db(subparsers)
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name is None or not module_name.startswith(exc.name):
+                raise
+            continue  # a command group not installed on this box
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except DanceboxError as exc:
+        if getattr(args, "json", False):
+            print(json.dumps({"ok": False, "error": str(exc), "kind": type(exc).__name__}))
+        print(f"dancebox: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,368 @@
+"""The song database (``.dbx``): everything the box needs to dance to one song, in one file.
+
+Layout (all integers little-endian)::
+
+    b"DANCEBOX"                 8 bytes magic
+    version                     uint32
+    header length               uint64
+    header                      UTF-8 JSON, padded with spaces to a 64-byte boundary
+    arrays                      raw little-endian arrays, each starting on a 64-byte boundary
+    b"SHA-256:"                 8 bytes
+    digest                      32 bytes: SHA-256 of every byte before the trailer
+
+No pickle: the header is JSON and arrays are raw numbers, so loading runs no code. Arrays are
+memory-mapped read-only, so a box opens a large database without copying it into memory; the
+checksum is still verified on load (a truncated copy or a flipped byte is refused).
+
+Arrays (J joints, E End Sites, P pool frames, K keyframes, B beats, S music segments, C candidates,
+T transitions):
+
+=====================  ==========  ==========================================================
+name                   shape       meaning
+=====================  ==========  ==========================================================
+parents                (J,) i4     parent of each joint, -1 for the root
+offsets                (J,3) f4    rest offsets (Y up, the library's units)
+end_site_parents       (E,) i4     joint carrying each End Site
+end_site_offsets       (E,3) f4    End Site offsets
+pool_rotations         (P,J,4) f4  local joint rotations (w,x,y,z) of every frame any candidate uses
+pool_root              (P,3) f4    root world position of those frames
+pool_weight_effort     (P,) f4     Weight Effort W(f) of those frames (eq. 1)
+pool_keyframes         (K,) i4     pool frames that are motion keyframes (local minima of W)
+beats                  (B,) f8     beat times, seconds into the song
+beat_in_bar            (B,) i1     1 on downbeats, 2.. on the other beats of a bar
+segments               (S,2) f8    music segment start and end, seconds
+segment_energy         (S,) f4     excitement of each segment in [0, 1]
+segment_cand_offsets   (S+1,) i8   candidates of segment s are [offsets[s], offsets[s+1])
+cand_clip              (C,) i4     index into header["clips"]
+cand_start             (C,) i4     first pool frame of the candidate
+cand_frames            (C,) i4     pool frames the candidate spans
+cand_scale             (C,) f4     time scale s: source second t plays at music time t * s
+cand_score             (C,) f4     normalized rhythm correlation with the segment
+cand_intensity         (C,) f4     motion intensity: mean W over the candidate
+trans_offsets          (C+1,) i8   transitions of candidate c are [offsets[c], offsets[c+1])
+trans_target           (T,) i4     candidate (of the next segment) that may follow
+trans_cost             (T,) f4     junction difference (posture + velocity), lower is smoother
+trans_fallback         (T,) u1     1 where no candidate was under the threshold: nearest kept
+=====================  ==========  ==========================================================
+
+Header keys: ``format``, ``version``, ``song`` (``name``, ``sha256``, ``duration``, ``tempo``,
+``meter``), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
+``fps`` (frame rate of the pool), ``clips`` (list of ``name``, ``sha256``, ``fps``), ``builder``
+(settings used), ``arrays`` (the table: dtype, shape, offset).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import mmap
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import DatabaseError
+from .motion.motion import Motion
+
+MAGIC = b"DANCEBOX"
+TRAILER_TAG = b"SHA-256:"
+FORMAT_NAME = "dancebox-song-db"
+FORMAT_VERSION = 1
+ALIGN = 64
+_PREAMBLE = struct.Struct("<8sIQ")
+_TRAILER_SIZE = len(TRAILER_TAG) + 32
+
+# name -> (dtype, number of dimensions); the writer and the reader both check against it.
+SCHEMA: dict[str, tuple[str, int]] = {
+    "parents": ("<i4", 1), "offsets": ("<f4", 2),
+    "end_site_parents": ("<i4", 1), "end_site_offsets": ("<f4", 2),
+    "pool_rotations": ("<f4", 3), "pool_root": ("<f4", 2), "pool_weight_effort": ("<f4", 1),
+    "pool_keyframes": ("<i4", 1),
+    "beats": ("<f8", 1), "beat_in_bar": ("<i1", 1), "segments": ("<f8", 2), "segment_energy": ("<f4", 1),
+    "segment_cand_offsets": ("<i8", 1), "cand_clip": ("<i4", 1), "cand_start": ("<i4", 1),
+    "cand_frames": ("<i4", 1), "cand_scale": ("<f4", 1), "cand_score": ("<f4", 1),
+    "cand_intensity": ("<f4", 1),
+    "trans_offsets": ("<i8", 1), "trans_target": ("<i4", 1), "trans_cost": ("<f4", 1),
+    "trans_fallback": ("<u1", 1),
+}
+REQUIRED_HEADER = ("song", "skeleton", "fps", "clips")
+
+
+def _pad(n: int) -> int:
+    return (-n) % ALIGN
+
+
+# ---------------------------------------------------------------------------------- writing
+def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> str:
+    """Write a song database atomically (temporary file, then rename).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Destination ``.dbx``.
+    header : dict
+        JSON-serializable metadata with at least the keys in :data:`REQUIRED_HEADER`.
+    arrays : dict of np.ndarray
+        Every array named in :data:`SCHEMA`, cast to its dtype.
+
+    Returns
+    -------
+    str
+        The file's SHA-256 (hex), as stored in its trailer.
+    """
+    missing = [k for k in REQUIRED_HEADER if k not in header]
+    if missing:
+        raise DatabaseError(f"cannot write {path}: header lacks {', '.join(missing)}")
+    absent = [k for k in SCHEMA if k not in arrays]
+    unknown = [k for k in arrays if k not in SCHEMA]
+    if absent or unknown:
+        raise DatabaseError(f"cannot write {path}: arrays missing {absent}, unknown {unknown}")
+    prepared = {}
+    for name, (dtype, ndim) in SCHEMA.items():
+        array = np.ascontiguousarray(np.asarray(arrays[name]).astype(dtype, copy=False))
+        if array.ndim != ndim:
+            raise DatabaseError(f"cannot write {path}: array {name} has {array.ndim} dimensions, expected {ndim}")
+        prepared[name] = array
+    _check_consistency(prepared, header, str(path))
+
+    table, offset = {}, 0
+    for name, array in prepared.items():
+        table[name] = {"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset}
+        offset += array.nbytes + _pad(array.nbytes)
+    full_header = dict(header, format=FORMAT_NAME, version=FORMAT_VERSION, arrays=table)
+    header_bytes = json.dumps(full_header, separators=(",", ":"), allow_nan=False).encode()
+    header_bytes += b" " * _pad(_PREAMBLE.size + len(header_bytes))
+
+    digest = hashlib.sha256()
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as handle:
+            def emit(chunk: bytes | memoryview) -> None:
+                digest.update(chunk)
+                handle.write(chunk)
+
+            emit(_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(header_bytes)))
+            emit(header_bytes)
+            for array in prepared.values():
+                emit(memoryview(array).cast("B"))
+                emit(b"\0" * _pad(array.nbytes))
+            handle.write(TRAILER_TAG + digest.digest())
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return digest.hexdigest()
+
+
+def _check_consistency(a: dict[str, np.ndarray], header: dict, path: str) -> None:
+    """Cross-array invariants the engine relies on; a builder bug stops here, not on the box."""
+    joints = len(a["parents"])
+    problems = []
+    if len(header["skeleton"].get("joint_names", [])) != joints:
+        problems.append("skeleton joint_names and parents differ in length")
+    if a["pool_rotations"].shape[1:] != (joints, 4):
+        problems.append(f"pool_rotations shape {a['pool_rotations'].shape} does not fit {joints} joints")
+    pool = len(a["pool_rotations"])
+    if len(a["pool_root"]) != pool or len(a["pool_weight_effort"]) != pool:
+        problems.append("pool arrays differ in length")
+    segments = len(a["segments"])
+    candidates = len(a["cand_clip"])
+    if len(a["segment_cand_offsets"]) != segments + 1 or (segments and a["segment_cand_offsets"][-1] != candidates):
+        problems.append("segment_cand_offsets does not index the candidates")
+    if len(a["trans_offsets"]) != candidates + 1 or (candidates and a["trans_offsets"][-1] != len(a["trans_target"])):
+        problems.append("trans_offsets does not index the transitions")
+    if candidates and (a["cand_start"].min() < 0 or (a["cand_start"] + a["cand_frames"]).max() > pool):
+        problems.append("a candidate reaches outside the frame pool")
+    if len(a["trans_target"]) and (a["trans_target"].min() < 0 or a["trans_target"].max() >= candidates):
+        problems.append("a transition points to no candidate")
+    if problems:
+        raise DatabaseError(f"cannot write {path}: " + "; ".join(problems))
+
+
+# ---------------------------------------------------------------------------------- reading
+@dataclass
+class SongDatabase:
+    """A loaded song database: the header and read-only (memory-mapped) arrays by name.
+
+    Arrays are attributes named as in :data:`SCHEMA` (``db.beats``, ``db.cand_start``, ...).
+    """
+
+    path: str
+    header: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+    sha256: str
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        arrays = self.__dict__.get("arrays", {})
+        if name in arrays:
+            return arrays[name]
+        raise AttributeError(name)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, verify: bool = True) -> "SongDatabase":
+        """Open ``path``; with ``verify`` the checksum is checked first (a full read of the file).
+
+        Raises
+        ------
+        DatabaseError
+            Missing, truncated, altered, of another format or version, or internally inconsistent.
+        """
+        return load_database(path, verify=verify)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def fps(self) -> float:
+        return float(self.header["fps"])
+
+    @property
+    def num_segments(self) -> int:
+        return len(self.arrays["segments"])
+
+    @property
+    def num_candidates(self) -> int:
+        return len(self.arrays["cand_clip"])
+
+    @property
+    def joint_names(self) -> list[str]:
+        return list(self.header["skeleton"]["joint_names"])
+
+    def segment_candidates(self, segment: int) -> np.ndarray:
+        """Indices ``(n,)`` of the candidates of music segment ``segment``."""
+        offsets = self.arrays["segment_cand_offsets"]
+        return np.arange(offsets[segment], offsets[segment + 1])
+
+    def transitions(self, candidate: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Targets ``(n,)``, costs ``(n,)`` and fallback flags ``(n,)`` of the ways on from ``candidate``."""
+        lo, hi = self.arrays["trans_offsets"][candidate:candidate + 2]
+        return (self.arrays["trans_target"][lo:hi], self.arrays["trans_cost"][lo:hi],
+                self.arrays["trans_fallback"][lo:hi])
+
+    def skeleton(self, rotations: np.ndarray | None = None, root: np.ndarray | None = None) -> Motion:
+        """A :class:`Motion` on the database's skeleton, with the given frames (or one rest frame)."""
+        joints = len(self.arrays["parents"])
+        if rotations is None:
+            rotations = np.tile(np.array([1.0, 0, 0, 0]), (1, joints, 1))
+        if root is None:
+            root = np.zeros((len(rotations), 3))
+        skel = self.header["skeleton"]
+        return Motion(
+            joint_names=list(skel["joint_names"]),
+            parents=np.asarray(self.arrays["parents"], dtype=np.int64),
+            offsets=np.asarray(self.arrays["offsets"], dtype=np.float64),
+            rotations=np.asarray(rotations, dtype=np.float64),
+            root_translation=np.asarray(root, dtype=np.float64),
+            frame_time=1.0 / self.fps,
+            end_site_parents=np.asarray(self.arrays["end_site_parents"], dtype=np.int64),
+            end_site_offsets=np.asarray(self.arrays["end_site_offsets"], dtype=np.float64),
+            rotation_orders=list(skel.get("rotation_orders") or ["ZXY"] * joints),
+            name=self.header["song"].get("name", ""),
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Figures a person checks first: song, skeleton, sizes."""
+        per_segment = np.diff(self.arrays["segment_cand_offsets"])
+        return {
+            "path": self.path,
+            "sha256": self.sha256,
+            "format_version": self.header["version"],
+            "song": self.header["song"].get("name"),
+            "song_sha256": self.header["song"].get("sha256"),
+            "song_seconds": self.header["song"].get("duration"),
+            "tempo": self.header["song"].get("tempo"),
+            "skeleton": self.header["skeleton"].get("family"),
+            "joints": len(self.arrays["parents"]),
+            "fps": self.fps,
+            "music_segments": self.num_segments,
+            "beats": len(self.arrays["beats"]),
+            "candidates": self.num_candidates,
+            "candidates_per_segment_mean": float(per_segment.mean()) if len(per_segment) else 0.0,
+            "transitions": len(self.arrays["trans_target"]),
+            "pool_frames": len(self.arrays["pool_rotations"]),
+        }
+
+
+def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDatabase:
+    """Open a ``.dbx`` read-only and memory-mapped; see :meth:`SongDatabase.load`."""
+    path = str(path)
+    try:
+        handle = open(path, "rb")
+    except OSError as exc:
+        raise DatabaseError(f"{path}: cannot open the song database: {exc.strerror or exc}") from None
+    with handle:
+        size = os.fstat(handle.fileno()).st_size
+        if size < _PREAMBLE.size + _TRAILER_SIZE:
+            raise DatabaseError(f"{path}: {size} bytes is too short for a song database "
+                                "(an empty or interrupted copy?)")
+        view = mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
+    magic, version, header_len = _PREAMBLE.unpack_from(view, 0)
+    if magic != MAGIC:
+        raise DatabaseError(f"{path}: not a dancebox song database (starts with {bytes(magic[:8])!r}, "
+                            f"expected {MAGIC!r})")
+    if version != FORMAT_VERSION:
+        raise DatabaseError(f"{path}: database format version {version}; this dancebox reads version "
+                            f"{FORMAT_VERSION}: rebuild it with the matching dancebox-build")
+    body_end = _PREAMBLE.size + header_len
+    if body_end > size - _TRAILER_SIZE:
+        raise DatabaseError(f"{path}: truncated: the header alone needs {body_end} bytes, the file has {size}")
+    try:
+        header = json.loads(bytes(view[_PREAMBLE.size:body_end]))
+    except ValueError as exc:
+        raise DatabaseError(f"{path}: the header is not valid JSON ({exc}): the file is damaged") from None
+    arrays_end = _expected_size(header, body_end, path)
+    if size != arrays_end + _TRAILER_SIZE:
+        kind = "truncated" if size < arrays_end + _TRAILER_SIZE else "longer than its header says"
+        raise DatabaseError(f"{path}: {kind}: expected {arrays_end + _TRAILER_SIZE} bytes, found {size} "
+                            "(an interrupted copy? deploy it again)")
+    tag = bytes(view[arrays_end:arrays_end + len(TRAILER_TAG)])
+    stored = bytes(view[arrays_end + len(TRAILER_TAG):size])
+    if tag != TRAILER_TAG:
+        raise DatabaseError(f"{path}: the checksum trailer is missing: the file is damaged")
+    if verify:
+        actual = hashlib.sha256(memoryview(view)[:arrays_end]).digest()
+        if actual != stored:
+            raise DatabaseError(f"{path}: checksum mismatch (stored {stored.hex()[:12]}..., computed "
+                                f"{actual.hex()[:12]}...): the file was altered or damaged; rebuild or deploy it again")
+    arrays = {}
+    for name, entry in header["arrays"].items():
+        dtype = np.dtype(entry["dtype"])
+        shape = tuple(entry["shape"])
+        count = int(np.prod(shape)) if shape else 1
+        arrays[name] = np.frombuffer(view, dtype=dtype, count=count, offset=body_end + entry["offset"]).reshape(shape)
+    return SongDatabase(path=path, header=header, arrays=arrays, sha256=stored.hex())
+
+
+def _expected_size(header: dict, body_end: int, path: str) -> int:
+    if header.get("format") != FORMAT_NAME:
+        raise DatabaseError(f"{path}: header format is {header.get('format')!r}, expected {FORMAT_NAME!r}")
+    table = header.get("arrays")
+    if not isinstance(table, dict):
+        raise DatabaseError(f"{path}: the header has no array table: the file is damaged")
+    missing = [name for name in SCHEMA if name not in table]
+    if missing:
+        raise DatabaseError(f"{path}: arrays missing from the database: {', '.join(missing)}")
+    end = body_end
+    for name, entry in table.items():
+        try:
+            dtype = np.dtype(entry["dtype"])
+            nbytes = int(np.prod(entry["shape"])) * dtype.itemsize if entry["shape"] else dtype.itemsize
+            stop = body_end + int(entry["offset"]) + nbytes
+        except (KeyError, TypeError, ValueError):
+            raise DatabaseError(f"{path}: array {name!r} has a damaged table entry") from None
+        if name in SCHEMA and dtype.str != np.dtype(SCHEMA[name][0]).str:
+            raise DatabaseError(f"{path}: array {name!r} is {dtype.str}, expected {SCHEMA[name][0]}")
+        end = max(end, stop + _pad(stop - body_end))
+    return end
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """SHA-256 (hex) of a file's bytes, read in chunks (songs, clips)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(chunk), b""):
+            digest.update(block)
+    return digest.hexdigest()
