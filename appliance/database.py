@@ -311,9 +311,15 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
         raise DatabaseError(f"{path}: truncated: the header alone needs {body_end} bytes, the file has {size}")
     try:
         header = json.loads(bytes(view[_PREAMBLE.size:body_end]))
-    except ValueError as exc:
+        arrays_end = _expected_size(header, body_end, path)
+    except (ValueError, DatabaseError) as exc:
+        # A damaged header is most often a damaged file: say so plainly when the checksum agrees.
+        if verify and not _trailer_matches(view, size):
+            raise DatabaseError(f"{path}: checksum mismatch: the file was altered or damaged; "
+                                "rebuild or deploy it again") from None
+        if isinstance(exc, DatabaseError):
+            raise
         raise DatabaseError(f"{path}: the header is not valid JSON ({exc}): the file is damaged") from None
-    arrays_end = _expected_size(header, body_end, path)
     if size != arrays_end + _TRAILER_SIZE:
         kind = "truncated" if size < arrays_end + _TRAILER_SIZE else "longer than its header says"
         raise DatabaseError(f"{path}: {kind}: expected {arrays_end + _TRAILER_SIZE} bytes, found {size} "
@@ -334,6 +340,13 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
         count = int(np.prod(shape)) if shape else 1
         arrays[name] = np.frombuffer(view, dtype=dtype, count=count, offset=body_end + entry["offset"]).reshape(shape)
     return SongDatabase(path=path, header=header, arrays=arrays, sha256=stored.hex())
+
+
+def _trailer_matches(view: mmap.mmap, size: int) -> bool:
+    end = size - _TRAILER_SIZE
+    if bytes(view[end:end + len(TRAILER_TAG)]) != TRAILER_TAG:
+        return False
+    return hashlib.sha256(memoryview(view)[:end]).digest() == bytes(view[end + len(TRAILER_TAG):size])
 
 
 def _expected_size(header: dict, body_end: int, path: str) -> int:

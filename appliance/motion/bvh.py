@@ -282,9 +282,12 @@ def _parse_frames(lines: list[str], first: int, num_frames: int, num_channels: i
             raise BvhError(
                 f"wrong number of values on a frame line: expected {num_channels} (the hierarchy's "
                 f"channel count), found {count}", path, number)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        flat = np.fromstring(" ".join(data_lines), dtype=np.float64, sep=" ")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            flat = np.fromstring(" ".join(data_lines), dtype=np.float64, sep=" ")
+    except ValueError:  # numpy >= 2.3 raises on a token it cannot read; older ones stop short
+        flat = np.zeros(0)
     if flat.size != num_frames * num_channels or not np.all(np.isfinite(flat)):
         _raise_bad_value(data_lines, numbers, path)
     return flat.reshape(num_frames, num_channels)

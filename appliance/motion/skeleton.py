@@ -112,6 +112,16 @@ def figure_height(motion: Motion) -> float:
     return height
 
 
+def _head_points_down(motion: Motion, axis: int) -> bool:
+    """Whether the figure stands along the negative ``axis`` (head below the hips at rest)."""
+    rest = motion.rest_positions()
+    try:
+        head = find_joint(motion, "head")
+    except KeyError:  # no head by name: the tallest branch is taken as the head's side
+        return rest[:, axis].max() - rest[0, axis] < rest[0, axis] - rest[:, axis].min()
+    return rest[head, axis] < rest[0, axis]
+
+
 def to_y_up(motion: Motion) -> Motion:
     """The same motion with Y up: a Z-up (or X-up) library is rotated as a whole, limbs untouched."""
     axis = up_axis(motion)
@@ -122,9 +132,7 @@ def to_y_up(motion: Motion) -> Motion:
         q = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.array(-np.pi / 2))
     else:
         q = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(np.pi / 2))
-    rest = motion.rest_positions()
-    head_side = rest[:, axis].max() - rest[0, axis] < rest[0, axis] - rest[:, axis].min()
-    if head_side:  # the figure stands along the negative axis
+    if _head_points_down(motion, axis):
         q = quat.qmul(quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(np.pi)), q)
     rotations = motion.rotations.copy()
     rotations[:, 0] = quat.qmul(q, rotations[:, 0])
