@@ -269,6 +269,7 @@ class WiimoteDriver:
         self.calibration_source = "default"
         self.status: Status | None = None
         self._pending: list[Sample | ButtonEvent] = []
+        self._deferred_error: SensorError | None = None
 
     # I/O with the device, hidapi's OSError turned into our SensorError
     def _write(self, report: bytes) -> None:
@@ -336,13 +337,22 @@ class WiimoteDriver:
     def read(self, timeout: float) -> list[Sample | ButtonEvent]:
         """Samples and button events that arrive within `timeout` seconds (at least one report
         is waited for; then whatever is already queued is drained without waiting)."""
+        if self._deferred_error is not None:
+            error, self._deferred_error = self._deferred_error, None
+            raise error
         out, self._pending = self._pending, []
-        raw = self._read_one(timeout)
-        while raw:
-            out.extend(self._handle(decode_report(raw)))
-            if len(out) >= 64:
-                break
-            raw = self._read_one(0)
+        try:
+            raw = self._read_one(timeout)
+            while raw:
+                out.extend(self._handle(decode_report(raw)))
+                if len(out) >= 64:
+                    break
+                raw = self._read_one(0)
+        except SensorError as exc:
+            if not out:
+                raise
+            # Hand over what arrived before the remote went away; report the loss next time.
+            self._deferred_error = exc
         return out
 
     def close(self) -> None:
