@@ -1,0 +1,150 @@
+"""The 2D layer over the scene: status line, intensity meters, the halted message.
+
+Everything is built as textured quads over the embedded font atlas (rectangles sample its solid
+cell), in pixels from the top-left corner, so the whole layer is one vertex array and one draw.
+"""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+
+from . import font
+
+FLOATS_PER_VERTEX = 8  # x, y, u, v, r, g, b, a
+
+PANEL = (0.0, 0.0, 0.0, 0.55)
+TEXT = (0.96, 0.96, 0.94, 1.0)
+DIM_TEXT = (0.75, 0.77, 0.80, 1.0)
+USER_METER = (0.98, 0.62, 0.22, 1.0)
+MOTION_METER = (0.30, 0.80, 0.75, 1.0)
+HALT_SHADE = (0.05, 0.0, 0.0, 0.62)
+HALT_TITLE = (1.0, 0.35, 0.30, 1.0)
+
+
+class OverlayBuilder:
+    """Collects quads; `vertices()` gives np.ndarray [shape=(6 * quads, 8), dtype=float32]."""
+
+    def __init__(self, atlas_shape: tuple[int, int]):
+        self._atlas_h, self._atlas_w = atlas_shape
+        top, left = font.cell_origin(font.SOLID_CODE)
+        # The centre of the solid cell: nearest filtering anywhere near it gives full ink.
+        self._solid_uv = ((left + 4) / self._atlas_w, (top + 5) / self._atlas_h)
+        self._parts: list[np.ndarray] = []
+
+    def rect(self, x: float, y: float, w: float, h: float, color) -> None:
+        """A filled rectangle, top-left at (x, y) pixels."""
+        u, v = self._solid_uv
+        self._parts.append(_quads(np.array([[x, y, x + w, y + h, u, v, u, v]]), color))
+
+    def text(self, text: str, x: float, y: float, scale: int, color) -> float:
+        """Draw one line of text with its top-left at (x, y); return its width in pixels."""
+        if not text:
+            return 0.0
+        codes = font.char_codes(text)
+        cells = codes - font.FIRST_CODE
+        top = (cells // font.ATLAS_COLUMNS) * font.CELL_HEIGHT
+        left = (cells % font.ATLAS_COLUMNS) * font.CELL_WIDTH
+        x0 = x + np.arange(codes.size) * font.ADVANCE * scale
+        boxes = np.stack(
+            [
+                x0, np.full(codes.size, y),
+                x0 + font.GLYPH_WIDTH * scale, np.full(codes.size, y + font.GLYPH_HEIGHT * scale),
+                left / self._atlas_w, top / self._atlas_h,
+                (left + font.GLYPH_WIDTH) / self._atlas_w, (top + font.GLYPH_HEIGHT) / self._atlas_h,
+            ],
+            axis=1,
+        )
+        self._parts.append(_quads(boxes, color))
+        return codes.size * font.ADVANCE * scale
+
+    def vertices(self) -> np.ndarray:
+        if not self._parts:
+            return np.zeros((0, FLOATS_PER_VERTEX), dtype=np.float32)
+        return np.concatenate(self._parts).astype(np.float32)
+
+
+def build_overlay(
+    width: int,
+    height: int,
+    status: str,
+    user_intensity: float,
+    motion_intensity: float,
+    halted: str | None,
+    atlas_shape: tuple[int, int],
+) -> np.ndarray:
+    """Lay out the status strip, the two meters and the halted message for a frame size.
+
+    Returns
+    -------
+    np.ndarray [shape=(N, 8), dtype=float32]
+        Triangle vertices (pixel x, y, atlas u, v, rgba).
+    """
+    scale = max(1, round(height / 360))
+    pad = 4 * scale
+    line = font.LINE_HEIGHT * scale
+    out = OverlayBuilder(atlas_shape)
+    if status:
+        out.rect(0, 0, width, line + 2 * pad, PANEL)
+        out.text(_fit(status, width - 2 * pad, scale), pad, pad + scale, scale, TEXT)
+    _meters(out, width, height, scale, user_intensity, motion_intensity)
+    if halted:
+        _halted(out, width, height, scale, halted)
+    return out.vertices()
+
+
+def _meters(out: OverlayBuilder, width, height, scale, user, motion) -> None:
+    pad = 4 * scale
+    label_w = 6 * font.ADVANCE * scale
+    bar_w = max(40, int(width * 0.22))
+    bar_h = 7 * scale
+    rows = [("YOU", user, USER_METER), ("DANCE", motion, MOTION_METER)]
+    box_h = len(rows) * (bar_h + pad) + pad
+    top = height - box_h - 2 * pad
+    out.rect(pad, top, label_w + bar_w + 3 * pad, box_h, PANEL)
+    for row, (label, value, color) in enumerate(rows):
+        y = top + pad + row * (bar_h + pad)
+        out.text(label, 2 * pad, y - scale, scale, DIM_TEXT)
+        x = 2 * pad + label_w
+        fill = float(np.clip(np.nan_to_num(value), 0.0, 1.0))
+        out.rect(x, y, bar_w, bar_h, (1.0, 1.0, 1.0, 0.15))
+        out.rect(x, y, bar_w * fill, bar_h, color)
+
+
+def _halted(out: OverlayBuilder, width, height, scale, message: str) -> None:
+    out.rect(0, 0, width, height, HALT_SHADE)
+    title_scale = 3 * scale
+    body_scale = max(1, round(1.5 * scale))
+    columns = max(10, int(width * 0.84) // (font.ADVANCE * body_scale))
+    lines = []
+    for paragraph in message.splitlines() or [""]:
+        lines += textwrap.wrap(paragraph, columns) or [""]
+    lines = lines[:8]
+    body_line = font.LINE_HEIGHT * body_scale
+    title_h = font.LINE_HEIGHT * title_scale
+    total = title_h + 2 * scale + len(lines) * body_line
+    y = (height - total) / 2
+    title = "HALTED"
+    out.text(title, (width - len(title) * font.ADVANCE * title_scale) / 2, y, title_scale, HALT_TITLE)
+    y += title_h + 2 * scale
+    for text in lines:
+        out.text(text, (width - len(text) * font.ADVANCE * body_scale) / 2, y, body_scale, TEXT)
+        y += body_line
+
+
+def _fit(text: str, width: float, scale: int) -> str:
+    columns = max(1, int(width // (font.ADVANCE * scale)))
+    return text if len(text) <= columns else text[: columns - 3] + "..."
+
+
+def _quads(boxes: np.ndarray, color) -> np.ndarray:
+    """(N, 8) boxes (x0, y0, x1, y1, u0, v0, u1, v1) -> (6N, 8) triangle vertices."""
+    x0, y0, x1, y1, u0, v0, u1, v1 = boxes.T
+    corners = [(x0, y0, u0, v0), (x1, y0, u1, v0), (x1, y1, u1, v1),
+               (x0, y0, u0, v0), (x1, y1, u1, v1), (x0, y1, u0, v1)]
+    verts = np.empty((boxes.shape[0], 6, FLOATS_PER_VERTEX), dtype=np.float32)
+    for k, (x, y, u, v) in enumerate(corners):
+        verts[:, k, 0], verts[:, k, 1], verts[:, k, 2], verts[:, k, 3] = x, y, u, v
+    verts[:, :, 4:] = color
+    return verts.reshape(-1, FLOATS_PER_VERTEX)

@@ -1,0 +1,479 @@
+"""GLES2 drawing of a `Scene` into whatever framebuffer is bound: floor, dancer, overlay.
+
+Two shader programs: a lit one for the floor (procedural grid, soft blob shadow, stage-light
+falloff) and the dancer's capsules, and a 2D one for text and meters. Per frame the dancer is one
+vertex upload and one indexed draw (all capsules placed by numpy at once), the overlay one more;
+GLES2 has no instancing, and per-bone draw calls would cost more Python than the GPU saves.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+
+import numpy as np
+
+from ..errors import DisplayError
+from . import figure, font
+from ._gl import gles2
+from .overlay import FLOATS_PER_VERTEX, build_overlay
+from .scene import Scene
+
+gl = gles2()
+
+BACKGROUND = (0.085, 0.09, 0.115)
+FIELD_OF_VIEW = 40.0  # degrees, vertical
+CAMERA_DISTANCE = 2.0  # figure heights, horizontal distance from the target
+CAMERA_HEIGHT = 0.78  # figure heights above the floor
+TARGET_HEIGHT = 0.5
+CAMERA_LAG = 0.45  # seconds: time constant of the camera following the dancer
+FLOOR_RISE = 4.0  # seconds for the tracked floor to come up (it drops at once)
+FLOOR_SIZE = 30.0  # figure heights
+SHADOW_DARKNESS = 0.6  # share of light the blob shadow takes where the whole body is on the floor
+
+_SCENE_VERTEX = """
+attribute vec3 a_position;
+attribute vec3 a_normal;
+attribute vec3 a_color;
+uniform mat4 u_view_proj;
+varying vec3 v_world;
+varying vec3 v_normal;
+varying vec3 v_color;
+void main() {
+    v_world = a_position;
+    v_normal = a_normal;
+    v_color = a_color;
+    gl_Position = u_view_proj * vec4(a_position, 1.0);
+}
+"""
+
+_SCENE_FRAGMENT = """
+#ifdef GL_FRAGMENT_PRECISION_HIGH
+precision highp float;
+#else
+precision mediump float;
+#endif
+varying vec3 v_world;
+varying vec3 v_normal;
+varying vec3 v_color;
+uniform float u_mode;        // 0 dancer, 1 floor, 2 shadow blobs
+uniform vec3 u_eye;
+uniform vec3 u_light;
+uniform vec3 u_center;       // floor point under the dancer
+uniform vec4 u_grid;         // spacing, half line width, light radius, fog radius
+uniform float u_pixel_angle; // radians per pixel, for grid antialiasing
+uniform vec3 u_background;
+
+vec3 floor_color() {
+    vec2 cell = abs(fract(v_world.xz / u_grid.x - 0.5) - 0.5) * u_grid.x;
+    vec3 to_eye = u_eye - v_world;
+    float dist = length(to_eye);
+    float grazing = max(abs(to_eye.y) / dist, 0.2);
+    float pixel = dist * u_pixel_angle / grazing;
+    float line = 1.0 - smoothstep(u_grid.y, u_grid.y + pixel, min(cell.x, cell.y));
+    line *= 1.0 - smoothstep(0.08, 0.35, pixel / u_grid.x);  // lines closer than pixels: fade
+    vec3 base = mix(vec3(0.30, 0.315, 0.35), vec3(0.46, 0.49, 0.54), line);
+    float r = length(v_world.xz - u_center.xz);
+    float spot = 1.0 - 0.55 * smoothstep(0.0, u_grid.z, r);
+    return mix(base * spot, u_background, smoothstep(0.25 * u_grid.w, u_grid.w, r));
+}
+
+// A shadow blob: the "normal" carries the offset from its centre in radii, the colour its
+// strength; blended multiplicatively over the floor, so only the blob's own quad is shaded.
+vec3 shadow_color() {
+    float g = max(exp(-dot(v_normal.xz, v_normal.xz)) - 0.0183, 0.0) / 0.9817;
+    return vec3(1.0 - v_color.r * g);
+}
+
+vec3 body_color() {
+    vec3 n = normalize(v_normal);
+    vec3 view = normalize(u_eye - v_world);
+    float key = max(dot(n, u_light), 0.0);
+    vec3 ambient = mix(vec3(0.26, 0.24, 0.24), vec3(0.52, 0.56, 0.64), 0.5 + 0.5 * n.y);
+    float spec = pow(max(dot(n, normalize(u_light + view)), 0.0), 24.0);
+    float rim = pow(1.0 - max(dot(n, view), 0.0), 3.0);
+    return v_color * (ambient + 0.75 * key) + 0.22 * spec + 0.18 * rim * vec3(0.7, 0.8, 1.0);
+}
+
+void main() {
+    vec3 color = u_mode < 0.5 ? body_color() : u_mode < 1.5 ? floor_color() : shadow_color();
+    gl_FragColor = vec4(color, 1.0);
+}
+"""
+
+_OVERLAY_VERTEX = """
+attribute vec2 a_pixel;
+attribute vec2 a_uv;
+attribute vec4 a_rgba;
+uniform vec2 u_screen;
+varying vec2 v_uv;
+varying vec4 v_rgba;
+void main() {
+    v_uv = a_uv;
+    v_rgba = a_rgba;
+    gl_Position = vec4(a_pixel.x / u_screen.x * 2.0 - 1.0, 1.0 - a_pixel.y / u_screen.y * 2.0, 0.0, 1.0);
+}
+"""
+
+_OVERLAY_FRAGMENT = """
+precision mediump float;
+uniform sampler2D u_font;
+varying vec2 v_uv;
+varying vec4 v_rgba;
+void main() {
+    gl_FragColor = vec4(v_rgba.rgb, v_rgba.a * texture2D(u_font, v_uv).a);
+}
+"""
+
+
+class Renderer:
+    """Draws scenes with the GL context current on this thread.
+
+    Parameters
+    ----------
+    width, height : int
+        Viewport size in pixels.
+    camera_azimuth : float
+        Degrees around the vertical axis; 0 looks from +Z towards -Z (the front of most
+        BVH skeletons).
+    """
+
+    def __init__(self, width: int, height: int, camera_azimuth: float = 0.0):
+        self.width, self.height = int(width), int(height)
+        self.azimuth = math.radians(camera_azimuth)
+        self._mesh = figure.capsule_mesh()
+        self._scene_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT,
+                                       ["a_position", "a_normal", "a_color"])
+        self._overlay_program = _Program(_OVERLAY_VERTEX, _OVERLAY_FRAGMENT,
+                                         ["a_pixel", "a_uv", "a_rgba"])
+        self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo, self._overlay_vbo = (
+            int(b) for b in gl.glGenBuffers(5)
+        )
+        self._font_texture, self._atlas_shape = _font_texture()
+        self._layout_key = None
+        self._layout: figure.FigureLayout | None = None
+        self._index_count = 0
+        self._vertices = None
+        self._overlay_key = None
+        self._overlay_count = 0
+        self._target = None
+        self._floor_y = None
+        self._last_time = None
+        self._read_buffer = np.empty((self.height, self.width, 4), dtype=np.uint8)
+
+    def draw(self, scene: Scene) -> None:
+        """Draw one frame into the bound framebuffer (the caller swaps or reads it)."""
+        height = scene.figure_height
+        dt = self._frame_interval(scene.time)
+        has_figure = scene.positions.shape[0] > 0
+        if has_figure:
+            self._follow(scene, dt)
+        elif self._target is None:
+            self._target, self._floor_y = np.zeros(3, np.float32), 0.0
+        eye, view_proj = self._camera(height)
+        gl.glViewport(0, 0, self.width, self.height)
+        gl.glClearColor(*BACKGROUND, 1.0)
+        gl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
+        gl.glEnable(gl.GL_DEPTH_TEST)
+        gl.glDisable(gl.GL_BLEND)
+        self._set_scene_uniforms(scene, eye, view_proj)
+        self._draw_floor(scene, has_figure)
+        if has_figure:
+            self._draw_figure(scene)
+        self._draw_overlay(scene)
+
+    def read_pixels(self) -> np.ndarray:
+        """Read the bound framebuffer: np.ndarray [shape=(H, W, 3), dtype=uint8], top row first."""
+        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
+                         self._read_buffer.ctypes.data_as(ctypes.c_void_p))
+        return np.ascontiguousarray(self._read_buffer[::-1, :, :3])
+
+    def release(self) -> None:
+        """Free GL objects (the context must still be current)."""
+        gl.glDeleteBuffers(5, [self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo,
+                               self._overlay_vbo])
+        gl.glDeleteTextures(1, [self._font_texture])
+        self._scene_program.delete()
+        self._overlay_program.delete()
+
+    # -- camera and floor ------------------------------------------------------------------
+
+    def _frame_interval(self, time: float | None) -> float:
+        if time is None or self._last_time is None or not (0.0 < time - self._last_time < 1.0):
+            dt = 1.0 / 30.0
+        else:
+            dt = time - self._last_time
+        self._last_time = time
+        return dt
+
+    def _follow(self, scene: Scene, dt: float) -> None:
+        positions = scene.positions
+        low, high = positions.min(axis=0), positions.max(axis=0)
+        center = (low + high) * 0.5
+        lowest = float(low[1]) - 0.01 * scene.figure_height
+        if scene.floor_y is not None:
+            self._floor_y = float(scene.floor_y)
+        elif self._floor_y is None or lowest < self._floor_y:
+            self._floor_y = lowest
+        else:
+            self._floor_y += (lowest - self._floor_y) * (1.0 - math.exp(-dt / FLOOR_RISE))
+        target = np.array([center[0], 0.0, center[2]], dtype=np.float32)
+        if self._target is None:
+            self._target = target
+        else:
+            self._target += (target - self._target) * (1.0 - math.exp(-dt / CAMERA_LAG))
+
+    def _camera(self, height: float) -> tuple[np.ndarray, np.ndarray]:
+        floor = self._floor_y
+        target = self._target + np.float32([0.0, floor + TARGET_HEIGHT * height, 0.0])
+        offset = np.float32([math.sin(self.azimuth), 0.0, math.cos(self.azimuth)]) * CAMERA_DISTANCE * height
+        eye = self._target + offset + np.float32([0.0, floor + CAMERA_HEIGHT * height, 0.0])
+        aspect = self.width / self.height
+        projection = _perspective(FIELD_OF_VIEW, aspect, 0.05 * height, 40.0 * height)
+        return eye, projection @ _look_at(eye, target)
+
+    # -- drawing ---------------------------------------------------------------------------
+
+    def _set_scene_uniforms(self, scene: Scene, eye, view_proj) -> None:
+        program = self._scene_program
+        gl.glUseProgram(program.id)
+        height = scene.figure_height
+        gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE,
+                              np.ascontiguousarray(view_proj.T, dtype=np.float32))
+        gl.glUniform3f(program.uniform("u_eye"), *map(float, eye))
+        light = np.float32([0.45, 0.85, 0.55])
+        light = np.float32([light[0] * math.cos(self.azimuth) + light[2] * math.sin(self.azimuth),
+                            light[1], light[2] * math.cos(self.azimuth) - light[0] * math.sin(self.azimuth)])
+        gl.glUniform3f(program.uniform("u_light"), *map(float, light / np.linalg.norm(light)))
+        gl.glUniform3f(program.uniform("u_center"), float(self._target[0]), self._floor_y,
+                       float(self._target[2]))
+        spacing = _nice_spacing(height / 4.0)
+        gl.glUniform4f(program.uniform("u_grid"), spacing, spacing * 0.012, 2.2 * height, 9.0 * height)
+        pixel_angle = math.radians(FIELD_OF_VIEW) / self.height
+        gl.glUniform1f(program.uniform("u_pixel_angle"), pixel_angle)
+        gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+
+    def _floor_vertices(self, scene: Scene, has_figure: bool) -> np.ndarray:
+        """The floor quad (4 strip vertices) then 6 vertices per shadow blob, as (N, 9) float32:
+        position, "normal" (the blob's local offset) and "colour" (its strength)."""
+        height = scene.figure_height
+        half = FLOOR_SIZE * height / 2
+        x, z, y = float(self._target[0]), float(self._target[2]), self._floor_y
+        floor = np.array([[x - half, y, z - half], [x - half, y, z + half],
+                          [x + half, y, z - half], [x + half, y, z + half]], dtype=np.float32)
+        out = [np.concatenate([floor, np.tile(np.float32([0, 1, 0, 1, 1, 1]), (4, 1))], axis=1)]
+        if has_figure:
+            out.append(self._shadow_quads(scene))
+        return np.concatenate(out)
+
+    def _shadow_quads(self, scene: Scene) -> np.ndarray:
+        layout = self._layout_for(scene)
+        casters = scene.positions[layout.shadow_joints]
+        height = scene.figure_height
+        above = np.maximum(casters[:, 1] - self._floor_y, 0.0)
+        count = casters.shape[0]
+        radius = 0.1 * height + 0.3 * above
+        # Blobs multiply: with all of them on one spot the floor gets SHADOW_DARKNESS darker,
+        # less where they spread out, and less for joints high above the floor.
+        weight = np.exp(-above / (0.9 * height)) * 2.0 / max(count, 1)
+        strength = 1.0 - (1.0 - SHADOW_DARKNESS) ** weight
+        corners = np.float32([[-2, -2], [2, -2], [2, 2], [-2, -2], [2, 2], [-2, 2]])
+        quads = np.zeros((count, 6, 9), dtype=np.float32)
+        quads[:, :, 0] = casters[:, None, 0] + corners[None, :, 0] * radius[:, None]
+        quads[:, :, 1] = self._floor_y
+        quads[:, :, 2] = casters[:, None, 2] + corners[None, :, 1] * radius[:, None]
+        quads[:, :, 3] = corners[None, :, 0]
+        quads[:, :, 5] = corners[None, :, 1]
+        quads[:, :, 6] = strength[:, None]
+        return quads.reshape(-1, 9)
+
+    def _draw_floor(self, scene: Scene, has_figure: bool) -> None:
+        vertices = self._floor_vertices(scene, has_figure)
+        program = self._scene_program
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_vbo)
+        gl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices, gl.GL_STREAM_DRAW)
+        _attribute(program.attribute("a_position"), 3, 36, 0)
+        _attribute(program.attribute("a_normal"), 3, 36, 12)
+        _attribute(program.attribute("a_color"), 3, 36, 24)
+        gl.glDisable(gl.GL_CULL_FACE)
+        gl.glUniform1f(program.uniform("u_mode"), 1.0)
+        gl.glDrawArrays(gl.GL_TRIANGLE_STRIP, 0, 4)
+        if vertices.shape[0] > 4:
+            # Shadows lie on the floor: no depth test (it would fight the floor), multiply blend.
+            gl.glDisable(gl.GL_DEPTH_TEST)
+            gl.glEnable(gl.GL_BLEND)
+            gl.glBlendFunc(gl.GL_DST_COLOR, gl.GL_ZERO)
+            gl.glUniform1f(program.uniform("u_mode"), 2.0)
+            gl.glDrawArrays(gl.GL_TRIANGLES, 4, vertices.shape[0] - 4)
+            gl.glDisable(gl.GL_BLEND)
+            gl.glEnable(gl.GL_DEPTH_TEST)
+
+    def _draw_figure(self, scene: Scene) -> None:
+        layout = self._layout_for(scene)
+        positions = scene.positions
+        self._vertices = figure.capsule_vertices(
+            self._mesh, positions[layout.starts], positions[layout.ends], layout.radii, self._vertices
+        )
+        program = self._scene_program
+        gl.glUniform1f(program.uniform("u_mode"), 0.0)
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._body_vbo)
+        gl.glBufferData(gl.GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices, gl.GL_STREAM_DRAW)
+        _attribute(program.attribute("a_position"), 3, 24, 0)
+        _attribute(program.attribute("a_normal"), 3, 24, 12)
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._color_vbo)
+        _attribute(program.attribute("a_color"), 3, 12, 0)
+        gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, self._index_vbo)
+        gl.glEnable(gl.GL_CULL_FACE)
+        gl.glDrawElements(gl.GL_TRIANGLES, self._index_count, gl.GL_UNSIGNED_SHORT, ctypes.c_void_p(0))
+
+    def _layout_for(self, scene: Scene) -> figure.FigureLayout:
+        names = tuple(scene.joint_names) if scene.joint_names is not None else None
+        key = (scene.parents.tobytes(), names, round(scene.figure_height, 6))
+        if key != self._layout_key:
+            self._layout = figure.layout_figure(scene.positions, scene.parents, scene.figure_height, names)
+            self._layout_key = key
+            self._upload_topology(self._layout)
+        return self._layout
+
+    def _upload_topology(self, layout: figure.FigureLayout) -> None:
+        bones = layout.starts.shape[0]
+        per_bone = self._mesh.u.shape[0]
+        if bones * per_bone > 65535:
+            raise DisplayError(
+                f"skeleton with {bones} bones needs {bones * per_bone} vertices; GLES2 indices"
+                " allow 65535 (about 800 bones)"
+            )
+        indices = (self._mesh.triangles[None] + (np.arange(bones) * per_bone)[:, None, None]).astype(np.uint16)
+        colors = np.repeat(layout.colors, per_bone, axis=0).astype(np.float32)
+        gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, self._index_vbo)
+        gl.glBufferData(gl.GL_ELEMENT_ARRAY_BUFFER, indices.nbytes, indices, gl.GL_STATIC_DRAW)
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._color_vbo)
+        gl.glBufferData(gl.GL_ARRAY_BUFFER, colors.nbytes, colors, gl.GL_STATIC_DRAW)
+        self._index_count = indices.size
+        self._vertices = None
+
+    def _draw_overlay(self, scene: Scene) -> None:
+        key = (scene.status, round(float(scene.user_intensity), 3), round(float(scene.motion_intensity), 3),
+               scene.halted)
+        program = self._overlay_program
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._overlay_vbo)
+        if key != self._overlay_key:
+            quads = build_overlay(self.width, self.height, scene.status, scene.user_intensity,
+                                  scene.motion_intensity, scene.halted, self._atlas_shape)
+            gl.glBufferData(gl.GL_ARRAY_BUFFER, quads.nbytes, quads, gl.GL_DYNAMIC_DRAW)
+            self._overlay_key, self._overlay_count = key, quads.shape[0]
+        if not self._overlay_count:
+            return
+        gl.glUseProgram(program.id)
+        gl.glDisable(gl.GL_DEPTH_TEST)
+        gl.glDisable(gl.GL_CULL_FACE)
+        gl.glEnable(gl.GL_BLEND)
+        gl.glBlendFunc(gl.GL_SRC_ALPHA, gl.GL_ONE_MINUS_SRC_ALPHA)
+        gl.glActiveTexture(gl.GL_TEXTURE0)
+        gl.glBindTexture(gl.GL_TEXTURE_2D, self._font_texture)
+        gl.glUniform1i(program.uniform("u_font"), 0)
+        gl.glUniform2f(program.uniform("u_screen"), float(self.width), float(self.height))
+        stride = FLOATS_PER_VERTEX * 4
+        _attribute(program.attribute("a_pixel"), 2, stride, 0)
+        _attribute(program.attribute("a_uv"), 2, stride, 8)
+        _attribute(program.attribute("a_rgba"), 4, stride, 16)
+        gl.glDrawArrays(gl.GL_TRIANGLES, 0, self._overlay_count)
+
+
+class _Program:
+    """A linked shader program with its uniform and attribute locations looked up once."""
+
+    def __init__(self, vertex: str, fragment: str, attributes: list[str]):
+        shaders = [_compile(gl.GL_VERTEX_SHADER, vertex), _compile(gl.GL_FRAGMENT_SHADER, fragment)]
+        self.id = gl.glCreateProgram()
+        for shader in shaders:
+            gl.glAttachShader(self.id, shader)
+        for index, name in enumerate(attributes):
+            gl.glBindAttribLocation(self.id, index, name)
+        gl.glLinkProgram(self.id)
+        for shader in shaders:
+            gl.glDeleteShader(shader)
+        if not gl.glGetProgramiv(self.id, gl.GL_LINK_STATUS):
+            log = _text(gl.glGetProgramInfoLog(self.id))
+            raise DisplayError(f"GL shader program does not link: {log}")
+        self._attributes = {name: index for index, name in enumerate(attributes)}
+        self._uniforms: dict[str, int] = {}
+
+    def uniform(self, name: str) -> int:
+        if name not in self._uniforms:
+            self._uniforms[name] = gl.glGetUniformLocation(self.id, name)
+        return self._uniforms[name]
+
+    def attribute(self, name: str) -> int:
+        return self._attributes[name]
+
+    def delete(self) -> None:
+        gl.glDeleteProgram(self.id)
+
+
+def _compile(kind, source: str) -> int:
+    shader = gl.glCreateShader(kind)
+    gl.glShaderSource(shader, source)
+    gl.glCompileShader(shader)
+    if not gl.glGetShaderiv(shader, gl.GL_COMPILE_STATUS):
+        log = _text(gl.glGetShaderInfoLog(shader))
+        raise DisplayError(f"GL shader does not compile on this driver: {log}")
+    return shader
+
+
+def _text(value) -> str:
+    return value.decode(errors="replace") if isinstance(value, bytes) else str(value)
+
+
+def _attribute(index: int, size: int, stride: int, offset: int) -> None:
+    gl.glEnableVertexAttribArray(index)
+    gl.glVertexAttribPointer(index, size, gl.GL_FLOAT, gl.GL_FALSE, stride, ctypes.c_void_p(offset))
+
+
+def _font_texture() -> tuple[int, tuple[int, int]]:
+    image = np.ascontiguousarray(font.atlas())
+    texture = int(gl.glGenTextures(1))
+    gl.glBindTexture(gl.GL_TEXTURE_2D, texture)
+    gl.glPixelStorei(gl.GL_UNPACK_ALIGNMENT, 1)
+    for name, value in ((gl.GL_TEXTURE_MIN_FILTER, gl.GL_NEAREST), (gl.GL_TEXTURE_MAG_FILTER, gl.GL_NEAREST),
+                        (gl.GL_TEXTURE_WRAP_S, gl.GL_CLAMP_TO_EDGE), (gl.GL_TEXTURE_WRAP_T, gl.GL_CLAMP_TO_EDGE)):
+        gl.glTexParameteri(gl.GL_TEXTURE_2D, name, value)
+    gl.glTexImage2D(gl.GL_TEXTURE_2D, 0, gl.GL_ALPHA, image.shape[1], image.shape[0], 0, gl.GL_ALPHA,
+                    gl.GL_UNSIGNED_BYTE, image)
+    return texture, image.shape
+
+
+def _raw_read_pixels(*args) -> None:
+    # The raw entry point writes straight into our numpy buffer, sparing PyOpenGL's copy.
+    from OpenGL.raw.GLES2.VERSION.GLES2_2_0 import glReadPixels
+
+    glReadPixels(*args)
+
+
+def _nice_spacing(value: float) -> float:
+    """Round to 1, 2 or 5 times a power of ten, so grid squares are 50 cm or 0.5 m, not 42.5."""
+    power = 10.0 ** math.floor(math.log10(value))
+    for step in (1.0, 2.0, 5.0, 10.0):
+        if value <= step * power * 1.5:
+            return step * power
+    return 10.0 * power
+
+
+def _perspective(fov_y: float, aspect: float, near: float, far: float) -> np.ndarray:
+    f = 1.0 / math.tan(math.radians(fov_y) / 2)
+    return np.array([[f / aspect, 0, 0, 0], [0, f, 0, 0],
+                     [0, 0, (far + near) / (near - far), 2 * far * near / (near - far)],
+                     [0, 0, -1, 0]], dtype=np.float32)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    forward = target - eye
+    forward = forward / np.linalg.norm(forward)
+    right = np.cross(forward, np.float32([0, 1, 0]))
+    right = right / np.linalg.norm(right)
+    up = np.cross(right, forward)
+    view = np.eye(4, dtype=np.float32)
+    view[0, :3], view[1, :3], view[2, :3] = right, up, -forward
+    view[:3, 3] = -view[:3, :3] @ eye
+    return view
