@@ -314,6 +314,7 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
     local_translation = np.broadcast_to(offsets, (num_frames, num_joints, 3)).copy()
     animated_joints = []
     orders = []
+    by_order: dict[str, tuple[list[int], list[int]]] = {}  # order -> (joints, their columns)
     column = 0
     for index, joint in enumerate(joints):
         rot_columns, order, pos_columns = [], "", {}
@@ -330,7 +331,9 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
                            "three axes once each", path)
         orders.append(order or "ZXY")
         if order:
-            rotations[:, index] = quat.from_euler(np.radians(data[:, rot_columns]), order)
+            by_order.setdefault(order, ([], []))
+            by_order[order][0].append(index)
+            by_order[order][1].extend(rot_columns)
         else:
             rotations[:, index] = quat.identity((num_frames,))
         if pos_columns:
@@ -344,6 +347,9 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
                 local_translation[:, index, axes] = channel_values
             if index != 0:
                 animated_joints.append(index)
+    for order, (indices, columns) in by_order.items():  # one vectorized conversion per Euler order
+        angles = np.radians(data[:, columns]).reshape(num_frames, len(indices), 3)
+        rotations[:, indices] = quat.from_euler(angles, order)
     translations = None
     if animated_joints:
         moving = [j for j in animated_joints
