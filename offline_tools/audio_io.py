@@ -1,0 +1,134 @@
+"""Decoding a song file into one mono signal at the analysis rate.
+
+soundfile (libsndfile) reads wav, flac, ogg and, from libsndfile 1.1 on, mp3. Anything it refuses
+goes to librosa/audioread (ffmpeg), so an odd mp3 or m4a still decodes on a workstation that has it.
+Every failure becomes an `AnalysisError` that names the file, why, and what is needed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from appliance.errors import AnalysisError
+
+SUPPORTED_FORMATS = "wav, flac, ogg or mp3"
+
+
+@dataclass(frozen=True)
+class DecodedAudio:
+    """A song decoded to mono float32 at the requested rate.
+
+    Attributes
+    ----------
+    samples : np.ndarray [shape=(N,), dtype=float32]
+        Mono signal (channel mean), nominally in [-1, 1].
+    sample_rate : int
+        Rate of `samples` in Hz (the analysis rate asked for).
+    source_rate : int
+        Rate of the file itself in Hz.
+    channels : int
+        Channels in the file.
+    sha256 : str
+        Hex SHA-256 of the file's bytes (identifies the song in the database).
+    """
+
+    samples: np.ndarray
+    sample_rate: int
+    source_rate: int
+    channels: int
+    sha256: str
+
+    @property
+    def duration(self) -> float:
+        """Length in seconds."""
+        return len(self.samples) / float(self.sample_rate)
+
+
+def load_audio(path: str | os.PathLike, *, sr: int = 22050) -> DecodedAudio:
+    """Decode `path` to mono float32 at `sr` Hz.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        A wav, flac, ogg or mp3 file.
+    sr : int
+        Target sample rate in Hz.
+
+    Returns
+    -------
+    DecodedAudio
+
+    Raises
+    ------
+    AnalysisError
+        The file is missing, empty, not audio in a format we can decode, or holds NaN/inf samples.
+    """
+    path = os.fspath(path)
+    if sr <= 0:
+        raise AnalysisError(f"{path}: sample rate must be positive, got sr={sr}")
+    data = _read_bytes(path)
+    digest = hashlib.sha256(data).hexdigest()
+    try:
+        samples, source_rate, channels = _decode_soundfile(data)
+    except Exception as sf_error:  # libsndfile raises its own types; any refusal means "try audioread"
+        samples, source_rate, channels = _decode_audioread(path, sf_error)
+    if samples.size == 0:
+        raise AnalysisError(f"{path}: decodes to no samples at all; expected a {SUPPORTED_FORMATS} song")
+    if not np.all(np.isfinite(samples)):
+        raise AnalysisError(f"{path}: decoded samples contain NaN or infinity; the file is corrupt")
+    if source_rate != sr:
+        import librosa  # heavy; only needed when rates differ
+
+        samples = librosa.resample(samples, orig_sr=source_rate, target_sr=sr)
+    return DecodedAudio(np.ascontiguousarray(samples, dtype=np.float32), sr, source_rate, channels, digest)
+
+
+def _read_bytes(path: str) -> bytes:
+    if not os.path.exists(path):
+        raise AnalysisError(f"{path}: song file not found")
+    if os.path.isdir(path):
+        raise AnalysisError(f"{path}: is a directory, expected a {SUPPORTED_FORMATS} song file")
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise AnalysisError(f"{path}: cannot read the song file ({e.strerror})") from e
+    if not data:
+        raise AnalysisError(f"{path}: the song file is empty (0 bytes)")
+    return data
+
+
+def _decode_soundfile(data: bytes) -> tuple[np.ndarray, int, int]:
+    import soundfile
+
+    frames, rate = soundfile.read(io.BytesIO(data), dtype="float32", always_2d=True)
+    return frames.mean(axis=1), int(rate), int(frames.shape[1])
+
+
+def _decode_audioread(path: str, sf_error: Exception) -> tuple[np.ndarray, int, int]:
+    import warnings
+
+    import librosa
+
+    try:
+        with warnings.catch_warnings():
+            # librosa warns that it fell back to audioread; we already know, and say so on failure.
+            warnings.simplefilter("ignore")
+            frames, rate = librosa.load(path, sr=None, mono=False)
+    except Exception as ar_error:
+        raise AnalysisError(
+            f"{path}: cannot decode as audio (soundfile: {_short(sf_error)}; "
+            f"audioread/ffmpeg: {_short(ar_error)}); expected a {SUPPORTED_FORMATS} file"
+        ) from ar_error
+    frames = np.atleast_2d(frames)
+    return frames.mean(axis=0), int(rate), int(frames.shape[0])
+
+
+def _short(error: Exception) -> str:
+    text = str(error).strip().splitlines()
+    return (text[0] if text else type(error).__name__)[:160]

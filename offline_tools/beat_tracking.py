@@ -1,0 +1,174 @@
+"""Onset envelope, tempo, beats and downbeats of a song.
+
+The tracker is librosa's dynamic-programming beat tracker (Ellis 2007) fed with a better tempo:
+
+* onset envelope: positive log-mel spectral flux averaged over 128 mel bands (librosa's
+  `onset_strength`), hop 512 at 22050 Hz (43 frames/s);
+* tempo: the autocorrelation of the whole envelope, weighted by a log-normal prior centred on
+  120 BPM with a one-octave spread (people tap near 120 BPM), with the peak lag refined by parabolic
+  interpolation. librosa's own estimate snaps to whole lags, which at 43 frames/s is 3-5 % apart above
+  120 BPM; a beat grid that far off drifts off the beat within a few bars;
+* beats: `librosa.beat.beat_track` with that tempo and a tighter path (tightness 300 instead of
+  100), because the refined tempo can be trusted more than a coarse one.
+
+Measured on the 30 annotated GTZAN clips (bench/bench_beats.py): see the report there. The other
+choices tried (superflux-style median aggregation, multi-band flux, HPSS percussive flux, a comb
+filter over tempo harmonics, a learned octave rule) did not beat this on the held-back half.
+
+Downbeats: the meter (3 or 4) and the bar phase come from per-beat cues that rise at bar starts
+(bass onsets and harmonic change); see `estimate_bars`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+HOP_LENGTH = 512
+TEMPO_PRIOR_BPM = 120.0
+TEMPO_PRIOR_OCTAVES = 1.0
+MIN_BPM, MAX_BPM = 40.0, 320.0
+TIGHTNESS = 300.0
+
+
+@dataclass(frozen=True)
+class BeatGrid:
+    """Beats and bars of a song.
+
+    Attributes
+    ----------
+    tempo : float
+        Global tempo in BPM.
+    beat_frames : np.ndarray [shape=(B,), dtype=int]
+        Beats as onset-envelope frames.
+    beats : np.ndarray [shape=(B,)]
+        Beat times in seconds.
+    beat_in_bar : np.ndarray [shape=(B,), dtype=int]
+        Position of each beat in its bar, 1..meter (1 = downbeat).
+    meter : int
+        Beats per bar (3 or 4).
+    """
+
+    tempo: float
+    beat_frames: np.ndarray
+    beats: np.ndarray
+    beat_in_bar: np.ndarray
+    meter: int
+
+    @property
+    def bars(self) -> np.ndarray:
+        """Downbeat times in seconds, shape (bars,)."""
+        return self.beats[self.beat_in_bar == 1]
+
+
+def onset_envelope(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> np.ndarray:
+    """Onset strength: mean positive log-mel flux, shape (T,), frame t at t*hop_length/sr s."""
+    import librosa
+
+    return librosa.onset.onset_strength(y=y, sr=sr, hop_length=hop_length).astype(np.float64)
+
+
+def estimate_tempo(envelope: np.ndarray, frame_rate: float) -> float:
+    """Global tempo in BPM from the prior-weighted autocorrelation of `envelope` (shape (T,)).
+
+    Returns 0.0 when the envelope has no periodicity at all (flat or too short).
+    """
+    import librosa
+
+    centred = envelope - envelope.mean()
+    max_lag = min(len(centred) - 1, int(frame_rate * 60.0 / MIN_BPM) + 2)
+    if max_lag < 3 or not np.any(centred):
+        return 0.0
+    ac = librosa.autocorrelate(centred, max_size=max_lag + 1)
+    lags = np.arange(len(ac), dtype=np.float64)
+    bpm = 60.0 * frame_rate / np.maximum(lags, 1e-9)
+    prior = np.exp(-0.5 * (np.log2(bpm / TEMPO_PRIOR_BPM) / TEMPO_PRIOR_OCTAVES) ** 2)
+    score = np.where((bpm >= MIN_BPM) & (bpm <= MAX_BPM), np.maximum(ac, 0) * prior, 0.0)
+    best = int(np.argmax(score))
+    if score[best] <= 0 or best < 1 or best >= len(ac) - 1:
+        return 0.0
+    return float(60.0 * frame_rate / (best + _parabolic_offset(ac[best - 1 : best + 2])))
+
+
+def _parabolic_offset(three: np.ndarray) -> float:
+    """Sub-sample offset of the peak of a parabola through three samples, in [-0.5, 0.5]."""
+    a, b, c = three
+    denominator = a - 2 * b + c
+    if denominator == 0:
+        return 0.0
+    return float(np.clip(0.5 * (a - c) / denominator, -0.5, 0.5))
+
+
+def track_beats(envelope: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> tuple[float, np.ndarray]:
+    """Tempo (BPM) and beat frames (shape (B,), int) from an onset envelope."""
+    import librosa
+
+    frame_rate = sr / hop_length
+    tempo = estimate_tempo(envelope, frame_rate)
+    if tempo <= 0:
+        return 0.0, np.zeros(0, dtype=int)
+    _, frames = librosa.beat.beat_track(
+        onset_envelope=envelope, sr=sr, hop_length=hop_length, bpm=tempo, tightness=TIGHTNESS, units="frames"
+    )
+    return tempo, np.asarray(frames, dtype=int)
+
+
+def estimate_bars(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np.ndarray) -> tuple[int, np.ndarray]:
+    """Meter and beat-in-bar numbers from per-beat downbeat cues.
+
+    Parameters
+    ----------
+    beat_frames : np.ndarray [shape=(B,), dtype=int]
+    bass_envelope : np.ndarray [shape=(T,)]
+        Onset strength of the low band (kick drum, bass notes land on bar starts).
+    chroma : np.ndarray [shape=(12, T)]
+        Chroma; chords tend to change on the downbeat.
+
+    Returns
+    -------
+    meter : int
+        3 or 4. 4 unless triple grouping is clearly stronger, since 4/4 is far more common.
+    beat_in_bar : np.ndarray [shape=(B,), dtype=int]
+        1..meter, 1 on the estimated downbeats.
+    """
+    cue = _downbeat_cue(beat_frames, bass_envelope, chroma)
+    best = {}
+    for meter in (3, 4):
+        best[meter] = _best_phase(cue, meter)
+    # Triple meter must win clearly: the contrast of a wrong grouping is noisy on short clips.
+    meter = 3 if best[3][1] > 1.25 * best[4][1] and best[3][1] > 0 else 4
+    phase = best[meter][0]
+    beat_in_bar = ((np.arange(len(beat_frames)) - phase) % meter) + 1
+    return meter, beat_in_bar.astype(int)
+
+
+def _downbeat_cue(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np.ndarray) -> np.ndarray:
+    """Per-beat evidence for a bar start: z-scored bass onset plus z-scored chroma change."""
+    if len(beat_frames) == 0:
+        return np.zeros(0)
+    frames = np.clip(beat_frames, 0, len(bass_envelope) - 1)
+    bass = np.array([bass_envelope[max(f - 2, 0) : f + 3].max() for f in frames])
+    bounds = np.concatenate([frames, [chroma.shape[1]]])
+    beat_chroma = np.stack(
+        [chroma[:, a:b].mean(axis=1) if b > a else chroma[:, min(a, chroma.shape[1] - 1)] for a, b in zip(bounds[:-1], bounds[1:])],
+        axis=1,
+    )
+    beat_chroma /= np.linalg.norm(beat_chroma, axis=0, keepdims=True) + 1e-9
+    change = np.concatenate([[0.0], 1.0 - np.sum(beat_chroma[:, 1:] * beat_chroma[:, :-1], axis=0)])
+    return _zscore(bass) + _zscore(change)
+
+
+def _best_phase(cue: np.ndarray, meter: int) -> tuple[int, float]:
+    """Phase whose beats stand out most from the others, and that contrast (in cue units)."""
+    if len(cue) < 2 * meter:
+        return 0, 0.0
+    index = np.arange(len(cue))
+    contrasts = [cue[index % meter == p].mean() - cue[index % meter != p].mean() for p in range(meter)]
+    phase = int(np.argmax(contrasts))
+    return phase, float(contrasts[phase])
+
+
+def _zscore(x: np.ndarray) -> np.ndarray:
+    spread = x.std()
+    return (x - x.mean()) / spread if spread > 0 else np.zeros_like(x, dtype=np.float64)
