@@ -339,12 +339,13 @@ class ReplaySerialLink:
                 return False
         return True
 
-    def _drain(self, limit: float = 2.0) -> None:
-        """Let the reader take what is already in the pty before it is unplugged."""
+    def _drain(self, limit: float = 2.0, poll: float = 0.002) -> None:
+        """Let the reader take what is already in the pty (before an unplug, or each chunk
+        when fast)."""
         end = time.monotonic() + limit
         while (self._slave is not None and self._opened.is_set()
                and _pending_input(self._slave) > 0 and time.monotonic() < end):
-            if self._stop.wait(0.005):
+            if self._stop.wait(poll):
                 return
 
     def _write_all(self, data: bytes) -> None:
@@ -373,8 +374,10 @@ class ReplaySerialLink:
                     if self.clock.fast and not self._wait_opened():
                         return
                 elif self._master is not None:
-                    self._write_all(r.data)
                     self.last_time = r.t
+                    self._write_all(r.data)
+                    if self.clock.fast:  # lock-step, so the reader's time stamps are the take's
+                        self._drain(poll=0.0002)
             self._drain()
         except OSError as exc:  # the reader side vanished for good; nothing left to play to
             log.info("serial replay stopped: %s", exc)

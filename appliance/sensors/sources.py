@@ -208,7 +208,9 @@ class HidSource(SensorSource):
         return self._description
 
     def take_header(self) -> dict:
-        return make_header("hid", **self._header)
+        fields = {k: v for k, v in self._header.items()
+                  if k not in ("format", "version", "transport", "created")}
+        return make_header("hid", **fields)
 
 
 class SerialSource(SensorSource):
@@ -339,7 +341,7 @@ class ReplaySerialSource(SerialSource):
                          protocol=h.get("protocol", "witmotion"), units=h.get("units", "g"),
                          counts_per_g=float(h.get("counts_per_g", 16384.0)),
                          axes=axes or parse_axes(h.get("axes", "xyz")),
-                         clock=self.link.clock.now, on_open=self.link.notify_opened,
+                         clock=lambda: self.link.last_time, on_open=self.link.notify_opened,
                          description=f"replayed {h.get('protocol', 'witmotion')} IMU "
                                      f"({take.path})")
         self._started = False
