@@ -1,0 +1,109 @@
+#!/usr/bin/env bash
+# Install dancebox on a box running Raspberry Pi OS (Debian bookworm), from a checkout of the repo:
+#
+#     sudo deploy/install.sh            install, enable the service (started at next boot)
+#     sudo deploy/install.sh --start    ... and start it now
+#     deploy/install.sh --dry-run       print what would be done, change nothing
+#
+# What it does: Debian packages; a virtual environment in /opt/dancebox with dancebox and its
+# device extras (no librosa: databases are built on a workstation); the `dancebox` service user
+# (sysusers.d) and its state directories (tmpfiles.d); the udev rule for the Wii Remote and serial
+# IMUs; the default config in /etc/dancebox (kept if present); the systemd unit from this repo.
+# Running it again upgrades dancebox in place and keeps the config. See docs/installing.md.
+set -euo pipefail
+
+REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+PREFIX=/opt/dancebox            # the unit's ExecStart points here
+CONFIG_DIR=/etc/dancebox
+STATE_DIR=/var/lib/dancebox
+
+# Runtime libraries the device extras load, and what builds systemd-python from source.
+APT_PACKAGES=(
+    python3 python3-venv python3-dev build-essential pkg-config libsystemd-dev
+    libportaudio2 libsndfile1 alsa-utils
+    libegl1 libgles2 libgbm1 libgl1-mesa-dri libsdl2-2.0-0
+    libhidapi-hidraw0 libudev-dev libusb-1.0-0-dev bluez
+    openssh-server coreutils
+)
+
+DRY_RUN=0
+START=0
+APT=1
+for arg in "$@"; do
+    case "$arg" in
+        --dry-run) DRY_RUN=1 ;;
+        --start) START=1 ;;
+        --no-apt) APT=0 ;;
+        -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+        *) echo "install.sh: unknown option '$arg' (try --help)" >&2; exit 2 ;;
+    esac
+done
+
+run() {
+    # Every change goes through here, so --dry-run shows exactly what a real run does.
+    echo "+ $*"
+    if [ "$DRY_RUN" = 0 ]; then
+        "$@"
+    fi
+}
+
+if [ "$DRY_RUN" = 0 ] && [ "$(id -u)" != 0 ]; then
+    echo "install.sh: run as root: sudo $0 $*" >&2
+    exit 1
+fi
+if [ ! -f "$REPO/pyproject.toml" ] || [ ! -f "$REPO/deploy/dancebox.service" ]; then
+    echo "install.sh: $REPO does not look like a dancebox checkout (no pyproject.toml)" >&2
+    exit 1
+fi
+
+if [ "$APT" = 1 ]; then
+    run apt-get update -q
+    run env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "${APT_PACKAGES[@]}"
+fi
+
+# The service user first: the udev rule and the directories name its group.
+run install -D -m 0644 "$REPO/deploy/sysusers.d/dancebox.conf" /etc/sysusers.d/dancebox.conf
+run systemd-sysusers /etc/sysusers.d/dancebox.conf
+run install -D -m 0644 "$REPO/deploy/tmpfiles.d/dancebox.conf" /etc/tmpfiles.d/dancebox.conf
+run systemd-tmpfiles --create /etc/tmpfiles.d/dancebox.conf
+
+# The person installing deploys databases over SSH and uses `dancebox ctl`: both need the group.
+ADMIN_USER=${SUDO_USER:-}
+if [ -n "$ADMIN_USER" ] && [ "$ADMIN_USER" != root ]; then
+    run usermod -aG dancebox "$ADMIN_USER"
+fi
+
+# A venv owned by root: the service user can run it but not change it.
+if [ ! -x "$PREFIX/bin/python" ]; then
+    run python3 -m venv "$PREFIX"
+fi
+run "$PREFIX/bin/python" -m pip install -q --upgrade pip
+run "$PREFIX/bin/python" -m pip install -q --upgrade "${REPO}[device]"
+run ln -sf "$PREFIX/bin/dancebox" /usr/local/bin/dancebox
+run install -D -m 0644 "$REPO/docs/installing.md" "$PREFIX/share/doc/dancebox/installing.md"
+
+# Never overwrite a config someone edited; put the shipped one beside it for comparison.
+if [ -e "$CONFIG_DIR/config.toml" ]; then
+    run install -D -m 0644 "$REPO/deploy/config.toml" "$CONFIG_DIR/config.toml.dist"
+else
+    run install -D -m 0644 "$REPO/deploy/config.toml" "$CONFIG_DIR/config.toml"
+fi
+
+run install -D -m 0644 "$REPO/deploy/99-dancebox-wiimote.rules" /etc/udev/rules.d/99-dancebox-wiimote.rules
+run udevadm control --reload
+# Apply it to a remote or adapter that is already connected.
+run udevadm trigger --action=change --subsystem-match=hidraw --subsystem-match=tty
+
+run install -D -m 0644 "$REPO/deploy/dancebox.service" /etc/systemd/system/dancebox.service
+run systemctl daemon-reload
+run systemctl enable dancebox.service
+if [ "$START" = 1 ]; then
+    run systemctl restart dancebox.service
+fi
+
+echo "dancebox installed in $PREFIX; config $CONFIG_DIR/config.toml; databases go to $STATE_DIR/songs."
+if [ -n "$ADMIN_USER" ] && [ "$ADMIN_USER" != root ]; then
+    echo "$ADMIN_USER was added to group dancebox: log in again for it to take effect."
+fi
+echo "Next: pair the Wii Remote (docs/installing.md), then from the workstation:"
+echo "  dancebox-deploy --host ${ADMIN_USER:-USER}@$(hostname) SONG.dbx --song SONG.wav --activate"
