@@ -488,44 +488,61 @@ def current_exists(target: SshTarget, remote_dir: str) -> bool:
 
 def _ctl_command(remote_dancebox: str, socket: str | None, *args: str) -> str:
     sock = f" --socket {shlex.quote(socket)}" if socket else ""
-    return f"{_remote_words(remote_dancebox)} ctl{sock} " + " ".join(shlex.quote(a) for a in args)
+    return f"{_remote_words(remote_dancebox)} ctl{sock} --json " + " ".join(shlex.quote(a) for a in args)
+
+
+def _ctl(target: SshTarget, remote_dancebox: str, socket: str | None, what: str,
+         *args: str) -> dict:
+    """Run ``dancebox ctl --json ARGS`` on the box and return the daemon's reply.
+
+    Raises
+    ------
+    DaemonNotAnswering
+        No daemon behind the control socket (or no usable dancebox on the box).
+    DeployError
+        The daemon answered with a refusal (its reason is in the message).
+    """
+    proc = run_remote(target, _ctl_command(remote_dancebox, socket, *args), what=what,
+                      timeout=target.connect_timeout + 60)
+    reply = _parse_json(proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else "")
+    if proc.returncode == 0 and reply is not None and reply.get("ok", True):
+        return reply
+    if reply is not None and reply.get("ok") is False and reply.get("kind") is None:
+        # The daemon itself answered: it refused (bad path, corrupt file, bad value ...).
+        raise DeployError(f"{what}: the daemon refused ({reply.get('error', 'no reason given')})")
+    detail = (reply or {}).get("error") or proc.stderr.strip() or proc.stdout.strip() \
+        or f"exit status {proc.returncode}"
+    if proc.returncode == COMMAND_NOT_FOUND:
+        detail = f"{remote_dancebox!r} is not installed on the box or not in the SSH user's PATH ({detail})"
+    elif "invalid choice" in proc.stderr:
+        detail = f"the box's dancebox has no `ctl` command yet: update it with deploy/install.sh ({detail})"
+    raise DaemonNotAnswering(f"the daemon did not answer ({detail})")
 
 
 def tell_daemon_load(target: SshTarget, final: str, remote_dancebox: str,
-                     socket: str | None = None) -> str:
-    """``dancebox ctl load FINAL`` on the box; returns the daemon's answer."""
+                     socket: str | None = None) -> dict:
+    """``dancebox ctl load FINAL`` on the box; returns the daemon's reply."""
     what = f"telling the daemon on {target.host} to load {final}"
-    proc = run_remote(target, _ctl_command(remote_dancebox, socket, "load", final), what=what,
-                      timeout=target.connect_timeout + 60)
-    if proc.returncode == 0:
-        return proc.stdout.strip()
-    answer = _parse_json(proc.stdout)
-    if answer and answer.get("error"):
-        raise DeployError(f"copied and verified, but the daemon refused to load {final}: "
-                          f"{answer['error']}")
-    detail = proc.stderr.strip() or proc.stdout.strip() or f"exit status {proc.returncode}"
-    if proc.returncode == COMMAND_NOT_FOUND:
-        detail = f"{remote_dancebox!r} is not installed on the box or not in the SSH user's PATH ({detail})"
-    elif proc.returncode == 2 and "invalid choice" in proc.stderr:
-        detail = f"the box's dancebox has no `ctl` command yet: update it with deploy/install.sh ({detail})"
-    raise DaemonNotAnswering(
-        f"copied and verified, but the daemon did not answer: {detail}. The new database is in "
-        f"place as {final} and {CURRENT_LINK}; the daemon loads it when it starts. Check the "
-        f"service: ssh {target.host} systemctl status dancebox")
+    try:
+        return _ctl(target, remote_dancebox, socket, what, "load", final)
+    except DaemonNotAnswering as exc:
+        raise DaemonNotAnswering(
+            f"copied and verified, but {exc}. The new database is in place as {final} and "
+            f"{CURRENT_LINK}; the daemon loads it when it starts. Check the service: "
+            f"ssh {target.host} systemctl status dancebox") from None
+    except DeployError as exc:
+        raise DeployError(f"copied and verified, but {exc}") from None
 
 
 def box_status(target: SshTarget, remote_dancebox: str = "dancebox",
                socket: str | None = None) -> dict:
-    """The box's ``dancebox ctl status --json``, parsed."""
+    """The box's ``dancebox ctl status``, parsed (the daemon's JSON reply)."""
     what = f"asking the daemon on {target.host} for its status"
-    proc = run_remote(target, _ctl_command(remote_dancebox, socket, "status", "--json"), what=what,
-                      timeout=target.connect_timeout + 30)
-    status = _parse_json(proc.stdout)
-    if proc.returncode != 0 or status is None:
-        detail = proc.stderr.strip() or proc.stdout.strip() or f"exit status {proc.returncode}"
-        raise DaemonNotAnswering(f"{what}: the daemon did not answer: {detail}. Check the service: "
-                                 f"ssh {target.host} systemctl status dancebox")
-    return status
+    try:
+        return _ctl(target, remote_dancebox, socket, what, "status")
+    except DaemonNotAnswering as exc:
+        raise DaemonNotAnswering(f"{what}: {exc}. Check the service: "
+                                 f"ssh {target.host} systemctl status dancebox") from None
 
 
 def deploy(target: SshTarget, database: Path, *, song: Path | None = None,
@@ -600,9 +617,9 @@ def _deploy_steps(target: SshTarget, local_files: list[Path], result: DeployResu
         point_current(target, remote_dir, db_up.remote_final)
         say(f"{_join(remote_dir, CURRENT_LINK)} -> {database.name}")
     if activate:
-        answer = tell_daemon_load(target, db_up.remote_final, remote_dancebox, socket)
+        tell_daemon_load(target, db_up.remote_final, remote_dancebox, socket)
         result.activated = True
-        say(f"the daemon loaded it{': ' + answer if answer else ''}")
+        say("the daemon loaded it")
 
 
 def _add_ssh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -655,6 +672,8 @@ def _status_parser() -> argparse.ArgumentParser:
 
 def _print_status(status: dict) -> None:
     for key, value in status.items():
+        if key == "ok":
+            continue
         print(f"{key}: {value if not isinstance(value, (dict, list)) else json.dumps(value)}")
 
 

@@ -14,6 +14,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -146,7 +147,7 @@ def _box_can(*words: str) -> bool:
 
 
 HAS_DB_VERIFY = _box_can("db", "verify")
-HAS_CTL = _box_can("ctl")
+HAS_DAEMON = _box_can("run")
 
 
 @pytest.fixture
@@ -225,17 +226,63 @@ def test_first_deploy_makes_the_current_link(box, songs, tmp_path, remote_danceb
     assert os.readlink(songs / dep.CURRENT_LINK) == "new.dbx"
 
 
-def test_activate_points_current_and_tells_the_daemon(box, songs, tmp_path, remote_dancebox):
+@pytest.fixture
+def daemon(songs, tmp_path):
+    """The real daemon on the box (null audio, no display, no sensor), ready on its socket."""
+    if not HAS_DAEMON:
+        yield None
+        return
+    run_dir = Path(tempfile.mkdtemp(prefix="dbx-run-"))  # short: a socket path has 108 bytes
+    socket_path = run_dir / "control.sock"
+    config = tmp_path / "config.toml"
+    config.write_text("\n".join([
+        "[song]", f'database = "{songs / dep.CURRENT_LINK}"', "verify = false",
+        "[audio]", 'backend = "null"', "[display]", 'backend = "none"',
+        "[sensor]", 'url = "none"', "[control]", f'socket = "{socket_path}"', "",
+    ]))
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(run_dir / "notify.sock"))
+    notify.settimeout(20)
+    env = dict(os.environ, NOTIFY_SOCKET=str(run_dir / "notify.sock"))
+    proc = subprocess.Popen([str(BOX_DANCEBOX), "run", "--config", str(config)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        while b"READY=1" not in notify.recv(4096):  # waits on the daemon's own notification
+            pass
+        yield str(socket_path)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+        notify.close()
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def test_activate_points_current_and_tells_the_daemon(box, songs, tmp_path, remote_dancebox, daemon):
     db = _local_db(tmp_path, size=50_000)
-    if HAS_CTL:
-        pytest.skip("TODO(issue 6 landed): start the real daemon here and check `ctl status`")
-    with pytest.raises(dep.DaemonNotAnswering) as err:
-        dep.deploy(box.target(), db, remote_dir=str(songs), remote_dancebox=remote_dancebox,
-                   activate=True, say=lambda m: None)
-    assert "copied and verified, but the daemon did not answer" in str(err.value)
-    # The files are in place all the same: the daemon picks current.dbx up when it starts.
+    if daemon is None:
+        # No daemon on this box yet (`dancebox run` not installed): the files still go in.
+        with pytest.raises(dep.DaemonNotAnswering) as err:
+            dep.deploy(box.target(), db, remote_dir=str(songs), remote_dancebox=remote_dancebox,
+                       activate=True, say=lambda m: None)
+        assert "copied and verified, but the daemon did not answer" in str(err.value)
+    else:
+        result = dep.deploy(box.target(), db, remote_dir=str(songs), remote_dancebox=remote_dancebox,
+                            activate=True, socket=daemon, say=lambda m: None)
+        assert result.activated
+        status = dep.box_status(box.target(), remote_dancebox, daemon)
+        assert "new" in json.dumps(status)
+    # The daemon (now or when it starts) plays current.dbx: the new database, complete.
     assert (songs / "new.dbx").read_bytes() == db.read_bytes()
     assert os.readlink(songs / dep.CURRENT_LINK) == "new.dbx"
+
+
+def test_status_shows_the_daemon_or_says_it_is_not_there(box, remote_dancebox, daemon):
+    if daemon is None:
+        with pytest.raises(dep.DaemonNotAnswering) as err:
+            dep.box_status(box.target(), remote_dancebox, str(box.root / "no-daemon.sock"))
+        assert "did not answer" in str(err.value) and "systemctl status dancebox" in str(err.value)
+    else:
+        assert dep.box_status(box.target(), remote_dancebox, daemon)["ok"] is True
 
 
 PROXY = r"""
@@ -382,14 +429,6 @@ def test_scp_running_out_of_space_is_a_disk_full_error(box, full_disk, tmp_path)
     assert _uploads_left(full_disk) == []
 
 
-def test_status_without_a_daemon_says_so(box, tmp_path, remote_dancebox):
-    if HAS_CTL:
-        pytest.skip("TODO(issue 6 landed): start the real daemon and read its status")
-    with pytest.raises(dep.DaemonNotAnswering) as err:
-        dep.box_status(box.target(), remote_dancebox)
-    assert "did not answer" in str(err.value)
-
-
 def test_command_line_deploys_and_reports_errors(box, songs, tmp_path, remote_dancebox, capsys):
     db = _local_db(tmp_path, size=10_000)
     common = ["--host", box.target().host, "--port", str(box.port), "--identity",
@@ -401,5 +440,6 @@ def test_command_line_deploys_and_reports_errors(box, songs, tmp_path, remote_da
     assert report["sha256"] == dep.sha256_of(db)
     assert (songs / "new.dbx").read_bytes() == db.read_bytes()
 
-    assert dep.main(["status", *common]) == 1
+    no_daemon = ["--remote-socket", str(box.root / "no-daemon.sock")]
+    assert dep.main(["status", *common, *no_daemon]) == 1
     assert "dancebox-deploy: error:" in capsys.readouterr().err
