@@ -1,7 +1,9 @@
 """GLES2 drawing of a `Scene` into whatever framebuffer is bound: floor, dancer, overlay.
 
-Two shader programs: a lit one for the floor (procedural grid, soft blob shadow, stage-light
-falloff) and the dancer's capsules, and a 2D one for text and meters. Per frame the dancer is one
+One 3D shader source, compiled three ways (dancer: lit capsules; floor: procedural grid, stage-light
+falloff and the blob shadow; shadow map: the blobs summed top-down into a 64x64 texture), and a 2D
+one for text and meters. Separate programs rather than a mode uniform, because a software
+rasterizer flattens such branches and would pay every mode's cost on every pixel. Per frame the dancer is one
 vertex upload and one indexed draw (all capsules placed by numpy at once), the overlay one more;
 GLES2 has no instancing, and per-bone draw calls would cost more Python than the GPU saves.
 """
@@ -29,7 +31,9 @@ TARGET_HEIGHT = 0.5
 CAMERA_LAG = 0.45  # seconds: time constant of the camera following the dancer
 FLOOR_RISE = 4.0  # seconds for the tracked floor to come up (it drops at once)
 FLOOR_SIZE = 30.0  # figure heights
-SHADOW_DARKNESS = 0.6  # share of light the blob shadow takes where the whole body is on the floor
+SHADOW_DARKNESS = 0.7  # share of light the blob shadow takes at most
+SHADOW_AREA = 4.0  # figure heights: side of the floor square the shadow map covers
+SHADOW_TEXELS = 64
 
 _SCENE_VERTEX = """
 attribute vec3 a_position;
@@ -56,7 +60,10 @@ precision mediump float;
 varying vec3 v_world;
 varying vec3 v_normal;
 varying vec3 v_color;
-uniform float u_mode;        // 0 dancer, 1 floor, 2 shadow blobs
+uniform vec4 u_blobs[16];    // x, z, radius, strength
+uniform float u_shadow_darkness;
+uniform sampler2D u_shadow;
+uniform vec4 u_shadow_area;  // x0, z0, 1 / width, 1 / depth of the shadow map on the floor
 uniform vec3 u_eye;
 uniform vec3 u_light;
 uniform vec3 u_center;       // floor point under the dancer
@@ -73,16 +80,24 @@ vec3 floor_color() {
     float line = 1.0 - smoothstep(u_grid.y, u_grid.y + pixel, min(cell.x, cell.y));
     line *= 1.0 - smoothstep(0.08, 0.35, pixel / u_grid.x);  // lines closer than pixels: fade
     vec3 base = mix(vec3(0.30, 0.315, 0.35), vec3(0.46, 0.49, 0.54), line);
+    vec2 uv = (v_world.xz - u_shadow_area.xy) * u_shadow_area.zw;
+    if (uv.x > 0.0 && uv.x < 1.0 && uv.y > 0.0 && uv.y < 1.0) {
+        base *= texture2D(u_shadow, uv).r;
+    }
     float r = length(v_world.xz - u_center.xz);
     float spot = 1.0 - 0.55 * smoothstep(0.0, u_grid.z, r);
     return mix(base * spot, u_background, smoothstep(0.25 * u_grid.w, u_grid.w, r));
 }
 
-// A shadow blob: the "normal" carries the offset from its centre in radii, the colour its
-// strength; blended multiplicatively over the floor, so only the blob's own quad is shaded.
-vec3 shadow_color() {
-    float g = max(exp(-dot(v_normal.xz, v_normal.xz)) - 0.0183, 0.0) / 0.9817;
-    return vec3(1.0 - v_color.r * g);
+// The shadow map: drawn top-down into a small texture, the sum of soft blobs under the joints.
+// Only 64x64 texels run this loop; the floor then pays one texture fetch per pixel.
+vec3 shadow_map_color() {
+    float occlusion = 0.0;
+    for (int i = 0; i < 16; i++) {
+        vec2 d = (v_world.xz - u_blobs[i].xy) / u_blobs[i].z;
+        occlusion += u_blobs[i].w * exp(-dot(d, d));
+    }
+    return vec3(1.0 - u_shadow_darkness * (1.0 - exp(-occlusion)));
 }
 
 vec3 body_color() {
@@ -96,8 +111,13 @@ vec3 body_color() {
 }
 
 void main() {
-    vec3 color = u_mode < 0.5 ? body_color() : u_mode < 1.5 ? floor_color() : shadow_color();
-    gl_FragColor = vec4(color, 1.0);
+#if defined(FLOOR)
+    gl_FragColor = vec4(floor_color(), 1.0);
+#elif defined(SHADOW_MAP)
+    gl_FragColor = vec4(shadow_map_color(), 1.0);
+#else
+    gl_FragColor = vec4(body_color(), 1.0);
+#endif
 }
 """
 
@@ -142,14 +162,17 @@ class Renderer:
         self.width, self.height = int(width), int(height)
         self.azimuth = math.radians(camera_azimuth)
         self._mesh = figure.capsule_mesh()
-        self._scene_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT,
-                                       ["a_position", "a_normal", "a_color"])
+        attributes = ["a_position", "a_normal", "a_color"]
+        self._body_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT, attributes)
+        self._floor_program = _Program(_SCENE_VERTEX, "#define FLOOR\n" + _SCENE_FRAGMENT, attributes)
+        self._shadow_program = _Program(_SCENE_VERTEX, "#define SHADOW_MAP\n" + _SCENE_FRAGMENT, attributes)
         self._overlay_program = _Program(_OVERLAY_VERTEX, _OVERLAY_FRAGMENT,
                                          ["a_pixel", "a_uv", "a_rgba"])
         self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo, self._overlay_vbo = (
             int(b) for b in gl.glGenBuffers(5)
         )
         self._font_texture, self._atlas_shape = _font_texture()
+        self._shadow_target = _TextureTarget(SHADOW_TEXELS, SHADOW_TEXELS)
         self._layout_key = None
         self._layout: figure.FigureLayout | None = None
         self._index_count = 0
@@ -163,6 +186,7 @@ class Renderer:
 
     def draw(self, scene: Scene) -> None:
         """Draw one frame into the bound framebuffer (the caller swaps or reads it)."""
+        self._target_framebuffer = int(np.asarray(gl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING)).ravel()[0])
         height = scene.figure_height
         dt = self._frame_interval(scene.time)
         has_figure = scene.positions.shape[0] > 0
@@ -171,15 +195,16 @@ class Renderer:
         elif self._target is None:
             self._target, self._floor_y = np.zeros(3, np.float32), 0.0
         eye, view_proj = self._camera(height)
+        gl.glDisable(gl.GL_BLEND)
+        # The shadow map first: switching framebuffers in the middle of a frame would split it.
+        shadow_area = self._draw_shadow_map(scene)
         gl.glViewport(0, 0, self.width, self.height)
         gl.glClearColor(*BACKGROUND, 1.0)
         gl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
         gl.glEnable(gl.GL_DEPTH_TEST)
-        gl.glDisable(gl.GL_BLEND)
-        self._set_scene_uniforms(scene, eye, view_proj)
-        self._draw_floor(scene, has_figure)
+        self._draw_floor(scene, eye, view_proj, shadow_area)
         if has_figure:
-            self._draw_figure(scene)
+            self._draw_figure(scene, eye, view_proj)
         self._draw_overlay(scene)
 
     def read_pixels(self) -> np.ndarray:
@@ -194,7 +219,9 @@ class Renderer:
         gl.glDeleteBuffers(5, [self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo,
                                self._overlay_vbo])
         gl.glDeleteTextures(1, [self._font_texture])
-        self._scene_program.delete()
+        self._shadow_target.delete()
+        for program in (self._body_program, self._floor_program, self._shadow_program):
+            program.delete()
         self._overlay_program.delete()
 
     # -- camera and floor ------------------------------------------------------------------
@@ -235,88 +262,87 @@ class Renderer:
 
     # -- drawing ---------------------------------------------------------------------------
 
-    def _set_scene_uniforms(self, scene: Scene, eye, view_proj) -> None:
-        program = self._scene_program
-        gl.glUseProgram(program.id)
-        height = scene.figure_height
-        gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE,
-                              np.ascontiguousarray(view_proj.T, dtype=np.float32))
-        gl.glUniform3f(program.uniform("u_eye"), *map(float, eye))
-        light = np.float32([0.45, 0.85, 0.55])
-        light = np.float32([light[0] * math.cos(self.azimuth) + light[2] * math.sin(self.azimuth),
-                            light[1], light[2] * math.cos(self.azimuth) - light[0] * math.sin(self.azimuth)])
-        gl.glUniform3f(program.uniform("u_light"), *map(float, light / np.linalg.norm(light)))
-        gl.glUniform3f(program.uniform("u_center"), float(self._target[0]), self._floor_y,
-                       float(self._target[2]))
-        spacing = _nice_spacing(height / 4.0)
-        gl.glUniform4f(program.uniform("u_grid"), spacing, spacing * 0.012, 2.2 * height, 9.0 * height)
-        pixel_angle = math.radians(FIELD_OF_VIEW) / self.height
-        gl.glUniform1f(program.uniform("u_pixel_angle"), pixel_angle)
-        gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+    def _draw_shadow_map(self, scene: Scene) -> tuple[float, float, float]:
+        """Render the blob shadow top-down into the shadow texture.
 
-    def _floor_vertices(self, scene: Scene, has_figure: bool) -> np.ndarray:
-        """The floor quad (4 strip vertices) then 6 vertices per shadow blob, as (N, 9) float32:
-        position, "normal" (the blob's local offset) and "colour" (its strength)."""
+        Returns the floor square it covers: (x0, z0, side).
+        """
+        program = self._shadow_program
+        height = scene.figure_height
+        blobs = np.zeros((16, 4), dtype=np.float32)
+        blobs[:, 2] = height  # unused slots: strength 0, any positive radius
+        center = self._target
+        if scene.positions.shape[0]:
+            casters = scene.positions[self._layout_for(scene).shadow_joints]
+            above = np.maximum(casters[:, 1] - self._floor_y, 0.0)
+            count = casters.shape[0]
+            blobs[:count, 0] = casters[:, 0]
+            blobs[:count, 1] = casters[:, 2]
+            blobs[:count, 2] = 0.1 * height + 0.25 * above
+            # Joints high above the floor cast fainter and wider shadows.
+            blobs[:count, 3] = (3.0 / max(count, 1)) * np.exp(-above / (0.9 * height))
+            center = casters.mean(axis=0)
+        side = SHADOW_AREA * height
+        x0, z0 = float(center[0]) - side / 2, float(center[2]) - side / 2
+        # Top-down orthographic view of the square: x -> screen x, z -> screen y.
+        ortho = np.array([[2 / side, 0, 0, -1 - 2 * x0 / side], [0, 0, 2 / side, -1 - 2 * z0 / side],
+                          [0, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float32)
+        quad = np.array([[x0, 0, z0], [x0 + side, 0, z0], [x0, 0, z0 + side], [x0 + side, 0, z0 + side]],
+                        dtype=np.float32)
+        self._shadow_target.bind()
+        gl.glViewport(0, 0, SHADOW_TEXELS, SHADOW_TEXELS)
+        gl.glDisable(gl.GL_DEPTH_TEST)
+        gl.glUseProgram(program.id)
+        gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE, np.ascontiguousarray(ortho.T))
+        gl.glUniform4fv(program.uniform("u_blobs"), 16, blobs)
+        gl.glUniform1f(program.uniform("u_shadow_darkness"), SHADOW_DARKNESS)
+        self._draw_strip(program, quad)
+        gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self._target_framebuffer)
+        return x0, z0, side
+
+    def _draw_floor(self, scene: Scene, eye, view_proj, shadow_area) -> None:
         height = scene.figure_height
         half = FLOOR_SIZE * height / 2
         x, z, y = float(self._target[0]), float(self._target[2]), self._floor_y
-        floor = np.array([[x - half, y, z - half], [x - half, y, z + half],
-                          [x + half, y, z - half], [x + half, y, z + half]], dtype=np.float32)
-        out = [np.concatenate([floor, np.tile(np.float32([0, 1, 0, 1, 1, 1]), (4, 1))], axis=1)]
-        if has_figure:
-            out.append(self._shadow_quads(scene))
-        return np.concatenate(out)
+        quad = np.array([[x - half, y, z - half], [x - half, y, z + half],
+                         [x + half, y, z - half], [x + half, y, z + half]], dtype=np.float32)
+        program = self._floor_program
+        gl.glUseProgram(program.id)
+        _set_camera(program, eye, view_proj)
+        gl.glUniform3f(program.uniform("u_center"), x, y, z)
+        spacing = _nice_spacing(height / 4.0)
+        gl.glUniform4f(program.uniform("u_grid"), spacing, spacing * 0.012, 2.2 * height, 9.0 * height)
+        gl.glUniform1f(program.uniform("u_pixel_angle"), math.radians(FIELD_OF_VIEW) / self.height)
+        gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+        x0, z0, side = shadow_area
+        gl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
+        gl.glActiveTexture(gl.GL_TEXTURE0)
+        gl.glBindTexture(gl.GL_TEXTURE_2D, self._shadow_target.texture)
+        gl.glUniform1i(program.uniform("u_shadow"), 0)
+        self._draw_strip(program, quad)
 
-    def _shadow_quads(self, scene: Scene) -> np.ndarray:
-        layout = self._layout_for(scene)
-        casters = scene.positions[layout.shadow_joints]
-        height = scene.figure_height
-        above = np.maximum(casters[:, 1] - self._floor_y, 0.0)
-        count = casters.shape[0]
-        radius = 0.1 * height + 0.3 * above
-        # Blobs multiply: with all of them on one spot the floor gets SHADOW_DARKNESS darker,
-        # less where they spread out, and less for joints high above the floor.
-        weight = np.exp(-above / (0.9 * height)) * 2.0 / max(count, 1)
-        strength = 1.0 - (1.0 - SHADOW_DARKNESS) ** weight
-        corners = np.float32([[-2, -2], [2, -2], [2, 2], [-2, -2], [2, 2], [-2, 2]])
-        quads = np.zeros((count, 6, 9), dtype=np.float32)
-        quads[:, :, 0] = casters[:, None, 0] + corners[None, :, 0] * radius[:, None]
-        quads[:, :, 1] = self._floor_y
-        quads[:, :, 2] = casters[:, None, 2] + corners[None, :, 1] * radius[:, None]
-        quads[:, :, 3] = corners[None, :, 0]
-        quads[:, :, 5] = corners[None, :, 1]
-        quads[:, :, 6] = strength[:, None]
-        return quads.reshape(-1, 9)
-
-    def _draw_floor(self, scene: Scene, has_figure: bool) -> None:
-        vertices = self._floor_vertices(scene, has_figure)
-        program = self._scene_program
+    def _draw_strip(self, program: "_Program", strip: np.ndarray) -> None:
+        """Draw a 4-vertex triangle strip with an upward normal and white colour."""
         gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_vbo)
-        gl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices, gl.GL_STREAM_DRAW)
-        _attribute(program.attribute("a_position"), 3, 36, 0)
-        _attribute(program.attribute("a_normal"), 3, 36, 12)
-        _attribute(program.attribute("a_color"), 3, 36, 24)
+        gl.glBufferData(gl.GL_ARRAY_BUFFER, strip.nbytes, strip, gl.GL_STREAM_DRAW)
+        _attribute(program.attribute("a_position"), 3, 12, 0)
+        for name in ("a_normal", "a_color"):
+            gl.glDisableVertexAttribArray(program.attribute(name))
+        gl.glVertexAttrib3f(program.attribute("a_normal"), 0.0, 1.0, 0.0)
+        gl.glVertexAttrib3f(program.attribute("a_color"), 1.0, 1.0, 1.0)
         gl.glDisable(gl.GL_CULL_FACE)
-        gl.glUniform1f(program.uniform("u_mode"), 1.0)
         gl.glDrawArrays(gl.GL_TRIANGLE_STRIP, 0, 4)
-        if vertices.shape[0] > 4:
-            # Shadows lie on the floor: no depth test (it would fight the floor), multiply blend.
-            gl.glDisable(gl.GL_DEPTH_TEST)
-            gl.glEnable(gl.GL_BLEND)
-            gl.glBlendFunc(gl.GL_DST_COLOR, gl.GL_ZERO)
-            gl.glUniform1f(program.uniform("u_mode"), 2.0)
-            gl.glDrawArrays(gl.GL_TRIANGLES, 4, vertices.shape[0] - 4)
-            gl.glDisable(gl.GL_BLEND)
-            gl.glEnable(gl.GL_DEPTH_TEST)
 
-    def _draw_figure(self, scene: Scene) -> None:
+    def _draw_figure(self, scene: Scene, eye, view_proj) -> None:
         layout = self._layout_for(scene)
         positions = scene.positions
         self._vertices = figure.capsule_vertices(
             self._mesh, positions[layout.starts], positions[layout.ends], layout.radii, self._vertices
         )
-        program = self._scene_program
-        gl.glUniform1f(program.uniform("u_mode"), 0.0)
+        program = self._body_program
+        gl.glUseProgram(program.id)
+        _set_camera(program, eye, view_proj)
+        gl.glUniform3f(program.uniform("u_light"), *_light_direction(self.azimuth))
         gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._body_vbo)
         gl.glBufferData(gl.GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices, gl.GL_STREAM_DRAW)
         _attribute(program.attribute("a_position"), 3, 24, 0)
@@ -381,6 +407,33 @@ class Renderer:
         gl.glDrawArrays(gl.GL_TRIANGLES, 0, self._overlay_count)
 
 
+class _TextureTarget:
+    """A small texture that can be drawn into (the shadow map), bilinear when sampled."""
+
+    def __init__(self, width: int, height: int):
+        self.texture = int(gl.glGenTextures(1))
+        gl.glBindTexture(gl.GL_TEXTURE_2D, self.texture)
+        for name, value in ((gl.GL_TEXTURE_MIN_FILTER, gl.GL_LINEAR), (gl.GL_TEXTURE_MAG_FILTER, gl.GL_LINEAR),
+                            (gl.GL_TEXTURE_WRAP_S, gl.GL_CLAMP_TO_EDGE), (gl.GL_TEXTURE_WRAP_T, gl.GL_CLAMP_TO_EDGE)):
+            gl.glTexParameteri(gl.GL_TEXTURE_2D, name, value)
+        gl.glTexImage2D(gl.GL_TEXTURE_2D, 0, gl.GL_RGBA, width, height, 0, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE, None)
+        previous = gl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING)
+        self.fbo = int(gl.glGenFramebuffers(1))
+        gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self.fbo)
+        gl.glFramebufferTexture2D(gl.GL_FRAMEBUFFER, gl.GL_COLOR_ATTACHMENT0, gl.GL_TEXTURE_2D, self.texture, 0)
+        status = gl.glCheckFramebufferStatus(gl.GL_FRAMEBUFFER)
+        gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, int(np.asarray(previous).ravel()[0]))
+        if status != gl.GL_FRAMEBUFFER_COMPLETE:
+            raise DisplayError(f"GL: cannot render into a {width}x{height} texture (status 0x{int(status):x})")
+
+    def bind(self) -> None:
+        gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self.fbo)
+
+    def delete(self) -> None:
+        gl.glDeleteFramebuffers(1, [self.fbo])
+        gl.glDeleteTextures(1, [self.texture])
+
+
 class _Program:
     """A linked shader program with its uniform and attribute locations looked up once."""
 
@@ -424,6 +477,20 @@ def _compile(kind, source: str) -> int:
 
 def _text(value) -> str:
     return value.decode(errors="replace") if isinstance(value, bytes) else str(value)
+
+
+def _set_camera(program: "_Program", eye: np.ndarray, view_proj: np.ndarray) -> None:
+    gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE,
+                          np.ascontiguousarray(view_proj.T, dtype=np.float32))
+    gl.glUniform3f(program.uniform("u_eye"), *map(float, eye))
+
+
+def _light_direction(azimuth: float) -> tuple[float, float, float]:
+    """Key light from above, front and to the figure's left, turning with the camera."""
+    x, y, z = 0.45, 0.85, 0.55
+    c, s = math.cos(azimuth), math.sin(azimuth)
+    light = np.array([x * c + z * s, y, z * c - x * s])
+    return tuple(float(v) for v in light / np.linalg.norm(light))
 
 
 def _attribute(index: int, size: int, stride: int, offset: int) -> None:
