@@ -152,9 +152,10 @@ def wiimote_counts(g: np.ndarray, cal: wiimote.Calibration) -> np.ndarray:
     """(N,3) g -> 10-bit counts as the remote reports them (Y, Z keep 9 significant bits)."""
     zero = np.array(cal.zero, dtype=float)
     span = np.array(cal.one_g, dtype=float) - zero
-    counts = np.clip(np.round(zero + g * span), 0, 1023).astype(int)
-    counts[:, 1:] &= ~1
-    return counts
+    exact = zero + g * span
+    counts = np.round(exact)
+    counts[:, 1:] = 2 * np.round(exact[:, 1:] / 2)  # Y and Z have no bit 0
+    return np.clip(counts, 0, 1022).astype(int)
 
 
 def accel_report(counts, buttons: int = 0) -> bytes:
