@@ -1,0 +1,511 @@
+"""Stage 5 and the ``library``, ``music`` and ``db`` commands of ``dancebox-build``.
+
+``build_database`` runs the whole offline method for one song: music analysis, the library's motion
+analysis (cached per file), candidates per music segment (rhythm matching), connectivity between
+consecutive segments, and writes the song database (:mod:`appliance.database`, whose docstring is the
+schema).
+
+Music segments longer than ``max_segment_seconds`` (phrases of 30-45 s happen) are cut at downbeats
+into near-equal pieces: a candidate must fit inside one clip (at scale 0.9 it spans D / 0.9 source
+seconds), and the engine reacts to the user at segment ends. The cap is lowered to 0.9 x the longest
+clip of the library so that every piece can have candidates.
+
+The database skeleton is that of the family's first clip (by path). Clips of the same family by
+other performers differ in bone lengths; their root translations are scaled by the ratio of figure
+heights so that the feet land where the database skeleton's feet are. Animated translations of
+non-root joints are not carried (the database holds rotations and the root).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from appliance.errors import AnalysisError
+from appliance.motion import Motion, figure_height
+from appliance.motion import quaternions as quat
+
+from .candidates import CandidateSettings, Candidates, MotionStream, find_candidates
+from .connectivity import ConnectivitySettings, Transitions, connect, junction_features
+from .motion_analysis import AnalysedClip, MotionSettings, is_dance_joint
+
+BUILDER_VERSION = 1
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """Every choice of a build (stored in the database header under ``builder``)."""
+
+    motion: MotionSettings = field(default_factory=MotionSettings)
+    candidates: CandidateSettings = field(default_factory=CandidateSettings)
+    connectivity: ConnectivitySettings = field(default_factory=ConnectivitySettings)
+    max_segment_seconds: float = 10.0
+
+
+@dataclass
+class BuildResult:
+    """What a build produced, for summaries, reports and the bench."""
+
+    summary: dict[str, Any]
+    segments: np.ndarray
+    segment_energy: np.ndarray
+    candidates: Candidates
+    transitions: Transitions
+    clips: list[AnalysedClip]
+    timings: dict[str, float]
+
+
+# -------------------------------------------------------------------------- music segments
+def split_long_segments(segments: np.ndarray, energy: np.ndarray, bars: np.ndarray, beats: np.ndarray,
+                        max_seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cut segments longer than ``max_seconds`` into near-equal pieces at downbeats (else beats).
+
+    Returns
+    -------
+    segments : np.ndarray [shape=(S', 2)]
+    energy : np.ndarray [shape=(S',)]
+        Each piece keeps its phrase's energy.
+    """
+    out, out_energy = [], []
+    for (start, end), e in zip(np.asarray(segments, dtype=float), np.asarray(energy, dtype=float)):
+        pieces = int(np.ceil((end - start) / max_seconds - 1e-9))
+        cuts = []
+        if pieces > 1:
+            for grid in (bars, beats):
+                inner = np.asarray(grid, dtype=float)
+                inner = inner[(inner > start + 1.0) & (inner < end - 1.0)]
+                if len(inner) >= pieces - 1:
+                    break
+            for k in range(1, pieces):
+                ideal = start + k * (end - start) / pieces
+                cuts.append(float(inner[np.argmin(np.abs(inner - ideal))]) if len(inner) else ideal)
+        bounds = [start] + sorted(set(cuts)) + [end]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            out.append((a, b))
+            out_energy.append(e)
+    return np.array(out, dtype=float).reshape(-1, 2), np.array(out_energy, dtype=float)
+
+
+# ------------------------------------------------------------------------------ kinematics
+def forward_kinematics(rotations: np.ndarray, root: np.ndarray, offsets: np.ndarray,
+                       parents: np.ndarray) -> np.ndarray:
+    """World joint positions ``(n, J, 3)`` of frames given as local rotations ``(n, J, 4)``, root ``(n, 3)``."""
+    n, joints = rotations.shape[:2]
+    world_rot = np.empty((n, joints, 4))
+    world_pos = np.empty((n, joints, 3))
+    for j, p in enumerate(parents):
+        if p < 0:
+            world_rot[:, j], world_pos[:, j] = rotations[:, j], root
+            continue
+        world_rot[:, j] = quat.qmul(world_rot[:, p], rotations[:, j])
+        world_pos[:, j] = world_pos[:, p] + quat.qrot(world_rot[:, p], np.broadcast_to(offsets[j], (n, 3)))
+    return world_pos
+
+
+# ------------------------------------------------------------------------------- the build
+def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out: str | os.PathLike,
+                        settings: BuildSettings = BuildSettings(), *, progress: bool = False,
+                        timings: dict[str, float] | None = None) -> BuildResult:
+    """Candidates, connectivity and the database file, from an analysed song and analysed clips.
+
+    Parameters
+    ----------
+    music : MusicAnalysis
+        From :func:`offline_tools.music_analysis.analyse_music`.
+    clips : list of AnalysedClip
+        One skeleton family, all at ``settings.motion.fps``.
+    family : str
+        Their family name (for the header).
+    out : str or PathLike
+        The ``.dbx`` to write.
+    progress : bool
+        Progress bars on stderr.
+    timings : dict, optional
+        Seconds of earlier stages, merged into the result's timings.
+
+    Raises
+    ------
+    AnalysisError
+        No clips, or a music segment without any candidate above the threshold.
+    """
+    if not clips:
+        raise AnalysisError("the motion library is empty: no clip to build from")
+    timings = dict(timings or {})
+    fps = settings.motion.fps
+    clock = time.perf_counter()
+    longest = max(c.motion.duration for c in clips)
+    max_seconds = min(settings.max_segment_seconds, 0.9 * longest * min(settings.candidates.scales))
+    segments, energy = split_long_segments(music.segments, music.segment_energy, music.bars, music.beats,
+                                           max_seconds)
+    stream = MotionStream.from_features(
+        [c.analysis.rhythm_feature(0.0, c.motion.num_frames / fps, fps) for c in clips], fps)
+    features = [music.rhythm_feature(float(a), float(b), fps) for a, b in segments]
+    candidates = find_candidates(features, stream, settings.candidates)
+    _check_every_segment_has_candidates(candidates, segments, settings.candidates, longest)
+    timings["candidates"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    reference = clips[0].motion
+    height = figure_height(reference)
+    root_scale = np.array([height / figure_height(c.motion) for c in clips])
+    dance = np.array([is_dance_joint(n) for n in reference.joint_names])
+    ends, starts = _junctions(candidates, clips, reference, root_scale, dance, height, settings.connectivity)
+    transitions = connect(ends, starts, settings.connectivity)
+    timings["connectivity"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    arrays, clip_table = _assemble(music, segments, energy, candidates, transitions, clips, root_scale)
+    header = {
+        "song": {"name": Path(music.path).name, "sha256": music.sha256, "duration": float(music.duration),
+                 "tempo": float(music.tempo), "meter": int(music.meter)},
+        "skeleton": {"family": family, "joint_names": list(reference.joint_names),
+                     "rotation_orders": list(reference.rotation_orders), "figure_height": float(height)},
+        "fps": float(fps),
+        "clips": clip_table,
+        "builder": {"version": BUILDER_VERSION, "settings": _jsonable(asdict(settings)),
+                    "phrases": [[float(a), float(b)] for a, b in music.segments]},
+    }
+    from appliance.database import write_database
+
+    digest = write_database(out, header, arrays)
+    timings["write"] = time.perf_counter() - clock
+    summary = _summary(music, segments, candidates, transitions, clips, arrays, digest, out, family, timings)
+    return BuildResult(summary=summary, segments=segments, segment_energy=energy, candidates=candidates,
+                       transitions=transitions, clips=clips, timings=timings)
+
+
+def _check_every_segment_has_candidates(candidates: Candidates, segments: np.ndarray,
+                                        settings: CandidateSettings, longest: float) -> None:
+    for s, count in enumerate(candidates.per_segment):
+        if count:
+            continue
+        start, end = segments[s]
+        best = candidates.best_score[s]
+        if not np.isfinite(best):
+            raise AnalysisError(
+                f"music segment {s} ({start:.1f}-{end:.1f} s) has no candidate: no clip is long enough "
+                f"(the segment needs {(end - start) / max(settings.scales):.1f} s of motion, the longest clip "
+                f"has {longest:.1f} s); add longer clips or lower --max-segment-seconds")
+        hint = np.floor(best * 100) / 100
+        raise AnalysisError(
+            f"music segment {s} ({start:.1f}-{end:.1f} s) has no candidate above the rhythm threshold "
+            f"{settings.threshold:g}: its best match in the library scores {best:.3f}; "
+            f"--threshold {hint:g} would give some (or add clips with that rhythm)")
+
+
+def _junctions(candidates: Candidates, clips: list[AnalysedClip], reference: Motion, root_scale: np.ndarray,
+               dance: np.ndarray, height: float, settings: ConnectivitySettings
+               ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Junction features of every candidate's last frame (ends) and first frame (starts), per segment."""
+    clip, start, frames = candidates.clip, candidates.start, candidates.frames
+    last = start + frames - 1
+    # Frames needed, 4 per candidate: last-1, last (end velocity); first, first+1 (start velocity).
+    which = np.stack([last - 1, last, start, start + 1], axis=1)
+    lengths = np.array([c.motion.num_frames for c in clips])
+    which = np.clip(which, 0, (lengths[clip] - 1)[:, None])
+    rotations = np.empty(which.shape + (reference.num_joints, 4))
+    root = np.empty(which.shape + (3,))
+    for c in np.unique(clip):  # gather per clip (a loop over clips, not over frames)
+        rows = clip == c
+        rotations[rows] = clips[c].motion.rotations[which[rows]]
+        root[rows] = clips[c].motion.root_translation[which[rows]] * root_scale[c]
+    flat_rot = rotations.reshape(-1, reference.num_joints, 4)
+    positions = forward_kinematics(flat_rot, root.reshape(-1, 3), reference.offsets, reference.parents)
+    positions = positions.reshape(which.shape + (reference.num_joints, 3))[:, :, dance]
+    scale = candidates.scale
+    fps = clips[0].analysis.fps
+    end_features = junction_features(positions[:, 1], positions[:, 0], rotations[:, 1, 0], fps, scale, height,
+                                     settings.velocity_weight)
+    start_features = junction_features(positions[:, 2], positions[:, 2] - (positions[:, 3] - positions[:, 2]),
+                                       rotations[:, 2, 0], fps, scale, height, settings.velocity_weight)
+    ends = [end_features[candidates.segment_slice(s)] for s in range(len(candidates.per_segment))]
+    starts = [start_features[candidates.segment_slice(s)] for s in range(len(candidates.per_segment))]
+    return ends, starts
+
+
+def _assemble(music: Any, segments: np.ndarray, energy: np.ndarray, candidates: Candidates,
+              transitions: Transitions, clips: list[AnalysedClip], root_scale: np.ndarray
+              ) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """The database arrays: the frame pool (merged frame ranges per clip) and everything indexing it."""
+    reference = clips[0].motion
+    order = np.lexsort((candidates.start, candidates.clip))
+    pool_rot, pool_root, pool_w, pool_keys = [], [], [], []
+    cand_pool_start = np.empty(candidates.num_candidates, dtype=np.int64)
+    pool_size = 0
+    i = 0
+    while i < len(order):  # merge overlapping ranges clip by clip
+        c = candidates.clip[order[i]]
+        lo, hi = candidates.start[order[i]], candidates.start[order[i]] + candidates.frames[order[i]]
+        members = [order[i]]
+        i += 1
+        while i < len(order) and candidates.clip[order[i]] == c and candidates.start[order[i]] <= hi:
+            hi = max(hi, candidates.start[order[i]] + candidates.frames[order[i]])
+            members.append(order[i])
+            i += 1
+        motion, analysis = clips[c].motion, clips[c].analysis
+        pool_rot.append(motion.rotations[lo:hi].astype(np.float32))
+        pool_root.append((motion.root_translation[lo:hi] * root_scale[c]).astype(np.float32))
+        pool_w.append(analysis.weight_effort[lo:hi].astype(np.float32))
+        keys = analysis.keyframes[(analysis.keyframes >= lo) & (analysis.keyframes < hi)]
+        pool_keys.append(keys - lo + pool_size)
+        cand_pool_start[members] = candidates.start[members] - lo + pool_size
+        pool_size += hi - lo
+    joints = reference.num_joints
+    pool_weight_effort = np.concatenate(pool_w) if pool_w else np.zeros(0, np.float32)
+    sums = np.concatenate([[0.0], np.cumsum(pool_weight_effort, dtype=np.float64)])
+    intensity = (sums[cand_pool_start + candidates.frames] - sums[cand_pool_start]) / np.maximum(candidates.frames, 1)
+    arrays = {
+        "parents": reference.parents, "offsets": reference.offsets,
+        "end_site_parents": reference.end_site_parents, "end_site_offsets": reference.end_site_offsets.reshape(-1, 3),
+        "pool_rotations": np.concatenate(pool_rot) if pool_rot else np.zeros((0, joints, 4), np.float32),
+        "pool_root": np.concatenate(pool_root) if pool_root else np.zeros((0, 3), np.float32),
+        "pool_weight_effort": pool_weight_effort,
+        "pool_keyframes": np.concatenate(pool_keys) if pool_keys else np.zeros(0, np.int64),
+        "beats": music.beats, "beat_in_bar": music.beat_in_bar, "segments": segments,
+        "segment_energy": energy, "segment_cand_offsets": candidates.segment_offsets,
+        "cand_clip": candidates.clip, "cand_start": cand_pool_start, "cand_frames": candidates.frames,
+        "cand_scale": candidates.scale, "cand_score": candidates.score, "cand_intensity": intensity,
+        "trans_offsets": transitions.offsets, "trans_target": transitions.target, "trans_cost": transitions.cost,
+        "trans_fallback": transitions.fallback,
+    }
+    clip_table = [{"name": c.name, "sha256": c.sha256, "fps": float(c.source_fps),
+                   "frames": int(c.motion.num_frames)} for c in clips]
+    return arrays, clip_table
+
+
+def _summary(music: Any, segments: np.ndarray, candidates: Candidates, transitions: Transitions,
+             clips: list[AnalysedClip], arrays: dict, digest: str, out: Any, family: str,
+             timings: dict[str, float]) -> dict[str, Any]:
+    per = candidates.per_segment
+    return {
+        "ok": True,
+        "out": str(out),
+        "sha256": digest,
+        "music_seconds": round(float(music.duration), 3),
+        "tempo": round(float(music.tempo), 2),
+        "music_segments": int(len(segments)),
+        "music_phrases": int(len(music.segments)),
+        "beats": int(len(music.beats)),
+        "skeleton": family,
+        "clips": len(clips),
+        "library_seconds": round(float(sum(c.motion.duration for c in clips)), 3),
+        "candidates": int(candidates.num_candidates),
+        "candidates_per_segment_mean": round(float(per.mean()) if len(per) else 0.0, 1),
+        "candidates_per_segment": [int(n) for n in per],
+        "above_threshold_per_segment_mean": round(float(candidates.above_threshold.mean()), 1),
+        "transitions": int(transitions.count),
+        "transition_fallbacks": int(transitions.fallback.sum()),
+        "pool_frames": int(len(arrays["pool_rotations"])),
+        "timings": {k: round(v, 3) for k, v in timings.items()},
+    }
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | os.PathLike,
+                   settings: BuildSettings = BuildSettings(), *, skeleton: str | None = None, jobs: int = 1,
+                   use_cache: bool = True, report_dir: str | os.PathLike | None = None,
+                   progress: bool = False) -> BuildResult:
+    """The whole offline method for one song (see the module docstring).
+
+    Returns
+    -------
+    BuildResult
+        ``summary`` holds the ``--json`` keys; ``timings`` seconds per stage and ``total``.
+
+    Raises
+    ------
+    AnalysisError
+        Bad song, empty or mixed library without ``skeleton``, a segment without candidates.
+    """
+    from .library import load_library, select_family
+    from .music_analysis import analyse_music
+
+    started = time.perf_counter()
+    timings: dict[str, float] = {}
+    library = load_library(library_dirs, settings.motion, jobs=jobs, use_cache=use_cache,
+                           progress=_file_bar("motion library", progress))
+    family, clips = select_family(library, skeleton)  # before the song: a mixed library fails fast
+    timings["library"] = time.perf_counter() - started
+
+    clock = time.perf_counter()
+    music = analyse_music(song, progress=_stage_bar("music analysis", progress))
+    timings["music"] = time.perf_counter() - clock
+
+    result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings)
+    result.summary["library_errors"] = [{"path": p, "error": e} for p, e in library.errors]
+    if report_dir is not None:
+        clock = time.perf_counter()
+        from .report import write_report
+
+        result.summary["report"] = write_report(report_dir, music, result)
+        result.timings["report"] = time.perf_counter() - clock
+    result.timings["total"] = time.perf_counter() - started
+    result.summary["timings"] = {k: round(v, 3) for k, v in result.timings.items()}
+    return result
+
+
+# --------------------------------------------------------------------------- progress bars
+def _file_bar(label: str, enabled: bool):
+    """A ``progress(done, total, name)`` callback drawing a tqdm bar on stderr (or None)."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    state: dict[str, Any] = {}
+
+    def update(done: int, total: int, name: str) -> None:
+        if "bar" not in state:
+            state["bar"] = tqdm(total=total, desc=label, unit="file", file=sys.stderr, leave=False)
+        state["bar"].set_postfix_str(name[:30], refresh=False)
+        state["bar"].update(done - state["bar"].n)
+        if done >= total:
+            state["bar"].close()
+
+    return update
+
+
+def _stage_bar(label: str, enabled: bool):
+    """A ``progress(stage, fraction)`` callback drawing a tqdm bar on stderr (or None)."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    bar = tqdm(total=100, desc=label, unit="%", file=sys.stderr, leave=False)
+
+    def update(stage: str, fraction: float) -> None:
+        bar.set_postfix_str(stage, refresh=False)
+        bar.update(int(round(fraction * 100)) - bar.n)
+        if fraction >= 1.0:
+            bar.close()
+
+    return update
+
+
+# ------------------------------------------------------------------------------ the commands
+def register(subparsers: Any) -> None:
+    """Add ``library``, ``music`` and ``db`` to ``dancebox-build``."""
+    lib = subparsers.add_parser("library", help="analyse a motion library: per file frames, fps, family, intensity")
+    lib.add_argument("folders", nargs="+", metavar="DIR", help="folders of BVH files (searched recursively)")
+    _add_motion_options(lib)
+    lib.add_argument("--json", action="store_true", help="print one JSON object")
+    lib.set_defaults(handler=_cmd_library)
+
+    mus = subparsers.add_parser("music", help="analyse a song: tempo, beats, segments with energy")
+    mus.add_argument("song", metavar="SONG", help="wav, flac, ogg or mp3")
+    mus.add_argument("--json", action="store_true", help="print one JSON object")
+    mus.set_defaults(handler=_cmd_music)
+
+    db = subparsers.add_parser("db", help="build the song database for the box")
+    db.add_argument("--music", required=True, metavar="SONG", help="the song (wav, flac, ogg or mp3)")
+    db.add_argument("--library", required=True, nargs="+", metavar="DIR", help="motion library folders")
+    db.add_argument("--out", required=True, metavar="SONG.dbx", help="database file to write")
+    db.add_argument("--skeleton", metavar="FAMILY", help="skeleton family to use when the library mixes several")
+    db.add_argument("--report", metavar="DIR", help="write PNG plots of the analysis into DIR")
+    db.add_argument("--threshold", type=float, default=CandidateSettings.threshold,
+                    help="minimum rhythm correlation of a candidate (default %(default)s)")
+    db.add_argument("--max-candidates", type=int, default=CandidateSettings.max_per_segment,
+                    help="best candidates kept per music segment, K (default %(default)s)")
+    db.add_argument("--transition-threshold", type=float, default=ConnectivitySettings.threshold,
+                    help="maximum junction cost in figure heights (default %(default)s)")
+    db.add_argument("--max-segment-seconds", type=float, default=BuildSettings.max_segment_seconds,
+                    help="cut longer music phrases at downbeats (default %(default)s)")
+    _add_motion_options(db)
+    db.add_argument("--json", action="store_true", help="print one JSON summary")
+    db.set_defaults(handler=_cmd_db)
+
+
+def _add_motion_options(parser: Any) -> None:
+    parser.add_argument("--fps", type=float, default=MotionSettings.fps,
+                        help="analysis and database frame rate (default %(default)s)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes for the library")
+    parser.add_argument("--no-cache", action="store_true", help="do not read or write the analysis cache")
+
+
+def _progress_enabled() -> bool:
+    return sys.stderr.isatty()
+
+
+def _cmd_library(args: Any) -> int:
+    from .library import load_library
+
+    library = load_library(args.folders, MotionSettings(fps=args.fps), jobs=args.jobs,
+                           use_cache=not args.no_cache, progress=_file_bar("motion library", _progress_enabled()))
+    if not library.clips and not library.errors:
+        raise AnalysisError(f"no BVH files under {', '.join(args.folders)}: the motion library is empty")
+    files = []
+    for clip in library.clips:
+        intensity = clip.analysis.intensity
+        files.append({
+            "path": clip.path, "frames": clip.source_frames, "fps": round(clip.source_fps, 3),
+            "duration": round(clip.source_frames / clip.source_fps, 3), "joints": clip.motion.num_joints,
+            "skeleton": clip.family, "keyframes": int(len(clip.analysis.keyframes)),
+            "intensity_min": round(float(intensity.min()), 4) if len(intensity) else None,
+            "intensity_max": round(float(intensity.max()), 4) if len(intensity) else None,
+            "cached": clip.from_cache})
+    families = {name: {"files": len(c), "seconds": round(sum(x.motion.duration for x in c), 2)}
+                for name, c in library.families.items()}
+    errors = [{"path": p, "error": e} for p, e in library.errors]
+    if args.json:
+        print(json.dumps({"ok": not errors, "files": files, "errors": errors, "families": families,
+                          "library_seconds": round(library.seconds, 3)}))
+    else:
+        for f in files:
+            span = "-" if f["intensity_min"] is None else f"{f['intensity_min']:.2f}..{f['intensity_max']:.2f}"
+            print(f"{f['path']}: {f['frames']} frames at {f['fps']:g} fps ({f['duration']:.1f} s), "
+                  f"{f['joints']} joints, {f['skeleton']}, intensity {span} rad/s")
+        for e in errors:
+            print(f"{e['path']}: error: {e['error']}")
+        for name, info in families.items():
+            print(f"family {name}: {info['files']} files, {info['seconds'] / 60:.1f} min")
+    return 1 if errors else 0
+
+
+def _cmd_music(args: Any) -> int:
+    from .music_analysis import analyse_music
+
+    music = analyse_music(args.song, progress=_stage_bar("music analysis", _progress_enabled()))
+    info = music.to_dict()
+    if args.json:
+        print(json.dumps(dict(info, ok=True)))
+    else:
+        print(f"{args.song}: {music.duration:.1f} s, {music.tempo:.1f} BPM, {music.meter}/4, "
+              f"{len(music.beats)} beats, {len(music.segments)} segments")
+        for seg in info["segments"]:
+            print(f"  {seg['start']:7.2f} - {seg['end']:7.2f} s  energy {seg['energy']:.2f}")
+    return 0
+
+
+def _cmd_db(args: Any) -> int:
+    settings = BuildSettings(
+        motion=MotionSettings(fps=args.fps),
+        candidates=replace(CandidateSettings(), threshold=args.threshold, max_per_segment=args.max_candidates),
+        connectivity=replace(ConnectivitySettings(), threshold=args.transition_threshold),
+        max_segment_seconds=args.max_segment_seconds)
+    if settings.max_segment_seconds < 2.0:
+        raise AnalysisError(f"--max-segment-seconds must be at least 2, got {settings.max_segment_seconds}")
+    result = build_database(args.music, args.library, args.out, settings, skeleton=args.skeleton, jobs=args.jobs,
+                            use_cache=not args.no_cache, report_dir=args.report, progress=_progress_enabled())
+    s = result.summary
+    if args.json:
+        print(json.dumps(s))
+    else:
+        print(f"{s['out']}: {s['music_segments']} segments, {s['candidates_per_segment_mean']:.0f} candidates per "
+              f"segment, {s['transitions']} transitions ({s['transition_fallbacks']} fallbacks), "
+              f"{s['pool_frames']} frames, {s['timings']['total']:.1f} s")
+        for error in result.summary["library_errors"]:
+            print(f"warning: skipped {error['path']}: {error['error']}", file=sys.stderr)
+    return 0
