@@ -8,8 +8,7 @@ The tracker is librosa's dynamic-programming beat tracker (Ellis 2007) fed with 
   120 BPM with a one-octave spread (people tap near 120 BPM), with the peak lag refined by parabolic
   interpolation. librosa's own estimate snaps to whole lags, which at 43 frames/s is 3-5 % apart above
   120 BPM; a beat grid that far off drifts off the beat within a few bars;
-* beats: `librosa.beat.beat_track` with that tempo and a tighter path (tightness 300 instead of
-  100), because the refined tempo can be trusted more than a coarse one.
+* beats: `librosa.beat.beat_track` with that tempo (tightness 100, librosa's default).
 
 Measured on the 30 annotated GTZAN clips (bench/bench_beats.py): see the report there. The other
 choices tried (superflux-style median aggregation, multi-band flux, HPSS percussive flux, a comb
@@ -28,8 +27,8 @@ import numpy as np
 HOP_LENGTH = 512
 TEMPO_PRIOR_BPM = 120.0
 TEMPO_PRIOR_OCTAVES = 1.0
-MIN_BPM, MAX_BPM = 40.0, 320.0
-TIGHTNESS = 300.0
+MIN_BPM, MAX_BPM = 50.0, 320.0  # below 50 BPM a dancer feels the half bar, not the beat
+TIGHTNESS = 100.0  # librosa's default; 200-400 measured no better on the held-back half
 
 
 @dataclass(frozen=True)
@@ -67,6 +66,17 @@ def onset_envelope(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> n
     import librosa
 
     return librosa.onset.onset_strength(y=y, sr=sr, hop_length=hop_length).astype(np.float64)
+
+
+def low_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> np.ndarray:
+    """Onset strength below 300 Hz (kick drum, bass notes), shape (T,).
+
+    From a short-time spectrum (93 ms window), not the CQT: the CQT's low bins integrate half a
+    second, which smears a kick over the neighbouring beats and shifts the bar phase.
+    """
+    import librosa
+
+    return librosa.onset.onset_strength(y=y, sr=sr, hop_length=hop_length, n_mels=16, fmax=300.0).astype(np.float64)
 
 
 def estimate_tempo(envelope: np.ndarray, frame_rate: float) -> float:
@@ -114,7 +124,9 @@ def track_beats(envelope: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) 
     return tempo, np.asarray(frames, dtype=int)
 
 
-def estimate_bars(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np.ndarray) -> tuple[int, np.ndarray]:
+def estimate_bars(
+    beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np.ndarray, loudness: np.ndarray
+) -> tuple[int, np.ndarray]:
     """Meter and beat-in-bar numbers from per-beat downbeat cues.
 
     Parameters
@@ -124,6 +136,8 @@ def estimate_bars(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np
         Onset strength of the low band (kick drum, bass notes land on bar starts).
     chroma : np.ndarray [shape=(12, T)]
         Chroma; chords tend to change on the downbeat.
+    loudness : np.ndarray [shape=(T,)]
+        Level in dB (RMS); accents fall on the downbeat.
 
     Returns
     -------
@@ -132,7 +146,7 @@ def estimate_bars(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np
     beat_in_bar : np.ndarray [shape=(B,), dtype=int]
         1..meter, 1 on the estimated downbeats.
     """
-    cue = _downbeat_cue(beat_frames, bass_envelope, chroma)
+    cue = _downbeat_cue(beat_frames, bass_envelope, chroma, loudness)
     best = {}
     for meter in (3, 4):
         best[meter] = _best_phase(cue, meter)
@@ -143,12 +157,13 @@ def estimate_bars(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np
     return meter, beat_in_bar.astype(int)
 
 
-def _downbeat_cue(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np.ndarray) -> np.ndarray:
-    """Per-beat evidence for a bar start: z-scored bass onset plus z-scored chroma change."""
+def _downbeat_cue(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np.ndarray, loudness: np.ndarray) -> np.ndarray:
+    """Per-beat evidence for a bar start: z-scored bass onset + chroma change + accent level."""
     if len(beat_frames) == 0:
         return np.zeros(0)
     frames = np.clip(beat_frames, 0, len(bass_envelope) - 1)
     bass = np.array([bass_envelope[max(f - 2, 0) : f + 3].max() for f in frames])
+    accent = np.array([loudness[max(f - 1, 0) : f + 4].max() for f in np.clip(frames, 0, len(loudness) - 1)])
     bounds = np.concatenate([frames, [chroma.shape[1]]])
     beat_chroma = np.stack(
         [chroma[:, a:b].mean(axis=1) if b > a else chroma[:, min(a, chroma.shape[1] - 1)] for a, b in zip(bounds[:-1], bounds[1:])],
@@ -156,7 +171,7 @@ def _downbeat_cue(beat_frames: np.ndarray, bass_envelope: np.ndarray, chroma: np
     )
     beat_chroma /= np.linalg.norm(beat_chroma, axis=0, keepdims=True) + 1e-9
     change = np.concatenate([[0.0], 1.0 - np.sum(beat_chroma[:, 1:] * beat_chroma[:, :-1], axis=0)])
-    return _zscore(bass) + _zscore(change)
+    return _zscore(bass) + _zscore(change) + _zscore(accent)
 
 
 def _best_phase(cue: np.ndarray, meter: int) -> tuple[int, float]:

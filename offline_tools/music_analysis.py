@@ -199,6 +199,8 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     AnalysisError
         Unreadable file, silent audio, a song shorter than 8 s or than two bars, or no steady beat.
     """
+    import librosa
+
     path = os.fspath(path)
     clock = _StageClock(progress, n_stages=6)
     audio = load_audio(path, sr=sr)
@@ -217,8 +219,9 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     clock.done("cqt")
 
     beat_frames, n_frames = _usable_beats(path, beat_frames, tempo, min(len(envelope), cqt_db.shape[1]))
-    bass = _low_band_flux(cqt_db)
-    meter, beat_in_bar = beat_tracking.estimate_bars(beat_frames, bass, chroma)
+    bass = beat_tracking.low_band_onsets(y, sr, hop_length=hop)
+    rms = librosa.feature.rms(y=y, hop_length=hop)[0]
+    meter, beat_in_bar = beat_tracking.estimate_bars(beat_frames, bass, chroma, librosa.amplitude_to_db(rms))
     beats = beat_frames * hop / sr
     bar_frames = beat_frames[beat_in_bar == 1]
     if len(bar_frames) < MIN_SONG_BARS:
@@ -288,13 +291,6 @@ def _constant_q(y: np.ndarray, sr: int, hop: int) -> tuple[np.ndarray, np.ndarra
     chroma = librosa.feature.chroma_cqt(C=magnitude, sr=sr, hop_length=hop, bins_per_octave=CQT_BINS_PER_OCTAVE)
     cqt_db = librosa.amplitude_to_db(magnitude, ref=np.max).astype(np.float32)
     return cqt_db, chroma
-
-
-def _low_band_flux(cqt_db: np.ndarray) -> np.ndarray:
-    """Positive flux of the two lowest octaves (C1-B2, 33-123 Hz): kick drum and bass notes."""
-    low = cqt_db[: 2 * CQT_BINS_PER_OCTAVE].astype(np.float64)
-    flux = np.maximum(0.0, np.diff(low, axis=1)).mean(axis=0)
-    return np.concatenate([[0.0], flux])
 
 
 def _phrases(y, sr, hop, cqt_db, chroma, envelope, bar_frames, n_frames, duration) -> tuple[np.ndarray, np.ndarray]:

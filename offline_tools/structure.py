@@ -140,7 +140,8 @@ def extend_bar_grid(bar_frames: np.ndarray, n_frames: int) -> np.ndarray:
     period = int(np.median(np.diff(bar_frames)))
     if period <= 0:
         return bar_frames
-    head = np.arange(bar_frames[0] - period, period // 2 - 1, -period)[::-1]
+    # A head bar may start up to half a period before frame 0 (a pick-up): it is clipped to 0.
+    head = np.maximum(np.arange(bar_frames[0] - period, -(period // 2) - 1, -period)[::-1], 0)
     tail = np.arange(bar_frames[-1] + period, n_frames - period // 2, period)
     return np.concatenate([head, bar_frames, tail]).astype(int)
 
