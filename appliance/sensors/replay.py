@@ -15,15 +15,12 @@ Speed 1.0 is real time; 0 (or inf) is as fast as the reader reads, with the take
 
 from __future__ import annotations
 
-import fcntl
 import logging
 import math
 import os
 import pty
 import shutil
-import struct
 import tempfile
-import termios
 import threading
 import time
 import tty
@@ -271,10 +268,6 @@ class ReplayHidDevice:
         self._open = False
 
 
-def _pending_input(fd: int) -> int:
-    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-
-
 class ReplaySerialLink:
     """Plays a serial take into a pseudo-terminal; open `path` with pyserial to read it.
 
@@ -299,6 +292,8 @@ class ReplaySerialLink:
         self.finished = threading.Event()
         self.plugged = threading.Event()
         self._thread: threading.Thread | None = None
+        self._progress = threading.Condition()
+        self._written = self._taken = 0
         self.last_time = 0.0
 
     def start(self) -> "ReplaySerialLink":
@@ -309,7 +304,15 @@ class ReplaySerialLink:
 
     def notify_opened(self) -> None:
         self.clock.start()
+        with self._progress:
+            self._written = self._taken = 0
         self._opened.set()
+
+    def notify_read(self, count: int) -> None:
+        """The reader took `count` bytes (the pty cannot tell: its buffer fills asynchronously)."""
+        with self._progress:
+            self._taken += count
+            self._progress.notify_all()
 
     def _plug(self) -> None:
         master, slave = pty.openpty()
@@ -339,16 +342,21 @@ class ReplaySerialLink:
                 return False
         return True
 
-    def _drain(self, limit: float = 2.0, poll: float = 0.002) -> None:
-        """Let the reader take what is already in the pty (before an unplug, or each chunk
-        when fast)."""
+    def _drain(self, limit: float = 2.0) -> None:
+        """Wait until the reader has taken every byte written (before an unplug, and after
+        each chunk when fast)."""
         end = time.monotonic() + limit
-        while (self._slave is not None and self._opened.is_set()
-               and _pending_input(self._slave) > 0 and time.monotonic() < end):
-            if self._stop.wait(poll):
-                return
+        with self._progress:
+            while (self._taken < self._written and self._opened.is_set()
+                   and not self._stop.is_set()):
+                left = end - time.monotonic()
+                if left <= 0:
+                    return
+                self._progress.wait(min(left, 0.05))
 
     def _write_all(self, data: bytes) -> None:
+        with self._progress:
+            self._written += len(data)
         view = memoryview(data)
         while view and not self._stop.is_set():
             try:
@@ -377,7 +385,7 @@ class ReplaySerialLink:
                     self.last_time = r.t
                     self._write_all(r.data)
                     if self.clock.fast:  # lock-step, so the reader's time stamps are the take's
-                        self._drain(poll=0.0002)
+                        self._drain()
             self._drain()
         except OSError as exc:  # the reader side vanished for good; nothing left to play to
             log.info("serial replay stopped: %s", exc)

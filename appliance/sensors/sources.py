@@ -219,7 +219,8 @@ class SerialSource(SensorSource):
     def __init__(self, port: str, *, baud: int = 115200, protocol: str = "witmotion",
                  units: str = "g", counts_per_g: float = 16384.0, axes: AxisMap = IDENTITY_AXES,
                  commands: tuple[bytes, ...] = (), clock: Callable[[], float] | None = None,
-                 on_open: Callable[[], None] | None = None, description: str | None = None):
+                 on_open: Callable[[], None] | None = None,
+                 on_read: Callable[[int], None] | None = None, description: str | None = None):
         if protocol not in SERIAL_PROTOCOLS:
             raise SensorError(f"serial protocol must be one of {SERIAL_PROTOCOLS}, "
                               f"not {protocol!r}")
@@ -228,6 +229,7 @@ class SerialSource(SensorSource):
         self.commands = commands
         self.clock = clock or _MonotonicClock()
         self._on_open = on_open
+        self._on_read = on_read
         self._description = description or f"{protocol} IMU on {port} at {baud} baud"
         self._make_parser()  # validates units now, not at first open
         self._serial = None
@@ -289,7 +291,9 @@ class SerialSource(SensorSource):
             data = self._serial.read(max(1, self._serial.in_waiting))
         except (serial.SerialException, OSError, ValueError) as exc:
             self._fail(exc)
-        t = self.clock()
+        t = self.clock()  # before on_read: a lock-stepped replay moves on to the next chunk then
+        if self._on_read is not None:
+            self._on_read(len(data))
         if self.recorder is not None and data:
             self.recorder.write(t, "in", data)
         return map_axes(self.parser.feed(data, t), self.axes)
@@ -342,6 +346,7 @@ class ReplaySerialSource(SerialSource):
                          counts_per_g=float(h.get("counts_per_g", 16384.0)),
                          axes=axes or parse_axes(h.get("axes", "xyz")),
                          clock=lambda: self.link.last_time, on_open=self.link.notify_opened,
+                         on_read=self.link.notify_read,
                          description=f"replayed {h.get('protocol', 'witmotion')} IMU "
                                      f"({take.path})")
         self._started = False
