@@ -184,14 +184,17 @@ class Renderer:
         self._last_time = None
         self._read_buffer = np.empty((self.height, self.width, 4), dtype=np.uint8)
 
-    def draw(self, scene: Scene) -> None:
-        """Draw one frame into the bound framebuffer (the caller swaps or reads it)."""
+    def draw(self, scene: Scene, advance: bool = True) -> None:
+        """Draw one frame into the bound framebuffer (the caller swaps or reads it).
+
+        ``advance=False`` draws the scene again with the camera and floor where they were, for a
+        backend that must repeat a frame to read it back.
+        """
         self._target_framebuffer = int(np.asarray(gl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING)).ravel()[0])
         height = scene.figure_height
-        dt = self._frame_interval(scene.time)
         has_figure = scene.positions.shape[0] > 0
-        if has_figure:
-            self._follow(scene, dt)
+        if has_figure and advance:
+            self._follow(scene, self._frame_interval(scene.time))
         elif self._target is None:
             self._target, self._floor_y = np.zeros(3, np.float32), 0.0
         eye, view_proj = self._camera(height)

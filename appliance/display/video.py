@@ -1,0 +1,119 @@
+"""MP4 output for ``dancebox render --video``: raw RGB frames piped into Debian's ``ffmpeg``.
+
+ffmpeg is a separate process, so encoding runs on the other core while the renderer draws; its
+messages go to a temporary file (a pipe could fill up and stall both sides) and are quoted in
+the error if it fails.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+
+import numpy as np
+
+from ..errors import DisplayError
+
+
+class VideoWriter:
+    """Encode frames to an H.264 MP4, optionally with a song as the sound track.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Output ``.mp4`` file.
+    width, height : int
+        Frame size; both must be even (yuv420p).
+    fps : float
+        Frames per second of the frames written.
+    audio : str or PathLike or None
+        Audio file muxed in (AAC); the video is cut to the shorter of the two.
+    audio_offset : float
+        Seconds into the audio file at which the first frame plays.
+    quality : int
+        x264 CRF (lower is better and larger; 18-28 is sensible).
+
+    Examples
+    --------
+    >>> with VideoWriter("out.mp4", 1280, 720, 30, audio="song.wav") as video:  # doctest: +SKIP
+    ...     for frame in frames:
+    ...         video.write(frame)
+    """
+
+    def __init__(self, path, width: int, height: int, fps: float, audio=None,
+                 audio_offset: float = 0.0, quality: int = 20):
+        ffmpeg = shutil.which("ffmpeg")
+        if ffmpeg is None:
+            raise DisplayError("video: ffmpeg not found on PATH; install Debian's ffmpeg package")
+        if width % 2 or height % 2:
+            raise DisplayError(f"video: frame size {width}x{height} must be even for H.264 (yuv420p)")
+        if not fps > 0:
+            raise DisplayError(f"video: frames per second must be positive, got {fps}")
+        if audio is not None and not os.path.isfile(audio):
+            raise DisplayError(f"video: audio file {os.fspath(audio)} does not exist")
+        self.path = os.fspath(path)
+        self.width, self.height = int(width), int(height)
+        self.frames = 0
+        command = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y",
+                   "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-r", f"{fps:g}",
+                   "-i", "pipe:0"]
+        if audio is not None:
+            command += ["-ss", f"{audio_offset:.3f}", "-i", os.fspath(audio)]
+        command += ["-map", "0:v:0"]
+        if audio is not None:
+            command += ["-map", "1:a:0", "-c:a", "aac", "-b:a", "192k", "-shortest"]
+        command += ["-c:v", "libx264", "-preset", "veryfast", "-crf", str(int(quality)),
+                    "-pix_fmt", "yuv420p", "-movflags", "+faststart", self.path]
+        self._log = tempfile.TemporaryFile()
+        try:
+            self._process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                             stderr=self._log)
+        except OSError as exc:
+            self._log.close()
+            raise DisplayError(f"video: cannot start ffmpeg ({exc})") from exc
+
+    def write(self, frame: np.ndarray) -> None:
+        """Append one frame, np.ndarray [shape=(height, width, 3), dtype=uint8]."""
+        frame = np.asarray(frame)
+        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
+            raise DisplayError(
+                f"video: expected a ({self.height}, {self.width}, 3) uint8 frame, got {frame.shape} {frame.dtype}"
+            )
+        try:
+            self._process.stdin.write(np.ascontiguousarray(frame).data)
+        except (BrokenPipeError, ValueError):
+            raise DisplayError(f"video: ffmpeg stopped while writing {self.path}: {self._ffmpeg_says()}") from None
+        self.frames += 1
+
+    def close(self) -> None:
+        """Finish the file; raise DisplayError if ffmpeg failed."""
+        if self._process.stdin.closed:
+            return
+        try:
+            self._process.stdin.close()
+        except BrokenPipeError:
+            pass
+        code = self._process.wait()
+        message = self._ffmpeg_says()
+        self._log.close()
+        if code != 0:
+            raise DisplayError(f"video: ffmpeg failed on {self.path} (exit {code}): {message}")
+
+    def _ffmpeg_says(self) -> str:
+        self._log.seek(0)
+        lines = self._log.read().decode(errors="replace").strip().splitlines()
+        return " | ".join(lines[-5:]) or "no message"
+
+    def __enter__(self) -> "VideoWriter":
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.close()
+            return
+        # Already failing: stop ffmpeg without masking the original error.
+        self._process.kill()
+        self._process.wait()
+        self._log.close()
