@@ -281,9 +281,12 @@ def connection(target: SshTarget) -> Iterator[SshTarget]:
     shared = dataclasses.replace(target, options=target.options + (
         f"ControlPath={control}", "ControlMaster=no"))
     master = dataclasses.replace(target, options=target.options + (
-        f"ControlPath={control}", "ControlMaster=yes", "ControlPersist=no"))
+        f"ControlPath={control}", "ControlMaster=yes",
+        # A safety net only: the master is closed at the end; if this process dies, it goes too.
+        "ControlPersist=120"))
     port = ["-p", str(target.port)] if target.port else []
     base = ["ssh", *master.common_options(), *port]
+    stop = ["ssh", *shared.common_options(), *port, "-O", "exit", target.host]
     try:
         # -f returns once logged in and leaves the master in the background; its stderr goes to
         # a file, since a pipe would stay open as long as the master lives.
@@ -303,8 +306,8 @@ def connection(target: SshTarget) -> Iterator[SshTarget]:
                 raise classify_ssh_failure(log.read(), target, f"connecting to {target.host}")
         yield shared
     finally:
-        subprocess.run([*base, "-O", "exit", target.host], stdin=subprocess.DEVNULL,
-                       capture_output=True, timeout=30)
+        # (With ControlMaster=yes, -O would not reach the master: it uses the shared options.)
+        subprocess.run(stop, stdin=subprocess.DEVNULL, capture_output=True, timeout=30)
         shutil.rmtree(control_dir, ignore_errors=True)
 
 

@@ -11,6 +11,7 @@ import json
 import os
 import selectors
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -92,8 +93,10 @@ class Box:
         if os.geteuid() == 0:
             # Privilege separation needs its empty directory (Debian's sshd unit creates it).
             Path("/run/sshd").mkdir(mode=0o755, exist_ok=True)
+        # Its own process group: stopping the box also ends the connections it still serves.
         self.proc = subprocess.Popen([str(SSHD), "-D", "-e", "-f", str(config)],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     start_new_session=True)
         _wait_for_listening(self.proc)
         # Keep reading sshd's log so that a full pipe never blocks it; kept for failure reports.
         self.log: list[bytes] = []
@@ -111,7 +114,7 @@ class Box:
         return dep.SshTarget(**fields)
 
     def stop(self) -> None:
-        self.proc.terminate()
+        os.killpg(self.proc.pid, signal.SIGTERM)
         self.proc.wait(timeout=10)
 
 
