@@ -12,9 +12,12 @@ give every vertex and normal of every bone in a single buffer.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..motion.skeleton import split_side
 
 # Radii as fractions of figure height. Limbs scale with bone length (between the bounds) so
 # finger and toe bones come out thin and arms thinner than thighs.
@@ -137,9 +140,10 @@ def layout_figure(
             children[parents[joint]].append(joint)
     sizes = _subtree_sizes(parents)
     spine = _spine_chain(parents, children, sizes)
+    drawn = _drawn_joints(parents, children, joint_names)
     bones = [
         joint for joint in range(count)
-        if parents[joint] >= 0 and not _is_placement_root(parents[joint], parents, children)
+        if parents[joint] >= 0 and drawn[joint] and not _is_placement_root(parents[joint], parents, children)
     ]
     lengths = np.linalg.norm(positions[bones] - positions[parents[bones]], axis=1) if bones else np.zeros(0)
     radii = []
@@ -214,6 +218,27 @@ def capsule_vertices(
     out[:, :, :3] += p0[:, None, :]
     out[:, :, :3] += mesh.u[None, :, None] * axis[:, None, :]
     return out
+
+
+def _drawn_joints(parents: np.ndarray, children: list, joint_names) -> list[bool]:
+    """False for rigging helpers (twist, share, rib, face bones) that lead to no drawn joint.
+
+    They would stick out of the limbs as odd lumps; a helper on the way to a real joint (a
+    "NeckTwist" between chest and head) is kept.
+    """
+    count = parents.shape[0]
+    if joint_names is None:
+        return [True] * count
+    helper = [_HELPER_NAMES.search(name.split(":")[-1]) is not None for name in joint_names]
+    drawn = [False] * count
+    for joint in range(count - 1, -1, -1):
+        drawn[joint] = not helper[joint] or any(drawn[child] for child in children[joint])
+    return drawn
+
+
+_HELPER_NAMES = re.compile(
+    r"twist|share|rib|breast|eye|jaw|tongue|teeth|facial|nub|_end$|end_?site|tip$", re.IGNORECASE
+)
 
 
 def _subtree_sizes(parents: np.ndarray) -> np.ndarray:
@@ -293,23 +318,8 @@ def _sides(joint_names, count: int) -> list[int]:
 
 
 def _name_side(name: str) -> int:
-    short = name.split(":")[-1].lower().replace("cc_base_", "")
-    for side, words in ((-1, ("left", "l_", "l.", "_l", "l ")), (1, ("right", "r_", "r.", "_r", "r "))):
-        if short.startswith(words[0]) or short.startswith(words[1]) or short.startswith(words[2]):
-            return side
-        if short.endswith(words[3]) or f"{words[3]}_" in short:
-            return side
-    # CMU and Daz: "lhumerus", "lShldr", "lThigh": a lone l/r before a capitalised or known word.
-    tail = name.split(":")[-1]
-    if len(tail) > 1 and tail[0] in "lr" and (tail[1].isupper() or tail[1:].lower() in _CMU_PARTS):
-        return -1 if tail[0] == "l" else 1
-    return 0
-
-
-_CMU_PARTS = {
-    "hipjoint", "femur", "tibia", "foot", "toes", "clavicle", "humerus", "radius", "wrist",
-    "hand", "fingers", "thumb", "collar", "shldr", "forearm", "thigh", "shin", "buttock",
-}
+    side, _ = split_side(name)
+    return -1 if side == "left" else 1 if side == "right" else 0
 
 
 def _side_color(side: int) -> tuple[float, float, float]:

@@ -25,10 +25,10 @@ gl = gles2()
 
 BACKGROUND = (0.085, 0.09, 0.115)
 FIELD_OF_VIEW = 40.0  # degrees, vertical
-CAMERA_DISTANCE = 2.0  # figure heights, horizontal distance from the target
+CAMERA_DISTANCE = 2.3  # figure heights, horizontal distance from the target
 CAMERA_HEIGHT = 0.78  # figure heights above the floor
 TARGET_HEIGHT = 0.5
-CAMERA_LAG = 0.45  # seconds: time constant of the camera following the dancer
+CAMERA_LAG = 0.3  # seconds: time constant of the camera following the dancer
 FLOOR_RISE = 4.0  # seconds for the tracked floor to come up (it drops at once)
 FLOOR_SIZE = 30.0  # figure heights
 SHADOW_DARKNESS = 0.7  # share of light the blob shadow takes at most
@@ -181,6 +181,7 @@ class Renderer:
         self._overlay_count = 0
         self._target = None
         self._floor_y = None
+        self._framing = None
         self._last_time = None
         self._read_buffer = np.empty((self.height, self.width, 4), dtype=np.uint8)
 
@@ -193,11 +194,13 @@ class Renderer:
         self._target_framebuffer = int(np.asarray(gl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING)).ravel()[0])
         height = scene.figure_height
         has_figure = scene.positions.shape[0] > 0
+        if has_figure:
+            self._layout_for(scene)
         if has_figure and advance:
             self._follow(scene, self._frame_interval(scene.time))
         elif self._target is None:
-            self._target, self._floor_y = np.zeros(3, np.float32), 0.0
-        eye, view_proj = self._camera(height)
+            self._target, self._floor_y, self._framing = np.zeros(3, np.float32), 0.0, height
+        eye, view_proj = self._camera(self._framing or height)
         gl.glDisable(gl.GL_BLEND)
         # The shadow map first: switching framebuffers in the middle of a frame would split it.
         shadow_area = self._draw_shadow_map(scene)
@@ -249,10 +252,15 @@ class Renderer:
         else:
             self._floor_y += (lowest - self._floor_y) * (1.0 - math.exp(-dt / FLOOR_RISE))
         target = np.array([center[0], 0.0, center[2]], dtype=np.float32)
-        if self._target is None:
-            self._target = target
+        # Frame the figure by its height, or by its extent when it reaches higher (arms up,
+        # a skeleton whose stated height is short of the head); shrink back slowly.
+        framing = max(scene.figure_height, float(high[1]) - self._floor_y)
+        if self._target is None or np.linalg.norm(target - self._target) > 3 * scene.figure_height:
+            self._target, self._framing = target, framing
         else:
-            self._target += (target - self._target) * (1.0 - math.exp(-dt / CAMERA_LAG))
+            follow = 1.0 - math.exp(-dt / CAMERA_LAG)
+            self._target += (target - self._target) * follow
+            self._framing += (framing - self._framing) * (follow if framing > self._framing else follow * 0.2)
 
     def _camera(self, height: float) -> tuple[np.ndarray, np.ndarray]:
         floor = self._floor_y
@@ -360,6 +368,9 @@ class Renderer:
         names = tuple(scene.joint_names) if scene.joint_names is not None else None
         key = (scene.parents.tobytes(), names, round(scene.figure_height, 6))
         if key != self._layout_key:
+            # Another skeleton (or scale): the camera and floor start over instead of gliding
+            # in from where the last dancer was.
+            self._target = self._floor_y = self._framing = None
             self._layout = figure.layout_figure(scene.positions, scene.parents, scene.figure_height, names)
             self._layout_key = key
             self._upload_topology(self._layout)
