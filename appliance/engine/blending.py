@@ -1,0 +1,102 @@
+"""Blending between motion segments and carrying the root on across them.
+
+Two parts, both fixed at the moment of a switch and cheap per frame:
+
+* :class:`RootAlignment` turns and moves the incoming segment about the vertical (Y) axis so that
+  its root heading and floor position at the switch equal the outgoing pose's: the dancer goes on
+  from where it stands, facing where it faced, instead of jumping to the clip's own place.
+* :class:`Blend` removes the remaining difference over ``blend_s`` seconds. At the switch it holds
+  the per-joint offset ``o = out(t0) * in(t0)^-1`` between the pose shown last and the incoming
+  pose; each frame shows ``slerp(o, 1, s) * in(t)`` with a smoothstep ``s`` from 0 to 1, i.e. a
+  slerp from the outgoing pose carried along with the incoming motion to the incoming motion.
+  The shown pose is continuous at the switch whatever the outgoing segment was doing (also when a
+  switch comes in the middle of another blend), so there is no pop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..motion import quaternions as quat
+from . import _quat
+
+_UP = 1
+
+
+@dataclass(frozen=True)
+class RootAlignment:
+    """Rotation about Y and floor translation applied to a segment's root.
+
+    ``root' = turn * (root - pivot) + target`` and ``rotation' = turn * rotation`` on the root joint,
+    with ``pivot`` and ``target`` on the floor (y = 0).
+    """
+
+    turn: np.ndarray          # (4,)
+    pivot: np.ndarray         # (3,)
+    target: np.ndarray        # (3,)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "matrix", quat.to_matrix(np.asarray(self.turn, dtype=np.float64)))
+
+    @classmethod
+    def identity(cls) -> "RootAlignment":
+        return cls(quat.identity(), np.zeros(3), np.zeros(3))
+
+    @classmethod
+    def matching(cls, shown_root_rotation: np.ndarray, shown_root: np.ndarray,
+                 incoming_root_rotation: np.ndarray, incoming_root: np.ndarray) -> "RootAlignment":
+        """The alignment that puts the incoming heading and floor position on the shown ones."""
+        yaw = quat.yaw_of(shown_root_rotation, _UP) - quat.yaw_of(incoming_root_rotation, _UP)
+        turn = quat.yaw_quaternion(np.asarray(yaw), _UP)
+        return cls(turn, _floor(incoming_root), _floor(shown_root))
+
+    @classmethod
+    def centred(cls, root: np.ndarray) -> "RootAlignment":
+        """Keep the heading, put the root's floor position at the origin."""
+        return cls(quat.identity(), _floor(root), np.zeros(3))
+
+    def apply(self, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Aligned local rotations ``(J, 4)`` (root joint 0 turned) and root ``(3,)``."""
+        out = rotations.copy()
+        out[0] = _quat.qmul(self.turn, rotations[0])
+        return out, self.matrix @ (root - self.pivot) + self.target
+
+
+@dataclass(frozen=True)
+class Blend:
+    """Offset from the shown pose to the incoming one at ``t0``, faded out over ``duration``."""
+
+    t0: float
+    duration: float
+    offset: np.ndarray        # (J, 3) rotation vectors of o = shown * incoming^-1
+    root_offset: np.ndarray   # (3,)
+
+    @classmethod
+    def between(cls, t0: float, duration: float, shown: np.ndarray, shown_root: np.ndarray,
+                incoming: np.ndarray, incoming_root: np.ndarray) -> "Blend":
+        offset = quat.qlog(quat.qmul(shown, quat.qconj(incoming)))
+        return cls(t0, duration, offset, np.asarray(shown_root) - np.asarray(incoming_root))
+
+    def weight(self, t: float) -> float:
+        """Share of the offset still applied at ``t``: 1 at ``t0``, 0 after ``duration``."""
+        if self.duration <= 0.0:
+            return 0.0 if t > self.t0 else 1.0
+        x = min(max((t - self.t0) / self.duration, 0.0), 1.0)
+        return 1.0 - x * x * (3.0 - 2.0 * x)
+
+    def done(self, t: float) -> bool:
+        return t >= self.t0 + self.duration
+
+    def apply(self, t: float, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = self.weight(t)
+        if w <= 0.0:
+            return rotations, root
+        return _quat.qmul(_quat.qexp(w * self.offset), rotations), root + w * self.root_offset
+
+
+def _floor(position: np.ndarray) -> np.ndarray:
+    out = np.array(position, dtype=np.float64)
+    out[_UP] = 0.0
+    return out

@@ -1,0 +1,93 @@
+"""Displacement mapping (METHOD.md eqs. 5-6, Bruderlin and Williams 1995) on rotations.
+
+For each joint the "straight line" between the segment's end rotations is the geodesic from the
+first rotation ``q_s`` to the last ``q_e``: ``line(u) = q_s exp(u log(q_s^-1 q_e))``, ``u`` in [0, 1]
+(eq. 5 with slerp in place of a per-channel lerp). The deviation of the motion from that line is a
+rotation vector ``log(line(u)^-1 m(u))``; eq. 6 scales it by ``d`` and maps it back with ``exp``.
+Working on quaternions (never Euler channels) keeps +-180 degree wraps from turning into wild
+swings. The root position is handled the same way with a linear line. Both ends of a segment are
+left where they are for any ``d``, so transitions chosen for their junction stay valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..motion import quaternions as quat
+from . import _quat
+from .settings import EngineSettings
+
+
+@dataclass(frozen=True)
+class SegmentLine:
+    """The straight line of one motion segment: start rotations, geodesic step, root ends.
+
+    Attributes
+    ----------
+    start : np.ndarray [shape=(J, 4)]
+    step : np.ndarray [shape=(J, 3)]
+        ``log(q_s^-1 q_e)``: the line is ``start * exp(u * step)``.
+    root_start, root_end : np.ndarray [shape=(3,)]
+    """
+
+    start: np.ndarray
+    step: np.ndarray
+    root_start: np.ndarray
+    root_end: np.ndarray
+
+    @classmethod
+    def between(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
+                root_last: np.ndarray) -> "SegmentLine":
+        """The line from pose ``first (J, 4)`` to pose ``last (J, 4)`` and roots ``(3,)``."""
+        first = np.asarray(first, dtype=np.float64)
+        step = quat.qlog(quat.qmul(quat.qconj(first), np.asarray(last, dtype=np.float64)))
+        return cls(first, step, np.asarray(root_first, dtype=np.float64),
+                   np.asarray(root_last, dtype=np.float64))
+
+    def at(self, u: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """Rotations ``(..., J, 4)`` and root ``(..., 3)`` of the line at fractions ``u (...)``."""
+        u = np.asarray(u, dtype=np.float64)
+        rotations = quat.qmul(self.start, quat.qexp(u[..., None, None] * self.step))
+        root = self.root_start + u[..., None] * (self.root_end - self.root_start)
+        return rotations, root
+
+
+def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, line: SegmentLine,
+             d: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 6: scale the deviation of a pose from its segment's line by ``d``.
+
+    Parameters
+    ----------
+    rotations : np.ndarray [shape=(..., J, 4)]
+        Local rotations of the motion at fractions ``u``.
+    root : np.ndarray [shape=(..., 3)]
+    u : float or np.ndarray [shape=(...)]
+        Position in the segment, 0 at its first frame, 1 at its last.
+    line : SegmentLine
+    d : float
+        1 leaves the motion unchanged, 0 gives the line, above 1 exaggerates.
+
+    Returns
+    -------
+    (np.ndarray [shape=(..., J, 4)], np.ndarray [shape=(..., 3)])
+    """
+    if d == 1.0:
+        return rotations, root
+    if rotations.ndim == 2:  # one pose per displayed frame: the fast path
+        along = _quat.qmul(line.start, _quat.qexp(float(u) * line.step))
+        deviation = _quat.qlog(_quat.qmul(_quat.qconj(along), rotations))
+        root_along = line.root_start + float(u) * (line.root_end - line.root_start)
+        return _quat.qmul(along, _quat.qexp(d * deviation)), root_along + d * (root - root_along)
+    along, root_along = line.at(u)
+    deviation = quat.qlog(quat.qmul(quat.qconj(along), rotations))
+    displaced = quat.qmul(along, quat.qexp(d * deviation))
+    return displaced, root_along + d * (np.asarray(root) - root_along)
+
+
+def target_d(change: float, settings: EngineSettings) -> float:
+    """Eq. 6's factor for a change of user intensity (read as ``|change| < threshold`` -> 1), clamped."""
+    if abs(change) < settings.threshold:
+        return 1.0
+    return float(np.clip(1.0 + settings.beta * change, settings.d_min, settings.d_max))

@@ -1,0 +1,446 @@
+"""The dance engine: one pose per displayed frame, on the clock it is given.
+
+The same object serves the live daemon (audio clock) and ``dancebox render`` (a virtual clock), so
+what is measured offline is what the box does. It loads nothing: it is handed a
+:class:`~appliance.database.SongDatabase` and a stream of accelerometer samples.
+
+Timeline. The song's music segments each get one candidate motion segment, time-warped onto the
+beats. A *decision* is taken ``margin_s`` before each segment ends (eq. 4 among the allowed
+transitions; the switch itself happens at the boundary) and, with ``switch_at = "bar" | "beat"``,
+also at every bar or beat inside a segment (carry on or switch to a better-fitting candidate of the
+same segment). Each decision also sets the target of the displacement factor d (eq. 6), which is
+ramped in continuously. A switch aligns the incoming root on the shown one and blends the rest.
+
+State is a handful of small arrays; the decision log is a bounded deque: memory stays flat over
+weeks. Everything depends only on the database, the samples, the settings and the seed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from ..database import SongDatabase
+from ..errors import DatabaseError
+from ..motion import quaternions as quat
+from . import _quat
+from .blending import Blend, RootAlignment
+from .displacement import SegmentLine, displace, target_d
+from .selection import Choice, Selector
+from .settings import EngineSettings
+from .timewarp import build_warp
+from .user_intensity import UserIntensity
+
+DECISION_LOG_LENGTH = 4096
+_END, _INSIDE = 0, 1
+_REWIND_S = 0.5   # a clock going back further than this is a restart of the song
+
+
+@dataclass
+class PoseFrame:
+    """One displayed frame.
+
+    Attributes
+    ----------
+    t : float
+        Song seconds.
+    rotations : np.ndarray [shape=(J, 4)]
+        Local joint rotations (w, x, y, z) on the database's skeleton.
+    root : np.ndarray [shape=(3,)]
+        Root world position (Y up).
+    positions : np.ndarray [shape=(J, 3)]
+        World joint positions.
+    user_intensity, motion_intensity : float
+        In [0, 1], for the display's meters.
+    segment, candidate : int
+        Music segment and candidate being played.
+    clip : str
+        Name of the library clip the candidate comes from.
+    d : float
+        Displacement factor in use.
+    """
+
+    t: float
+    rotations: np.ndarray
+    root: np.ndarray
+    positions: np.ndarray
+    user_intensity: float
+    motion_intensity: float
+    segment: int
+    candidate: int
+    clip: str
+    d: float
+
+
+@dataclass
+class _Playing:
+    """A candidate scheduled on the song's timeline, with everything a frame needs prepared."""
+
+    candidate: int
+    segment: int
+    offset: float              # song seconds added to the database's times (song loops)
+    start: int                 # first pool frame
+    frames: int
+    warp_t: np.ndarray         # song seconds of the warp anchors
+    warp_f: np.ndarray         # candidate frames of the anchors
+    line: SegmentLine
+    intensity: float
+    align: RootAlignment
+    blend: Blend | None = None
+
+
+class DanceEngine:
+    """Synthesizes the dance for one song database.
+
+    Parameters
+    ----------
+    db : SongDatabase
+    settings : EngineSettings, optional
+    seed : int
+        Seeds the tie-breaking; the same db, samples, settings and seed give the same frames.
+    """
+
+    def __init__(self, db: SongDatabase, settings: EngineSettings | None = None, seed: int = 0):
+        _check_database(db)
+        self.db = db
+        self.settings = settings or EngineSettings()
+        self.seed = seed
+        self.selector = Selector(db, self.settings, seed)
+        self.user = UserIntensity(self.settings)
+        self.kinematics = ForwardKinematics(db.parents, db.offsets)
+        self.decisions: deque[dict[str, Any]] = deque(maxlen=DECISION_LOG_LENGTH)
+        self.on_decision: Callable[[dict[str, Any]], None] | None = None
+        self.last_decision_seconds = 0.0
+        self._rotations = db.pool_rotations
+        self._roots = db.pool_root
+        self._segments = np.asarray(db.segments, dtype=np.float64)
+        self._period = float(self._segments[-1, 1])
+        self._beats = np.asarray(db.beats, dtype=np.float64)
+        self._keyframes = np.sort(np.asarray(db.pool_keyframes, dtype=np.int64))
+        self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
+        self._schedule = self._build_schedule()
+        self._playing: _Playing | None = None
+        self._pending: tuple[float, _Playing] | None = None
+        self._loop, self._next = 0, 0
+        self._last_t: float | None = None
+        self._shown: tuple[np.ndarray, np.ndarray] | None = None
+        self._d = self._d_target = 1.0
+        self._user_level = self.settings.neutral_intensity
+        self._aim = self.settings.neutral_intensity
+        self._last_decision_t = 0.0
+
+    # ================================================================ public API
+    def push_samples(self, samples: np.ndarray) -> None:
+        """Accelerometer samples ``(N, 4)``: t (song seconds), ax, ay, az in g."""
+        self.user.push(samples)
+
+    def set_sensor_present(self, present: bool) -> None:
+        """False: the user intensity goes neutral (the remote is gone)."""
+        self.user.present = bool(present)
+
+    def update_settings(self, **changes: Any) -> None:
+        """Change settings live; validated like the config (raises ConfigError)."""
+        new = self.settings.updated(**changes)
+        reschedule = new.switch_at != self.settings.switch_at or new.margin_s != self.settings.margin_s
+        self.settings = new
+        self.selector.update_settings(new)
+        self.user.update_settings(new)
+        if reschedule:
+            self._schedule = self._build_schedule()
+            if self._last_t is not None:
+                self._seek_schedule(self._last_t)
+
+    def restart(self, t: float = 0.0) -> None:
+        """The song starts again (or jumps) at ``t``: pick up there, from the pose shown now."""
+        self.user.restart()
+        self._start(t)
+
+    def _start(self, t: float) -> None:
+        self._pending = None
+        self._seek_schedule(t)
+        self._last_decision_t = t
+        self._user_level = self.user.meter(t)
+        self._d_target = 1.0
+        self._begin(t)
+        self._last_t = t
+
+    def frame(self, t: float) -> PoseFrame:
+        """The pose at song time ``t`` (seconds, non-decreasing between restarts)."""
+        t = float(t)
+        if self._playing is None:
+            self._start(t)  # samples pushed before the first frame belong to this timeline
+        elif t < self._last_t - _REWIND_S:
+            self.restart(t)
+        t = max(t, self._last_t)
+        self._run_events(t)
+        self._ramp_d(t)
+        rotations, root = self._pose(self._playing, t)
+        self._shown = (rotations, root)
+        self._last_t = t
+        playing = self._playing
+        if playing.blend is not None and playing.blend.done(t):
+            playing.blend = None
+        return PoseFrame(
+            t=t, rotations=rotations, root=root, positions=self.kinematics.positions(rotations, root),
+            user_intensity=self.user.meter(t), motion_intensity=playing.intensity,
+            segment=playing.segment, candidate=playing.candidate,
+            clip=self._clip_name(playing.candidate), d=self._d)
+
+    # ================================================================ timeline
+    def _build_schedule(self) -> np.ndarray:
+        """Decision times of one pass of the song: ``(D, 3)`` rows of (time, kind, segment)."""
+        s = self.settings
+        rows = []
+        beats, in_bar = self._beats, np.asarray(self.db.beat_in_bar)
+        if s.switch_at == "bar":
+            points = beats[in_bar == 1] if (in_bar == 1).any() else beats[::4]
+        elif s.switch_at == "beat":
+            points = beats
+        else:
+            points = np.zeros(0)
+        gap = max(s.blend_s, s.window_min_s * 0.5, 0.25)
+        for index, (m0, m1) in enumerate(self._segments):
+            end_decision = max(m1 - s.margin_s, m0 + 1e-6)
+            inside = points[(points > m0 + gap) & (points < end_decision - gap)]
+            rows.extend((float(p), _INSIDE, index) for p in inside)
+            rows.append((end_decision, _END, index))
+        schedule = np.array(rows, dtype=np.float64)
+        return schedule[np.argsort(schedule[:, 0], kind="stable")]
+
+    def _seek_schedule(self, t: float) -> None:
+        self._loop = max(int(math.floor(t / self._period)), 0) if self._period > 0 else 0
+        local = t - self._loop * self._period
+        self._next = int(np.searchsorted(self._schedule[:, 0], local, side="right"))
+        self._wrap_schedule()
+
+    def _wrap_schedule(self) -> None:
+        if self._next >= len(self._schedule):
+            self._loop += 1
+            self._next = 0
+
+    def _next_decision_time(self) -> float:
+        return float(self._schedule[self._next, 0]) + self._loop * self._period
+
+    def _run_events(self, t: float) -> None:
+        while True:
+            decision_t = self._next_decision_time()
+            switch_t = self._pending[0] if self._pending is not None else math.inf
+            if min(decision_t, switch_t) > t:
+                return
+            if switch_t <= decision_t:
+                when, incoming = self._pending
+                self._pending = None
+                self._switch(incoming, when)
+            else:
+                row = self._schedule[self._next]
+                offset = self._loop * self._period
+                self._next += 1
+                self._wrap_schedule()
+                started = time.perf_counter()
+                self._decide(decision_t, int(row[1]), int(row[2]), offset)
+                self.last_decision_seconds = time.perf_counter() - started
+
+    # ================================================================ decisions
+    def _decide(self, t: float, kind: int, segment: int, offset: float) -> None:
+        playing = self._playing
+        level = self.user.window_intensity(t, t - self._last_decision_t)
+        change = level - self._user_level
+        # Eq. 4's I_m(N) is the intensity aimed at last time: when the allowed transitions could not
+        # reach it, the user's earlier change is not forgotten at the next decision.
+        target = self.selector.target(self._aim, change, level)
+        self._aim = target
+        if kind == _END:
+            choice, incoming = self._choose_next(playing, segment, offset, target)
+            self._pending = (float(self._segments[segment, 1]) + offset, incoming)
+        else:
+            choice = self._choose_inside(playing, t, target)
+            if choice.candidate != playing.candidate:
+                self._switch(self._prepare(choice.candidate, playing.segment, playing.offset), t)
+        if choice.candidate != playing.candidate:
+            self.selector.remember(choice.candidate)
+        self._d_target = target_d(change, self.settings)
+        self._user_level = level
+        self._last_decision_t = t
+        self._log(t, kind, choice, level, change, target)
+
+    def _choose_next(self, playing: _Playing, segment: int, offset: float, target: float):
+        next_segment, next_offset = segment + 1, offset
+        if next_segment >= len(self._segments):
+            next_segment, next_offset = 0, offset + self._period
+        shown, _ = self._raw_pose(playing, float(self._segments[segment, 1]) + offset)
+        starts = np.asarray(self.db.cand_start)
+        choice = self.selector.at_boundary(playing.candidate, next_segment, target, shown,
+                                           lambda cands: starts[cands])
+        return choice, self._prepare(choice.candidate, next_segment, next_offset)
+
+    def _choose_inside(self, playing: _Playing, t: float, target: float) -> Choice:
+        m0, m1 = self._segments[playing.segment] + playing.offset
+        fraction = (t - m0) / max(m1 - m0, 1e-6)
+        starts, frames = np.asarray(self.db.cand_start), np.asarray(self.db.cand_frames)
+
+        def frame_of(cands: np.ndarray) -> np.ndarray:
+            return starts[cands] + np.round(fraction * (frames[cands] - 1)).astype(np.int64)
+
+        shown = self._shown[0] if self._shown is not None else self._raw_pose(playing, t)[0]
+        return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of)
+
+    def _log(self, t: float, kind: int, choice: Choice, level: float, change: float, target: float) -> None:
+        c = choice.candidate
+        label = "start" if choice.how == "start" else ("segment" if kind == _END else self.settings.switch_at)
+        record = {
+            "t": round(t, 6), "kind": label,
+            "how": choice.how, "music_segment": int(self._segment_of(c, kind)), "candidate": c,
+            "clip": self._clip_name(c), "clip_index": int(self.db.cand_clip[c]),
+            "start_frame": int(self.db.cand_start[c]), "frames": int(self.db.cand_frames[c]),
+            "scale": round(float(self.db.cand_scale[c]), 6),
+            "I_usr": round(level, 6), "dI_usr": round(change, 6),
+            "I_motion": round(float(self.selector.intensity[c]), 6), "target": round(target, 6),
+            "d": round(self._d_target, 6), "cost": round(choice.cost, 6),
+        }
+        self.decisions.append(record)
+        if self.on_decision is not None:
+            self.on_decision(record)
+
+    def _segment_of(self, candidate: int, kind: int) -> int:
+        if kind == _END and self._pending is not None:
+            return self._pending[1].segment
+        return self._playing.segment
+
+    # ================================================================ segments
+    def _begin(self, t: float) -> None:
+        """Start (or restart) at ``t`` with the candidate nearest the current user level."""
+        loop = max(int(math.floor(t / self._period)), 0) if self._period > 0 else 0
+        segment = self._segment_at(t - loop * self._period)
+        choice = self.selector.first(segment, self.user.meter(t))
+        incoming = self._prepare(choice.candidate, segment, loop * self._period)
+        self.selector.remember(choice.candidate)
+        self._aim = float(self.selector.intensity[choice.candidate])
+        if self._shown is None:
+            rotations, root = self._raw_pose(incoming, t)
+            incoming.align = RootAlignment.centred(root)
+            self._playing = incoming
+        else:
+            self._switch(incoming, t)
+        self._log(t, _INSIDE, Choice(choice.candidate, choice.cost, "start"), self.user.meter(t), 0.0,
+                  float(self.selector.intensity[choice.candidate]))
+
+    def _prepare(self, candidate: int, segment: int, offset: float) -> _Playing:
+        """Warp, line and intensity of ``candidate`` played over ``segment`` (shifted by ``offset``)."""
+        start, frames = int(self.db.cand_start[candidate]), int(self.db.cand_frames[candidate])
+        m0, m1 = (float(v) for v in self._segments[segment])
+        lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
+        warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
+                                    self.settings)
+        last = start + frames - 1
+        line = SegmentLine.between(self._rotations[start], self._rotations[last],
+                                   self._roots[start], self._roots[last])
+        return _Playing(candidate, segment, offset, start, frames, warp_t + offset, warp_f, line,
+                        float(self.selector.intensity[candidate]), RootAlignment.identity())
+
+    def _switch(self, incoming: _Playing, t: float) -> None:
+        """Make ``incoming`` the playing segment at ``t``: align its root, blend from the shown pose."""
+        shown_rot, shown_root = self._pose(self._playing, t)
+        raw_rot, raw_root = self._raw_pose(incoming, t)
+        incoming.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
+        aligned_rot, aligned_root = incoming.align.apply(raw_rot, raw_root)
+        incoming.blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root,
+                                       aligned_rot, aligned_root)
+        self._playing = incoming
+
+    def _segment_at(self, local: float) -> int:
+        index = int(np.searchsorted(self._segments[:, 0], local, side="right")) - 1
+        return min(max(index, 0), len(self._segments) - 1)
+
+    # ================================================================ poses
+    def _raw_pose(self, playing: _Playing, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate's displaced pose at ``t``, before root alignment and blending."""
+        f = float(np.interp(t, playing.warp_t, playing.warp_f))
+        i0 = min(int(f), max(playing.frames - 2, 0))
+        a = f - i0
+        base = playing.start + i0
+        if playing.frames < 2:
+            rotations = np.asarray(self._rotations[base], dtype=np.float64)
+            root = np.asarray(self._roots[base], dtype=np.float64)
+        else:
+            rotations = _quat.nlerp(self._rotations[base], self._rotations[base + 1], a)
+            root = (1.0 - a) * self._roots[base].astype(np.float64) + a * self._roots[base + 1]
+        u = f / max(playing.frames - 1, 1)
+        return displace(rotations, root, u, playing.line, self._d)
+
+    def _pose(self, playing: _Playing, t: float) -> tuple[np.ndarray, np.ndarray]:
+        rotations, root = self._raw_pose(playing, t)
+        rotations, root = playing.align.apply(rotations, root)
+        if playing.blend is not None:
+            rotations, root = playing.blend.apply(t, rotations, root)
+        return rotations, root
+
+    def _ramp_d(self, t: float) -> None:
+        dt = t - self._last_t
+        if self.settings.d_ramp_s <= 0.0:
+            self._d = self._d_target
+        elif dt > 0.0:
+            self._d += (self._d_target - self._d) * (1.0 - math.exp(-dt / self.settings.d_ramp_s))
+
+    def _clip_name(self, candidate: int) -> str:
+        index = int(self.db.cand_clip[candidate])
+        return self._clip_names[index] if 0 <= index < len(self._clip_names) else str(index)
+
+
+class ForwardKinematics:
+    """World joint positions from local rotations, one matrix product per depth of the hierarchy.
+
+    Joints are reordered by depth so that each level is one contiguous block; per level, the 4x4
+    transforms of the block are multiplied by those of their parents in one call.
+
+    Parameters
+    ----------
+    parents : np.ndarray [shape=(J,)]
+    offsets : np.ndarray [shape=(J, 3)]
+    """
+
+    def __init__(self, parents: np.ndarray, offsets: np.ndarray):
+        parents = np.asarray(parents, dtype=np.int64)
+        depth = np.zeros(len(parents), dtype=np.int64)
+        for j, p in enumerate(parents):
+            depth[j] = 0 if p < 0 else depth[p] + 1
+        self.order = np.argsort(depth, kind="stable")          # new position -> joint
+        position = np.empty_like(self.order)
+        position[self.order] = np.arange(len(parents))         # joint -> new position
+        sorted_depth = depth[self.order]
+        self.roots = int(np.sum(sorted_depth == 0))
+        self.blocks = []
+        for k in range(1, int(depth.max()) + 1 if len(depth) else 1):
+            lo, hi = np.searchsorted(sorted_depth, [k, k + 1])
+            self.blocks.append((int(lo), int(hi), position[parents[self.order[lo:hi]]]))
+        self._local = np.zeros((len(parents), 4, 4))
+        self._local[:, 3, 3] = 1.0
+        self._local[:, :3, 3] = np.asarray(offsets, dtype=np.float64)[self.order]
+
+    def positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
+        """World positions ``(J, 3)`` of local rotations ``(J, 4)`` with the root at ``root (3,)``."""
+        world = self._local.copy()
+        _quat.to_matrix_into(rotations[self.order], world)
+        world[: self.roots, :3, 3] = root
+        for lo, hi, parent in self.blocks:
+            world[lo:hi] = world[parent] @ world[lo:hi]
+        out = np.empty((len(rotations), 3))
+        out[self.order] = world[:, :3, 3]
+        return out
+
+
+def _check_database(db: SongDatabase) -> None:
+    problems = []
+    if db.num_segments == 0:
+        problems.append("it has no music segments")
+    if db.num_candidates == 0:
+        problems.append("it has no candidate motion segments")
+    if len(db.pool_rotations) == 0:
+        problems.append("its frame pool is empty")
+    if problems:
+        raise DatabaseError(f"{db.path}: cannot dance with this database: {'; '.join(problems)} "
+                            "(rebuild it with dancebox-build db and a larger motion library)")

@@ -1,0 +1,177 @@
+"""The engine's settings: one typed, validated dataclass shared by the config file and live updates.
+
+Every field has bounds; a bad value raises :class:`ConfigError` naming the key, the value and the
+allowed range, and an unknown key suggests the nearest known one (typos never pass silently).
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from ..errors import ConfigError
+
+SWITCH_POINTS = ("bar", "beat", "segment")
+GRAVITY_MODES = ("track", "magnitude", "keep")
+
+
+@dataclass(frozen=True)
+class EngineSettings:
+    """Settings of the dance engine (METHOD.md steps 6-9).
+
+    Attributes
+    ----------
+    alpha : float
+        Eq. 4: how strongly a change of the user's intensity moves the motion's intensity.
+    anchor : float
+        Pull of the target motion intensity towards the user's absolute level, per decision, in
+        [0, 1]. 0 is the paper's pure eq. 4 (a random walk of the motion intensity over a long
+        run); a small pull makes a calm user end up with calm motion however the song started.
+    beta : float
+        Eq. 6: displacement gain, ``d = 1 + beta * dI_usr`` once ``|dI_usr| >= threshold``.
+    threshold : float
+        Eq. 6: smallest change of user intensity (on the [0, 1] scale) that rescales motion.
+    d_min, d_max : float
+        Clamp on the displacement factor d.
+    d_ramp_s : float
+        Time constant (seconds) with which d moves to its new target: continuous, never a step.
+    margin_s : float
+        Selection of the next segment starts this long before the current one ends (paper: 0.5 s).
+    blend_s : float
+        Length of the blend window between two motion segments, seconds.
+    switch_at : str
+        ``"segment"`` (the paper: decisions at music segment ends only), ``"bar"`` or ``"beat"``
+        (also decide at bar / beat boundaries inside long segments).
+    switch_hysteresis : float
+        A switch inside a segment must improve the eq.-4 cost by this much over carrying on.
+    pose_weight : float
+        Weight of the posture/velocity difference (radians per joint, mean) in a switch's cost.
+    transition_weight : float
+        Weight of the database's junction cost when choosing among allowed transitions.
+    recent_penalty : float
+        Cost added to a candidate that replays frames used in the last ``recent_count`` choices.
+    recent_count : int
+        How many past choices count as "recent".
+    shortlist : int
+        Candidates (best by eq. 4) whose posture is compared when choosing freely (fallback, switch).
+    gravity : str
+        ``"track"``: subtract a slowly tracked gravity vector (default: turning the remote is not
+        "moving"); ``"magnitude"``: ``(|a| - 1 g)`` high-passed; ``"keep"``: the paper's raw
+        ``ax^2 + ay^2 + az^2``.
+    gravity_tau_s : float
+        Time constant of the gravity tracker / high-pass, seconds.
+    window_min_s : float
+        Shortest window over which eq. 2 is summed; shorter decision intervals reuse a longer one.
+    range_tau_s : float
+        Memory of the adaptive range (running percentiles with exponential decay), seconds.
+    range_low_pct, range_high_pct : float
+        Percentiles of the user's recent windows that map to intensity 0 and 1.
+    range_min_decades : float
+        Smallest span of the range in decades of energy, so a still remote does not amplify noise.
+    neutral_intensity : float
+        User intensity reported when no sensor is present.
+    max_warp : float
+        Largest local deviation of the time warp from the candidate's own scale (fraction).
+    beat_snap_fraction : float
+        A keyframe is moved onto a beat only when it is nearer than this fraction of a beat period.
+    """
+
+    alpha: float = 1.0
+    anchor: float = 0.2
+    beta: float = 1.0
+    threshold: float = 0.08
+    d_min: float = 0.5
+    d_max: float = 1.6
+    d_ramp_s: float = 0.4
+    margin_s: float = 0.5
+    blend_s: float = 0.35
+    switch_at: str = "bar"
+    switch_hysteresis: float = 0.08
+    pose_weight: float = 0.5
+    transition_weight: float = 0.2
+    recent_penalty: float = 0.6
+    recent_count: int = 6
+    shortlist: int = 24
+    gravity: str = "track"
+    gravity_tau_s: float = 0.8
+    window_min_s: float = 1.0
+    range_tau_s: float = 90.0
+    range_low_pct: float = 10.0
+    range_high_pct: float = 90.0
+    range_min_decades: float = 0.6
+    neutral_intensity: float = 0.5
+    max_warp: float = 0.12
+    beat_snap_fraction: float = 0.3
+
+    def __post_init__(self) -> None:
+        problems = [p for f in fields(self) if (p := _check(f.name, getattr(self, f.name)))]
+        if self.d_min > self.d_max:
+            problems.append(f"d_min ({self.d_min}) must not exceed d_max ({self.d_max})")
+        if self.range_low_pct >= self.range_high_pct:
+            problems.append(f"range_low_pct ({self.range_low_pct}) must be below range_high_pct "
+                            f"({self.range_high_pct})")
+        if problems:
+            raise ConfigError(problems)
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, Any], where: str | None = None) -> "EngineSettings":
+        """Settings from a config section; every unknown key and bad value is reported at once."""
+        unknown = [k for k in values if k not in _BOUNDS]
+        problems = [_unknown_key(k) for k in unknown]
+        known = {k: v for k, v in values.items() if k in _BOUNDS}
+        problems += [p for k, v in known.items() if (p := _check(k, v))]
+        if problems:
+            raise ConfigError(problems, path=where)
+        try:
+            return cls(**known)
+        except ConfigError as exc:
+            raise ConfigError(exc.problems, path=where) from None
+
+    def updated(self, **changes: Any) -> "EngineSettings":
+        """A copy with ``changes`` applied, validated like the config."""
+        unknown = [k for k in changes if k not in _BOUNDS]
+        if unknown:
+            raise ConfigError([_unknown_key(k) for k in unknown])
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+# name -> (type, minimum, maximum) for numbers, (str, choices) for words.
+_BOUNDS: dict[str, tuple] = {
+    "alpha": (float, 0.0, 10.0), "anchor": (float, 0.0, 1.0), "beta": (float, 0.0, 10.0),
+    "threshold": (float, 0.0, 1.0), "d_min": (float, 0.0, 1.0), "d_max": (float, 1.0, 4.0),
+    "d_ramp_s": (float, 0.0, 10.0), "margin_s": (float, 0.05, 5.0), "blend_s": (float, 0.0, 3.0),
+    "switch_at": (str, SWITCH_POINTS), "switch_hysteresis": (float, 0.0, 10.0),
+    "pose_weight": (float, 0.0, 100.0), "transition_weight": (float, 0.0, 100.0),
+    "recent_penalty": (float, 0.0, 100.0), "recent_count": (int, 0, 64), "shortlist": (int, 1, 4096),
+    "gravity": (str, GRAVITY_MODES), "gravity_tau_s": (float, 0.05, 60.0),
+    "window_min_s": (float, 0.1, 30.0), "range_tau_s": (float, 1.0, 36000.0),
+    "range_low_pct": (float, 0.0, 100.0), "range_high_pct": (float, 0.0, 100.0),
+    "range_min_decades": (float, 0.0, 6.0), "neutral_intensity": (float, 0.0, 1.0),
+    "max_warp": (float, 0.0, 0.5), "beat_snap_fraction": (float, 0.0, 0.5),
+}
+
+
+def _check(name: str, value: Any) -> str | None:
+    spec = _BOUNDS[name]
+    if spec[0] is str:
+        if value not in spec[1]:
+            return f"{name}: {value!r} is not one of {', '.join(spec[1])}"
+        return None
+    kind, low, high = spec
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"{name}: expected a number in [{low}, {high}], got {value!r}"
+    if kind is int and value != int(value):
+        return f"{name}: expected a whole number in [{low}, {high}], got {value!r}"
+    if not (low <= value <= high):  # also refuses NaN
+        return f"{name}: {value!r} is outside [{low}, {high}]"
+    return None
+
+
+def _unknown_key(key: str) -> str:
+    near = difflib.get_close_matches(key, list(_BOUNDS), n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    return f"{key}: not an engine setting{hint}"

@@ -1,0 +1,86 @@
+"""Time warp of a chosen motion segment so that its motion keyframes land on the music's beats.
+
+A candidate plays its frames ``0 .. F-1`` over its music segment ``[m0, m1]`` at the database's
+scale. The warp is a piecewise-linear map from music time to source frame through anchors: the two
+ends of the segment (kept, so junctions stay where connectivity was measured) and, for each beat,
+the nearest keyframe when it is close (``beat_snap_fraction`` of a beat period). Anchors are kept
+in order in both times (monotonic) and only while every piece plays within ``max_warp`` of the
+candidate's own rate, so the warp never visibly speeds up or stalls the motion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .settings import EngineSettings
+
+
+def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: np.ndarray,
+               settings: EngineSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Anchors of the music-time -> source-frame map of one candidate.
+
+    Parameters
+    ----------
+    m0, m1 : float
+        Music segment start and end, seconds.
+    frames : int
+        Frames of the candidate (its frame 0 plays at m0, frame F-1 at m1 before warping).
+    keyframes : np.ndarray [shape=(K,)]
+        Keyframes of the candidate, as frame numbers inside it, sorted.
+    beats : np.ndarray [shape=(B,)]
+        Beat times of the whole song, sorted.
+
+    Returns
+    -------
+    (np.ndarray [shape=(A,)], np.ndarray [shape=(A,)])
+        Music times and source frames of the anchors, both strictly increasing (A >= 2).
+    """
+    last = float(max(frames - 1, 1))
+    span = max(m1 - m0, 1e-6)
+    nominal = last / span                                    # frames per music second
+    inside = beats[(beats > m0) & (beats < m1)]
+    if len(keyframes) == 0 or len(inside) == 0 or settings.max_warp == 0.0:
+        return np.array([m0, m1]), np.array([0.0, last])
+    key_times = m0 + np.asarray(keyframes, dtype=np.float64) / nominal
+    nearest = _nearest(key_times, inside)
+    period = _beat_periods(inside, beats)
+    close = np.abs(key_times[nearest] - inside) <= settings.beat_snap_fraction * period
+    low, high = nominal * (1.0 - settings.max_warp), nominal * (1.0 + settings.max_warp)
+    times, frames_out = [m0], [0.0]
+    for beat, key in zip(inside[close].tolist(), np.asarray(keyframes)[nearest[close]].tolist()):
+        dt, df = beat - times[-1], key - frames_out[-1]
+        if dt <= 0.0 or df <= 0.0 or not (low <= df / dt <= high):
+            continue
+        rest_dt, rest_df = m1 - beat, last - key
+        if rest_dt <= 0.0 or rest_df <= 0.0:
+            continue
+        times.append(beat)
+        frames_out.append(float(key))
+    # The last piece must reach the end within the bound too: drop anchors until it does.
+    while len(times) > 1 and not (low <= (last - frames_out[-1]) / (m1 - times[-1]) <= high):
+        times.pop()
+        frames_out.pop()
+    times.append(m1)
+    frames_out.append(last)
+    return np.array(times), np.array(frames_out)
+
+
+def _nearest(values: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Index into ``values`` (sorted) of the element nearest each target."""
+    right = np.clip(np.searchsorted(values, targets), 1, len(values) - 1) if len(values) > 1 else \
+        np.zeros(len(targets), dtype=np.int64)
+    if len(values) == 1:
+        return right
+    left = right - 1
+    return np.where(np.abs(values[left] - targets) <= np.abs(values[right] - targets), left, right)
+
+
+def _beat_periods(inside: np.ndarray, beats: np.ndarray) -> np.ndarray:
+    """Local beat period at each beat (median spacing of the song when a neighbour is missing)."""
+    typical = float(np.median(np.diff(beats))) if len(beats) > 1 else 0.5
+    if len(inside) < 2:
+        return np.full(len(inside), typical)
+    gaps = np.diff(inside)
+    before = np.concatenate([[typical], gaps])
+    after = np.concatenate([gaps, [typical]])
+    return np.minimum(before, after)

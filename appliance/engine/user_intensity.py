@@ -1,0 +1,174 @@
+"""User intensity (METHOD.md eq. 2) from accelerometer samples, on a [0, 1] scale.
+
+Eq. 2 sums ``ax^2 + ay^2 + az^2`` over a segment. Two things make the raw sum unusable as a
+control, and both are decided here:
+
+* **Gravity.** A still remote reads 1 g, so the raw sum is dominated by gravity and changes when the
+  remote is merely turned. The default (``gravity="track"``) subtracts a slowly tracked gravity
+  vector (an exponential average of the reading, time constant ``gravity_tau_s``): what is left is
+  the user's own acceleration. ``"magnitude"`` uses ``|a| - 1 g`` high-passed the same way (immune to
+  turning, blind to rotation-only motion); ``"keep"`` is the paper's raw sum.
+* **Range.** People differ by an order of magnitude in how hard they move. The window energy (a
+  mean, not a sum, so the sample rate does not matter) is taken in decades (log10 g^2) and mapped
+  to [0, 1] between two running percentiles of the user's own recent windows. The percentiles come
+  from a fixed histogram whose weights decay with time constant ``range_tau_s``: memory stays flat
+  and a calm and an energetic person both span the whole control. A prior range seeds the histogram
+  so that the first seconds already make sense.
+
+Without a sensor (or when no sample arrived for a while) the intensity is ``neutral_intensity``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from .settings import EngineSettings
+
+_BIN_LOW, _BIN_HIGH, _BINS = -5.0, 1.5, 130          # log10 of g^2: still noise .. hard shaking
+_PRIOR_LOW, _PRIOR_HIGH, _PRIOR_WEIGHT_S = -2.5, -0.3, 8.0
+_METER_TAU_S = 0.25
+_SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
+_HISTORY_S = 40.0
+
+
+class UserIntensity:
+    """Turns a stream of samples into per-window and instantaneous intensities in [0, 1].
+
+    Parameters
+    ----------
+    settings : EngineSettings
+    """
+
+    def __init__(self, settings: EngineSettings):
+        self.settings = settings
+        self.present = True
+        self._gravity: np.ndarray | None = None
+        self._magnitude_mean = 1.0
+        self._last_sample_t: float | None = None
+        self._meter = None                           # short exponential average of energy
+        self._history: deque[tuple[float, float]] = deque(maxlen=int(_HISTORY_S * 1000))
+        self._hist = np.zeros(_BINS)
+        self._centers = np.linspace(_BIN_LOW, _BIN_HIGH, _BINS)
+        self._seed_prior()
+
+    # ------------------------------------------------------------------ input
+    def push(self, samples: np.ndarray) -> None:
+        """Consume samples ``(N, 4)``: t (song seconds), ax, ay, az in g, in time order."""
+        samples = np.asarray(samples, dtype=np.float64).reshape(-1, 4)
+        samples = samples[np.all(np.isfinite(samples), axis=1)]
+        if len(samples) == 0:
+            return
+        energies = self._energies(samples)
+        for t, e in zip(samples[:, 0].tolist(), energies.tolist()):
+            self._history.append((t, e))
+            self._update_meter(t, e)
+            self._last_sample_t = t
+
+    def _energies(self, samples: np.ndarray) -> np.ndarray:
+        """Per-sample energy ``(N,)`` in g^2 after the gravity choice (sequential trackers)."""
+        mode, tau = self.settings.gravity, self.settings.gravity_tau_s
+        accel = samples[:, 1:]
+        if mode == "keep":
+            return np.einsum("ij,ij->i", accel, accel)
+        out = np.empty(len(samples))
+        last_t = self._last_sample_t
+        for i, (t, a) in enumerate(zip(samples[:, 0], accel)):
+            k = 1.0 if last_t is None else 1.0 - math.exp(-max(t - last_t, 0.0) / tau)
+            last_t = t
+            if mode == "track":
+                if self._gravity is None:
+                    self._gravity = a.copy()
+                self._gravity += k * (a - self._gravity)
+                dyn = a - self._gravity
+                out[i] = float(dyn @ dyn)
+            else:
+                magnitude = math.sqrt(float(a @ a))
+                self._magnitude_mean += k * (magnitude - self._magnitude_mean)
+                out[i] = (magnitude - self._magnitude_mean) ** 2
+        return out
+
+    def _update_meter(self, t: float, e: float) -> None:
+        if self._meter is None:
+            self._meter = (t, e)
+            return
+        last_t, value = self._meter
+        k = 1.0 - math.exp(-max(t - last_t, 0.0) / _METER_TAU_S)
+        self._meter = (t, value + k * (e - value))
+
+    # ------------------------------------------------------------------ output
+    def window(self, t_end: float, length: float) -> float | None:
+        """Eq. 2 over ``[t_end - length, t_end)`` as a mean energy (g^2); None when no samples."""
+        length = max(length, self.settings.window_min_s)
+        start = t_end - length
+        total, count = 0.0, 0
+        for t, e in reversed(self._history):
+            if t >= t_end:
+                continue
+            if t < start:
+                break
+            total += e
+            count += 1
+        return total / count if count else None
+
+    def window_intensity(self, t_end: float, length: float) -> float:
+        """Window energy mapped to [0, 1] (neutral without a sensor); updates the adaptive range."""
+        if not self.sensing(t_end):
+            return self.settings.neutral_intensity
+        energy = self.window(t_end, length)
+        if energy is None:
+            return self.settings.neutral_intensity
+        level = _decades(energy)
+        self._learn(level, max(length, self.settings.window_min_s))
+        return self.normalize(level)
+
+    def meter(self, t: float) -> float:
+        """Instantaneous intensity in [0, 1] for a display meter (no learning)."""
+        if not self.sensing(t) or self._meter is None:
+            return self.settings.neutral_intensity
+        return self.normalize(_decades(self._meter[1]))
+
+    def sensing(self, t: float) -> bool:
+        """True while a sensor is present and sent something in the last couple of seconds."""
+        return (self.present and self._last_sample_t is not None
+                and t - self._last_sample_t <= _SILENCE_S)
+
+    def normalize(self, level: float) -> float:
+        """Map a level in decades of g^2 to [0, 1] with the current adaptive range."""
+        low, high = self.range()
+        return float(min(1.0, max(0.0, (level - low) / (high - low))))
+
+    def range(self) -> tuple[float, float]:
+        """Current (low, high) of the adaptive range in decades of g^2."""
+        cumulative = np.cumsum(self._hist)
+        total = cumulative[-1]
+        low = float(np.interp(self.settings.range_low_pct / 100.0 * total, cumulative, self._centers))
+        high = float(np.interp(self.settings.range_high_pct / 100.0 * total, cumulative, self._centers))
+        span = max(high - low, self.settings.range_min_decades, 1e-3)
+        middle = 0.5 * (low + high)
+        return middle - 0.5 * span, middle + 0.5 * span
+
+    # ------------------------------------------------------------------ state
+    def restart(self) -> None:
+        """The song jumped back: forget the timeline, keep what was learnt about the user."""
+        self._history.clear()
+        self._last_sample_t = None
+        self._meter = None
+
+    def update_settings(self, settings: EngineSettings) -> None:
+        self.settings = settings
+
+    def _learn(self, level: float, seconds: float) -> None:
+        self._hist *= math.exp(-seconds / self.settings.range_tau_s)
+        index = int(np.clip(np.searchsorted(self._centers, level), 0, _BINS - 1))
+        self._hist[index] += seconds
+
+    def _seed_prior(self) -> None:
+        inside = (self._centers >= _PRIOR_LOW) & (self._centers <= _PRIOR_HIGH)
+        self._hist[inside] = _PRIOR_WEIGHT_S / inside.sum()
+
+
+def _decades(energy: float) -> float:
+    return math.log10(max(energy, 10.0 ** _BIN_LOW))

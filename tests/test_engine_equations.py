@@ -1,0 +1,262 @@
+"""The engine's equations on small known inputs: eq. 2, eq. 4, eqs. 5-6, the warp, the blend, FK."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.database import SongDatabase
+from appliance.engine import EngineSettings, ForwardKinematics, UserIntensity
+from appliance.engine import _quat
+from appliance.engine.blending import Blend, RootAlignment
+from appliance.engine.displacement import SegmentLine, displace, target_d
+from appliance.engine.selection import Selector, rank_intensity
+from appliance.engine.timewarp import build_warp
+from appliance.errors import ConfigError
+from appliance.motion import load_bvh
+from appliance.motion import quaternions as quat
+from engine_fixtures import synthetic_database
+
+
+@pytest.fixture(scope="module")
+def synthetic_db(tmp_path_factory) -> SongDatabase:
+    return SongDatabase.load(synthetic_database(tmp_path_factory.mktemp("db") / "syn.dbx"))
+
+
+def random_rotations(rng, shape) -> np.ndarray:
+    return quat.qnormalize(rng.normal(size=shape + (4,)))
+
+
+# ------------------------------------------------------------------------------ eq. 4
+def test_eq4_picks_the_candidate_whose_change_follows_the_user(synthetic_db):
+    settings = EngineSettings(anchor=0.0, transition_weight=0.0, recent_penalty=0.0)
+    selector = Selector(synthetic_db, settings, seed=0)
+    current = int(synthetic_db.segment_candidates(0)[0])
+    targets, _, _ = synthetic_db.transitions(current)
+    chosen = set()
+    for user_change in (-0.4, 0.0, 0.3, 0.8):
+        aim = selector.target(selector.intensity[current], user_change, user_level=0.5)
+        choice = selector.at_boundary(current, 1, aim, None, None)
+        # Brute force eq. 4 over the allowed candidates (the aim is clipped to the [0, 1] scale).
+        cost = np.abs((selector.intensity[targets] - selector.intensity[current]) - settings.alpha * user_change)
+        if 0.0 < selector.intensity[current] + user_change < 1.0:
+            assert choice.candidate in targets[cost <= cost.min() + 1e-12], user_change
+        assert choice.candidate in targets
+        assert choice.how == "transition"
+        chosen.add(choice.candidate)
+    assert len(chosen) >= 3   # different changes of the user pick different candidates
+
+
+def test_eq4_target_and_anchor():
+    settings = EngineSettings(alpha=2.0, anchor=0.0)
+    assert Selector.target.__get__(_FakeSelector(settings))(0.3, 0.1, 0.9) == pytest.approx(0.5)
+    pulled = Selector.target.__get__(_FakeSelector(EngineSettings(alpha=1.0, anchor=0.5)))(0.2, 0.0, 1.0)
+    assert pulled == pytest.approx(0.6)
+
+
+class _FakeSelector:
+    def __init__(self, settings):
+        self.settings = settings
+
+
+def test_rank_intensity_spreads_over_unit_interval():
+    ranks = rank_intensity(np.array([5.0, 1.0, 3.0, 3.0, 10.0]))
+    assert ranks.min() == 0.0 and ranks.max() == 1.0
+    assert ranks[2] == ranks[3]
+    assert ranks[1] < ranks[2] < ranks[0] < ranks[4]
+
+
+# ------------------------------------------------------------------------------ eqs. 5-6
+def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
+    rng = np.random.default_rng(1)
+    frames = quat.make_continuous(random_rotations(rng, (11, 6)))
+    root = rng.normal(size=(11, 3))
+    line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
+    u = np.linspace(0, 1, 11)
+    same, same_root = displace(frames, root, u, line, 1.0)
+    np.testing.assert_array_equal(same, frames)
+    np.testing.assert_array_equal(same_root, root)
+    flat, flat_root = displace(frames, root, u, line, 0.0)
+    expected = quat.slerp(np.broadcast_to(frames[0], frames.shape), np.broadcast_to(frames[-1], frames.shape), u[:, None])
+    assert np.allclose(np.abs(np.sum(flat * expected, axis=-1)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(flat_root, root[0] + u[:, None] * (root[-1] - root[0]), atol=1e-12)
+
+
+def test_eq6_keeps_the_segment_ends_and_scales_the_deviation():
+    rng = np.random.default_rng(2)
+    frames = quat.make_continuous(random_rotations(rng, (9, 4)))
+    line = SegmentLine.between(frames[0], frames[-1], np.zeros(3), np.zeros(3))
+    u = np.linspace(0, 1, 9)
+    big, _ = displace(frames, np.zeros((9, 3)), u, line, 1.5)
+    for k in (0, -1):
+        assert np.allclose(np.abs(np.sum(big[k] * frames[k], axis=-1)), 1.0, atol=1e-9)
+    along, _ = line.at(u)
+    angle_before = quat.qangle(quat.qmul(quat.qconj(along), frames))
+    angle_after = quat.qangle(quat.qmul(quat.qconj(along), big))
+    small = angle_before < 2.0  # away from the pi wrap the deviation angle scales exactly
+    np.testing.assert_allclose(angle_after[small], np.minimum(1.5 * angle_before[small], np.pi), atol=1e-9)
+
+
+def test_fast_single_pose_path_matches_the_batch_path():
+    rng = np.random.default_rng(3)
+    frames = quat.make_continuous(random_rotations(rng, (5, 7)))
+    root = rng.normal(size=(5, 3))
+    line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
+    batch, batch_root = displace(frames, root, np.linspace(0, 1, 5), line, 0.6)
+    one, one_root = displace(frames[2], root[2], 0.5, line, 0.6)
+    assert np.allclose(np.abs(np.sum(one * batch[2], axis=-1)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(one_root, batch_root[2], atol=1e-12)
+
+
+def test_eq6_factor_threshold_gain_and_clamp():
+    s = EngineSettings(beta=2.0, threshold=0.1, d_min=0.5, d_max=1.5)
+    assert target_d(0.05, s) == 1.0
+    assert target_d(-0.05, s) == 1.0
+    assert target_d(0.2, s) == pytest.approx(1.4)
+    assert target_d(-0.2, s) == pytest.approx(0.6)   # a clear drop calms the motion
+    assert target_d(0.9, s) == 1.5 and target_d(-0.9, s) == 0.5
+
+
+def test_fast_quaternions_match_the_general_ones():
+    rng = np.random.default_rng(4)
+    a, b = random_rotations(rng, (8,)), random_rotations(rng, (8,))
+    np.testing.assert_allclose(_quat.qmul(a, b), quat.qmul(a, b), atol=1e-12)
+    v = rng.normal(size=(8, 3))
+    np.testing.assert_allclose(_quat.qexp(v), quat.qexp(v), atol=1e-12)
+    np.testing.assert_allclose(_quat.qlog(a), quat.qlog(a), atol=1e-12)
+    near = quat.qnormalize(a + 0.01 * rng.normal(size=a.shape))
+    mid = _quat.nlerp(a, near, 0.5)
+    assert np.all(quat.qangle(quat.qmul(quat.qconj(mid), quat.slerp(a, near, 0.5))) < 1e-4)
+
+
+# ------------------------------------------------------------------------------ time warp
+def test_warp_moves_keyframes_onto_nearby_beats_within_the_rate_bound():
+    settings = EngineSettings(max_warp=0.12, beat_snap_fraction=0.3)
+    fps, m0, m1 = 60.0, 10.0, 14.0
+    frames = int((m1 - m0) * fps) + 1
+    beats = np.arange(8.0, 16.0, 0.5)
+    # Keyframes 3 frames (50 ms) after each beat.
+    keyframes = np.array([int(round((b - m0) * fps)) + 3 for b in beats if m0 < b < m1 - 0.1])
+    times, src = build_warp(m0, m1, frames, keyframes, beats, settings)
+    assert times[0] == m0 and times[-1] == m1 and src[0] == 0 and src[-1] == frames - 1
+    assert np.all(np.diff(times) > 0) and np.all(np.diff(src) > 0)
+    rates = np.diff(src) / np.diff(times) / ((frames - 1) / (m1 - m0))
+    assert np.all(np.abs(rates - 1.0) <= 0.12 + 1e-9)
+    landed = np.interp(keyframes, src, times)
+    on_beat = np.min(np.abs(landed[:, None] - beats[None, :]), axis=1)
+    assert np.median(on_beat) < 0.005          # keyframes now sit on the beats
+    before = np.min(np.abs((m0 + keyframes / fps)[:, None] - beats[None, :]), axis=1)
+    assert np.median(before) == pytest.approx(0.05, abs=1e-6)
+
+
+def test_warp_leaves_far_keyframes_alone_and_never_exceeds_the_bound():
+    settings = EngineSettings(max_warp=0.05)
+    beats = np.arange(0.0, 4.0, 0.5)
+    keyframes = np.array([15, 40, 47, 120, 180])   # irregular, some impossible to reach
+    times, src = build_warp(0.0, 4.0, 241, keyframes, beats, settings)
+    rates = np.diff(src) / np.diff(times) / 60.0
+    assert np.all(np.abs(rates - 1.0) <= 0.05 + 1e-9)
+    assert np.all(np.diff(times) > 0) and np.all(np.diff(src) > 0)
+    no_keys = build_warp(0.0, 4.0, 241, np.array([], dtype=int), beats, settings)
+    np.testing.assert_array_equal(no_keys[1], [0.0, 240.0])
+
+
+# ------------------------------------------------------------------------------ blending
+def test_blend_starts_at_the_shown_pose_and_ends_at_the_incoming():
+    rng = np.random.default_rng(5)
+    shown, incoming = random_rotations(rng, (6,)), random_rotations(rng, (6,))
+    blend = Blend.between(2.0, 0.4, shown, np.ones(3), incoming, np.zeros(3))
+    at_start, root_start = blend.apply(2.0, incoming, np.zeros(3))
+    assert np.allclose(np.abs(np.sum(at_start * shown, axis=-1)), 1.0, atol=1e-9)
+    np.testing.assert_allclose(root_start, np.ones(3))
+    after, root_after = blend.apply(2.5, incoming, np.zeros(3))
+    np.testing.assert_array_equal(after, incoming)
+    weights = [blend.weight(t) for t in np.linspace(2.0, 2.4, 21)]
+    assert weights[0] == 1.0 and weights[-1] == 0.0 and np.all(np.diff(weights) <= 0)
+
+
+def test_root_alignment_carries_heading_and_floor_position_on():
+    yaw = quat.yaw_quaternion(np.array(0.8))
+    incoming_rot = quat.qmul(quat.yaw_quaternion(np.array(-1.1)), quat.from_axis_angle(np.array([1.0, 0, 0]), np.array(0.2)))
+    align = RootAlignment.matching(yaw, np.array([3.0, 0.9, -2.0]), incoming_rot, np.array([-5.0, 1.0, 7.0]))
+    rotations = np.tile(incoming_rot, (2, 1))
+    turned, root = align.apply(rotations, np.array([-5.0, 1.0, 7.0]))
+    assert quat.yaw_of(turned[0]) == pytest.approx(0.8, abs=1e-9)
+    np.testing.assert_allclose(root, [3.0, 1.0, -2.0], atol=1e-9)   # height kept, floor matched
+    np.testing.assert_array_equal(turned[1], rotations[1])
+
+
+# ------------------------------------------------------------------------------ eq. 2
+def _take(rng, seconds, rate, sigma, t0=0.0, gravity=(0.0, 1.0, 0.0)):
+    t = t0 + np.arange(int(seconds * rate)) / rate
+    accel = np.asarray(gravity) + rng.normal(0.0, sigma, (len(t), 3))
+    return np.column_stack([t, accel])
+
+
+def test_user_intensity_orders_calm_and_energetic_and_ignores_gravity_direction():
+    rng = np.random.default_rng(6)
+    ui = UserIntensity(EngineSettings())
+    ui.push(_take(rng, 10, 100, 0.03, gravity=(0.0, 0.0, 1.0)))   # still, lying flat
+    calm = ui.window_intensity(10.0, 2.0)
+    ui.push(_take(rng, 10, 100, 0.8, t0=10.0))
+    energetic = ui.window_intensity(20.0, 2.0)
+    assert energetic > calm + 0.5
+    # A remote turned slowly by 90 degrees without shaking stays calm (gravity is tracked).
+    t = 20.0 + np.arange(1000) / 100
+    angle = np.linspace(0, np.pi / 2, len(t))
+    turn = np.column_stack([t, np.sin(angle), np.cos(angle), np.zeros(len(t))])
+    ui.push(turn + np.column_stack([np.zeros(len(t)), rng.normal(0, 0.03, (len(t), 3))]))
+    assert ui.window_intensity(30.0, 2.0) < 0.35 < energetic - 0.4
+
+
+def test_adaptive_range_lets_a_gentle_and_a_vigorous_user_span_the_control():
+    spans = []
+    for scale in (0.1, 1.0):
+        rng = np.random.default_rng(7)
+        ui = UserIntensity(EngineSettings(range_tau_s=60.0))
+        levels, t = [], 0.0
+        for cycle in range(6):
+            for sigma in (0.1 * scale, 1.0 * scale):
+                ui.push(_take(rng, 4, 100, sigma, t0=t))
+                t += 4
+                levels.append(ui.window_intensity(t, 2.0))
+        spans.append((min(levels[-4:]), max(levels[-4:])))
+    for low, high in spans:
+        assert low < 0.25 and high > 0.75
+
+
+def test_user_intensity_is_neutral_without_sensor_or_samples():
+    s = EngineSettings(neutral_intensity=0.4)
+    ui = UserIntensity(s)
+    assert ui.window_intensity(5.0, 2.0) == 0.4
+    ui.push(_take(np.random.default_rng(0), 5, 100, 1.0))
+    ui.present = False
+    assert ui.window_intensity(5.0, 2.0) == 0.4 and ui.meter(5.0) == 0.4
+    ui.present = True
+    assert ui.window_intensity(5.0, 2.0) != 0.4
+    assert ui.window_intensity(60.0, 2.0) == 0.4      # the remote went silent
+
+
+# ------------------------------------------------------------------------------ settings
+def test_settings_refuse_bad_values_naming_key_and_range():
+    with pytest.raises(ConfigError, match=r"margin_s: -1 is outside \[0.05, 5.0\]"):
+        EngineSettings(margin_s=-1)
+    with pytest.raises(ConfigError, match="switch_at: 'bars' is not one of bar, beat, segment"):
+        EngineSettings(switch_at="bars")
+    with pytest.raises(ConfigError, match="did you mean 'alpha'"):
+        EngineSettings.from_mapping({"alpah": 1.0})
+    with pytest.raises(ConfigError) as caught:
+        EngineSettings.from_mapping({"beta": float("nan"), "recent_count": 2.5, "gravity": "off"}, where="dancebox.toml")
+    assert len(caught.value.problems) == 3 and "dancebox.toml" in str(caught.value)
+    assert EngineSettings().updated(alpha=2.0).alpha == 2.0
+
+
+# ------------------------------------------------------------------------------ kinematics
+def test_forward_kinematics_matches_the_motion_core(salsa_bvh, modern_bvh):
+    for path in (salsa_bvh, modern_bvh):
+        motion = load_bvh(path).slice(100, 104)
+        fk = ForwardKinematics(motion.parents, motion.offsets)
+        expected = motion.world_positions()
+        for f in range(motion.num_frames):
+            got = fk.positions(motion.rotations[f], motion.root_translation[f])
+            np.testing.assert_allclose(got, expected[f], atol=1e-6 * np.abs(expected).max())
