@@ -34,7 +34,7 @@ from appliance.motion import quaternions as quat
 
 from .candidates import CandidateSettings, Candidates, MotionStream, find_candidates
 from .connectivity import ConnectivitySettings, Transitions, connect, junction_features
-from .motion_analysis import AnalysedClip, MotionSettings, is_dance_joint
+from .motion_analysis import AnalysedClip, MotionSettings, joint_weights
 
 BUILDER_VERSION = 1
 
@@ -155,7 +155,7 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     reference = clips[0].motion
     height = figure_height(reference)
     root_scale = np.array([height / figure_height(c.motion) for c in clips])
-    dance = np.array([is_dance_joint(n) for n in reference.joint_names])
+    dance = joint_weights(reference) > 0  # eq. 1's joints; closed under parents, so FK needs no others
     ends, starts = _junctions(candidates, clips, reference, root_scale, dance, height, settings.connectivity)
     transitions = connect(ends, starts, settings.connectivity)
     timings["connectivity"] = time.perf_counter() - clock
@@ -216,9 +216,13 @@ def _junctions(candidates: Candidates, clips: list[AnalysedClip], reference: Mot
         rows = clip == c
         rotations[rows] = clips[c].motion.rotations[which[rows]]
         root[rows] = clips[c].motion.root_translation[which[rows]] * root_scale[c]
-    flat_rot = rotations.reshape(-1, reference.num_joints, 4)
-    positions = forward_kinematics(flat_rot, root.reshape(-1, 3), reference.offsets, reference.parents)
-    positions = positions.reshape(which.shape + (reference.num_joints, 3))[:, :, dance]
+    kept = np.flatnonzero(dance)
+    remap = np.full(reference.num_joints, -1)
+    remap[kept] = np.arange(len(kept))
+    flat_rot = rotations[:, :, kept].reshape(-1, len(kept), 4)
+    positions = forward_kinematics(flat_rot, root.reshape(-1, 3), reference.offsets[kept],
+                                   np.where(reference.parents[kept] >= 0, remap[reference.parents[kept]], -1))
+    positions = positions.reshape(which.shape + (len(kept), 3))
     scale = candidates.scale
     fps = clips[0].analysis.fps
     end_features = junction_features(positions[:, 1], positions[:, 0], rotations[:, 1, 0], fps, scale, height,

@@ -116,9 +116,10 @@ def junction_features(positions: np.ndarray, previous: np.ndarray, root_rotation
 
 def pairwise_costs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distances ``(len(a), len(b))`` between feature rows, via one matrix product."""
-    a64, b64 = a.astype(np.float64), b.astype(np.float64)
-    squared = (np.einsum("ij,ij->i", a64, a64)[:, None] + np.einsum("ij,ij->i", b64, b64)[None, :]
-               - 2.0 * (a64 @ b64.T))
+    # float32 product: features are O(1) and costs of interest O(0.01-0.1), far above its rounding.
+    a32, b32 = np.asarray(a, dtype=np.float32), np.asarray(b, dtype=np.float32)
+    squared = (np.einsum("ij,ij->i", a32, a32)[:, None] + np.einsum("ij,ij->i", b32, b32)[None, :]
+               - 2.0 * (a32 @ b32.T))
     return np.sqrt(np.maximum(squared, 0.0))
 
 

@@ -51,7 +51,7 @@ from appliance.errors import AnalysisError, BvhError
 from appliance.motion import Motion, load_bvh, skeleton_family, to_y_up
 from appliance.motion.skeleton import split_side
 
-ANALYSIS_VERSION = 1  # bump when the computation changes, so old cache entries are not reused
+ANALYSIS_VERSION = 2  # bump when the computation changes, so old cache entries are not reused
 
 # Joint parts (after the side is split off) that carry no dance: fingers, toe digits, rig helpers,
 # face. Matched against the lower-case part name from `split_side`.
@@ -76,6 +76,9 @@ class MotionSettings:
         Minimum depth of a keyframe minimum, as a fraction of the clip's median W.
     rhythm_sigma : float
         Width of each keyframe impulse in the rhythm feature, seconds.
+    max_joint_speed : float
+        Joint speeds are capped at this many rad/s (25: four turns a second) before the sum, so a
+        capture glitch (a joint flipping in one frame) does not drown the dance.
     """
 
     fps: float = 30.0
@@ -83,6 +86,7 @@ class MotionSettings:
     min_keyframe_spacing: float = 0.2
     min_prominence: float = 0.1
     rhythm_sigma: float = 0.05
+    max_joint_speed: float = 25.0
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -226,7 +230,7 @@ def _reach(motion: Motion) -> np.ndarray:
     return reach
 
 
-def weight_effort(motion: Motion, weights: np.ndarray | None = None) -> np.ndarray:
+def weight_effort(motion: Motion, weights: np.ndarray | None = None, max_joint_speed: float = np.inf) -> np.ndarray:
     """W(f) of eq. 1, rad/s.
 
     Parameters
@@ -235,6 +239,8 @@ def weight_effort(motion: Motion, weights: np.ndarray | None = None) -> np.ndarr
         Any frame rate; speeds are per second.
     weights : np.ndarray [shape=(J,)], optional
         alpha_i; :func:`joint_weights` by default.
+    max_joint_speed : float
+        Cap on each joint's speed, rad/s.
 
     Returns
     -------
@@ -242,7 +248,7 @@ def weight_effort(motion: Motion, weights: np.ndarray | None = None) -> np.ndarr
     """
     if weights is None:
         weights = joint_weights(motion)
-    return motion.angular_speed() @ weights
+    return np.minimum(motion.angular_speed(), max_joint_speed) @ weights
 
 
 def gaussian_smooth(values: np.ndarray, sigma_frames: float) -> np.ndarray:
@@ -325,7 +331,7 @@ def analyse_motion(motion: Motion, settings: MotionSettings = MotionSettings()) 
                             "to measure movement")
     motion = motion.resampled(settings.fps)
     weights = joint_weights(motion)
-    effort = weight_effort(motion, weights)
+    effort = weight_effort(motion, weights, settings.max_joint_speed)
     smoothed = gaussian_smooth(effort, settings.smoothing_sigma * settings.fps)
     keyframes = find_keyframes(smoothed, settings.fps, settings)
     return MotionAnalysis(
