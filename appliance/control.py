@@ -131,6 +131,10 @@ class ControlServer:
 
     def close(self) -> None:
         self._stop.set()
+        try:
+            self._socket.shutdown(socket.SHUT_RDWR)  # wakes accept() at once on Linux
+        except OSError:
+            pass
         if self._thread.is_alive():
             self._thread.join(2.0)
         self._socket.close()

@@ -251,6 +251,7 @@ class Daemon:
         self._load_songs()
         self._open_outputs()
         self._open_sensors()
+        self._publish_status()
         self.notifier.ready(self.status_line())
         log.info("ready: %s", self.status_line())
 
