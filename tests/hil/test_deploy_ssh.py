@@ -250,12 +250,17 @@ def daemon(songs, tmp_path):
     proc = subprocess.Popen([str(BOX_DANCEBOX), "run", "--config", str(config)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        while b"READY=1" not in notify.recv(4096):  # waits on the daemon's own notification
-            pass
+        try:
+            while b"READY=1" not in notify.recv(4096):  # waits on the daemon's own notification
+                pass
+        except TimeoutError:
+            proc.kill()
+            pytest.fail("the daemon sent no READY=1 within 20 s: " + proc.communicate()[1].decode()[-2000:])
         yield str(socket_path)
     finally:
-        proc.terminate()
-        _, err = proc.communicate(timeout=10)
+        if proc.poll() is None:
+            proc.terminate()
+            proc.communicate(timeout=10)
         notify.close()
         shutil.rmtree(run_dir, ignore_errors=True)
 
@@ -273,7 +278,8 @@ def test_activate_points_current_and_tells_the_daemon(box, songs, tmp_path, remo
                             activate=True, socket=daemon, say=lambda m: None)
         assert result.activated
         status = dep.box_status(box.target(), remote_dancebox, daemon)
-        assert "new" in json.dumps(status)
+        # The running daemon switched: it plays the new database, not the old one.
+        assert status["database"] == str(songs / "new.dbx") and status["halted"] is None
     # The daemon (now or when it starts) plays current.dbx: the new database, complete.
     assert (songs / "new.dbx").read_bytes() == db.read_bytes()
     assert os.readlink(songs / dep.CURRENT_LINK) == "new.dbx"
@@ -285,7 +291,8 @@ def test_status_shows_the_daemon_or_says_it_is_not_there(box, remote_dancebox, d
             dep.box_status(box.target(), remote_dancebox, str(box.root / "no-daemon.sock"))
         assert "did not answer" in str(err.value) and "systemctl status dancebox" in str(err.value)
     else:
-        assert dep.box_status(box.target(), remote_dancebox, daemon)["ok"] is True
+        status = dep.box_status(box.target(), remote_dancebox, daemon)
+        assert status["ok"] is True and os.path.basename(status["database"]) == "current.dbx"
 
 
 PROXY = r"""
