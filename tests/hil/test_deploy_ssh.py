@@ -247,20 +247,22 @@ def daemon(songs, tmp_path):
     notify.bind(str(run_dir / "notify.sock"))
     notify.settimeout(20)
     env = dict(os.environ, NOTIFY_SOCKET=str(run_dir / "notify.sock"))
+    log = tmp_path / "daemon.log"  # a file, not a pipe: a chatty daemon never blocks on it
     proc = subprocess.Popen([str(BOX_DANCEBOX), "run", "--config", str(config)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=open(log, "wb"))
     try:
         try:
             while b"READY=1" not in notify.recv(4096):  # waits on the daemon's own notification
                 pass
         except TimeoutError:
             proc.kill()
-            pytest.fail("the daemon sent no READY=1 within 20 s: " + proc.communicate()[1].decode()[-2000:])
+            proc.wait()
+            pytest.fail("the daemon sent no READY=1 within 20 s: " + log.read_text()[-2000:])
         yield str(socket_path)
     finally:
         if proc.poll() is None:
             proc.terminate()
-            proc.communicate(timeout=10)
+            proc.wait(timeout=10)
         notify.close()
         shutil.rmtree(run_dir, ignore_errors=True)
 
