@@ -12,7 +12,7 @@ export DANCEBOX_DATA := $(abspath $(DATA))
 # deployment and its loopback tests; SDL2 for the HDMI (kmsdrm) and window backends.
 DEBIAN_PACKAGES := libsystemd-dev pkg-config ffmpeg openssh-server openssh-client \
 	libportaudio2 libegl1 libegl-mesa0 libgles2 libgl1-mesa-dri libgbm1 libsdl2-2.0-0 \
-	libsndfile1 systemd
+	libsndfile1 systemd shellcheck
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: setup debian venv test demo bench clean

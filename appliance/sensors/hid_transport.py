@@ -22,7 +22,8 @@ No Wii Remote is connected. To pair one (once; afterwards pressing any button re
   3. bluetoothctl pair <address of 'Nintendo RVL-CNT-01'>; bluetoothctl trust <address>;
      bluetoothctl connect <address>   (within the ~20 s the LEDs blink)
   4. a /dev/hidrawN node appears; the user running dancebox needs read/write on it
-     (the udev rule in deploy/ grants it to the 'input' group).
+     (the udev rule in deploy/ gives it to the 'dancebox' group, mode 0660, and names it
+     /dev/dancebox-wiimote).
 If the kernel's hid-wiimote driver is loaded it also drives the remote; see docs/sensors.md."""
 
 
