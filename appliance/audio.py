@@ -134,16 +134,21 @@ def find_song_file(database_path: str, song_header: dict, configured: str = "") 
     """
     if configured:
         return configured
-    folder = os.path.dirname(os.path.abspath(database_path))
-    stem = os.path.splitext(os.path.basename(database_path))[0]
+    # The database may be a symlink (deploy's current.dbx): look beside it and beside its target.
+    places = dict.fromkeys(os.path.dirname(p) for p in (os.path.abspath(database_path),
+                                                        os.path.realpath(database_path)))
+    stems = (os.path.splitext(os.path.basename(p))[0] for p in (database_path, os.path.realpath(database_path)))
     name = str(song_header.get("name") or "")
+    bases = [b for b in dict.fromkeys((name, os.path.splitext(name)[0], *stems)) if b]
     tried = []
-    for base in dict.fromkeys(b for b in (name, os.path.splitext(name)[0], stem) if b):
-        for candidate in [base] + [base + ext for ext in AUDIO_EXTENSIONS]:
-            full = os.path.join(folder, candidate)
-            tried.append(candidate)
-            if os.path.isfile(full) and candidate.lower().endswith(AUDIO_EXTENSIONS):
-                return full
+    for folder in places:
+        for base in bases:
+            for candidate in [base] + [base + ext for ext in AUDIO_EXTENSIONS]:
+                full = os.path.join(folder, candidate)
+                tried.append(candidate)
+                if os.path.isfile(full) and candidate.lower().endswith(AUDIO_EXTENSIONS):
+                    return full
+    folder = " and ".join(places)
     raise AudioError(f"no song file for {database_path}: looked in {folder} for "
                      f"{', '.join(dict.fromkeys(tried))}; set [song] song_file")
 

@@ -9,7 +9,7 @@ run time (``dancebox ctl set KEY VALUE``) go through the same schema.
 Example::
 
     [song]
-    database = "/var/lib/dancebox/song.dbx"
+    database = "/var/lib/dancebox/songs/current.dbx"
     loop = true
 
     [engine]
@@ -174,7 +174,7 @@ class Option:
 O = Option
 SCHEMA: dict[str, dict[str, Option]] = {
     "song": {
-        "database": O(Path(), "/var/lib/dancebox/song.dbx", "the song database (.dbx) to dance to"),
+        "database": O(Path(), "/var/lib/dancebox/songs/current.dbx", "the song database (.dbx) to dance to"),
         "song_file": O(Path(), "", "the song's audio; empty: found beside the database by name"),
         "playlist": O(List(Path()), [], "databases to play in order (overrides database when set)"),
         "loop": O(Boolean(), True, "start the song (or playlist) again when it ends"),
