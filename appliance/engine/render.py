@@ -1,0 +1,227 @@
+"""``dancebox render``: the engine on a virtual clock, as fast as it goes, to BVH (and MP4).
+
+The same :class:`DanceEngine` as ``dancebox run``; only the clock differs. The sensor stream is a
+recorded take (``replay://take.jsonl``) decoded up front and fed to the engine in song time, so a
+render of one take is reproducible to the bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError, DanceboxError
+
+_STATUS_EVERY_S = 0.5
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``render`` to the ``dancebox`` command line."""
+    p = subparsers.add_parser(
+        "render", help="dance a song offline (virtual clock) to BVH, optionally MP4",
+        description="Run the dance engine on a virtual clock and write the dance as BVH on the "
+                    "database's skeleton.")
+    p.add_argument("--db", required=True, help="the song database (.dbx)")
+    p.add_argument("--sensor", default="none",
+                   help="replay://take.jsonl (a recorded take) or none (a constant-intensity user)")
+    p.add_argument("--out", required=True, help="BVH file to write")
+    p.add_argument("--log", help="write one JSON line per engine decision to this file")
+    p.add_argument("--video", help="also render an MP4 (offscreen GL + ffmpeg)")
+    p.add_argument("--audio", help="song audio muxed into --video (default: the song path in the database, if any)")
+    p.add_argument("--fps", type=float, default=60.0, help="frames per second of the output (default 60)")
+    p.add_argument("--seconds", type=float, help="render this long (default: the whole song)")
+    p.add_argument("--start", type=float, default=0.0, help="song second to start at")
+    p.add_argument("--sensor-offset", type=float, default=0.0,
+                   help="song second at which the take's first sample plays (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="tie-breaking seed (default 0)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an engine setting, e.g. --set switch_at=segment (repeatable)")
+    p.add_argument("--size", default="960x540", help="video frame size WxH (default 960x540)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(handler=run_render)
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    """``KEY=VALUE`` strings to typed engine settings (numbers as numbers, words as words)."""
+    values, problems = {}, []
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            problems.append(f"--set {pair!r}: expected KEY=VALUE")
+            continue
+        try:
+            values[key.strip()] = json.loads(text)
+        except ValueError:
+            values[key.strip()] = text
+    if problems:
+        raise ConfigError(problems)
+    return values
+
+
+def run_render(args: argparse.Namespace) -> int:
+    from ..database import SongDatabase
+    from . import DanceEngine, EngineSettings
+
+    if not args.fps > 0 or args.fps > 1000:
+        raise ConfigError(f"--fps: expected a number in (0, 1000], got {args.fps}")
+    settings = EngineSettings.from_mapping(parse_overrides(args.set), where="--set")
+    db = SongDatabase.load(args.db)
+    samples = load_sensor(args.sensor, args.sensor_offset)
+    engine = DanceEngine(db, settings=settings, seed=args.seed)
+    engine.set_sensor_present(samples is not None)
+    duration = song_duration(db)
+    seconds = args.seconds if args.seconds is not None else duration - args.start
+    if not seconds > 0:
+        raise ConfigError(f"--seconds/--start: nothing to render ({seconds:.3f} s from {args.start} s)")
+    count = int(np.floor(seconds * args.fps)) + 1
+    video = open_video(args, db) if args.video else None
+    result = render_frames(engine, samples, args.start, args.fps, count, video=video)
+    motion = replace(db.skeleton(result["rotations"], result["root"]), frame_time=1.0 / args.fps)
+    from ..motion import save_bvh
+
+    save_bvh(motion, args.out)
+    if args.log:
+        write_log(args.log, result["decisions"])
+    summary = {
+        "ok": True, "out": args.out, "log": args.log, "video": args.video, "frames": count,
+        "seconds": round(seconds, 3), "fps": args.fps, "decisions": len(result["decisions"]),
+        "sensor": args.sensor, "samples": 0 if samples is None else len(samples),
+        "wall_seconds": round(result["wall"], 3),
+        "realtime_factor": round(seconds / max(result["wall"], 1e-9), 1),
+        "frame_ms_p50": round(float(np.percentile(result["frame_ms"], 50)), 4),
+        "frame_ms_p99": round(float(np.percentile(result["frame_ms"], 99)), 4),
+        "decision_ms_p99": round(float(np.percentile(result["decision_ms"], 99)), 4)
+        if len(result["decision_ms"]) else None,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{args.out}: {count} frames ({seconds:.1f} s at {args.fps:g} fps), "
+              f"{summary['decisions']} decisions, {summary['realtime_factor']}x real time")
+    return 0
+
+
+def load_sensor(source: str, offset: float = 0.0) -> np.ndarray | None:
+    """Samples ``(N, 4)`` of a recorded take shifted to song time, or None for ``none``."""
+    if source in ("none", "", None):
+        return None
+    if not source.startswith("replay://"):
+        raise ConfigError(f"--sensor {source!r}: a render needs a recorded take (replay://take.jsonl) "
+                          "or none; live sensors belong to 'dancebox run'")
+    from ..sensors import take_samples
+
+    samples = np.array(take_samples(source), dtype=np.float64).reshape(-1, 4)
+    if len(samples) == 0:
+        raise DanceboxError(f"--sensor {source}: the take holds no accelerometer samples")
+    samples[:, 0] += offset
+    return samples[np.argsort(samples[:, 0], kind="stable")]
+
+
+def song_duration(db) -> float:
+    duration = db.header.get("song", {}).get("duration")
+    end = float(db.segments[-1, 1])
+    return float(duration) if duration else end
+
+
+def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, count: int,
+                  video=None) -> dict:
+    """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings."""
+    joints = len(engine.db.parents)
+    rotations = np.empty((count, joints, 4))
+    roots = np.empty((count, 3))
+    frame_ms = np.empty(count)
+    decision_ms: list[float] = []
+    decisions: list[dict] = []
+    engine.on_decision = decisions.append
+    fed = 0
+    began = time.perf_counter()
+    for k in range(count):
+        t = start + k / fps
+        if samples is not None:
+            upto = int(np.searchsorted(samples[:, 0], t, side="right"))
+            if upto > fed:
+                engine.push_samples(samples[fed:upto])
+                fed = upto
+        seen = len(decisions)
+        tick = time.perf_counter()
+        frame = engine.frame(t)
+        frame_ms[k] = (time.perf_counter() - tick) * 1e3
+        if len(decisions) > seen:
+            decision_ms.append(engine.last_decision_seconds * 1e3)
+        rotations[k] = frame.rotations
+        roots[k] = frame.root
+        if video is not None:
+            video.draw(frame)
+    if video is not None:
+        video.close()
+    engine.on_decision = None
+    return {"rotations": rotations, "root": roots, "decisions": decisions, "frame_ms": frame_ms,
+            "decision_ms": np.array(decision_ms), "wall": time.perf_counter() - began}
+
+
+def write_log(path: str | os.PathLike, decisions: list[dict]) -> None:
+    with open(path, "w", encoding="utf-8") as handle:
+        for record in decisions:
+            handle.write(json.dumps(record) + "\n")
+
+
+class _VideoOut:
+    """Offscreen display + ffmpeg writer, fed one PoseFrame at a time."""
+
+    def __init__(self, display, writer, db, figure_height: float):
+        self.display, self.writer, self.db = display, writer, db
+        self.parents = np.asarray(db.parents)
+        self.names = db.joint_names
+        self.height = figure_height
+        self.song = db.header.get("song", {}).get("name", "")
+
+    def draw(self, frame) -> None:
+        from ..display import Scene
+
+        status = f"{self.song}  t={frame.t:6.2f}s  {frame.clip}  d={frame.d:.2f}"
+        self.display.draw(Scene(positions=frame.positions, parents=self.parents, figure_height=self.height,
+                                status=status, user_intensity=frame.user_intensity,
+                                motion_intensity=frame.motion_intensity, joint_names=self.names,
+                                time=frame.t))
+        self.writer.write(self.display.snapshot())
+
+    def close(self) -> None:
+        self.writer.close()
+        self.display.close()
+
+
+def open_video(args: argparse.Namespace, db) -> _VideoOut:
+    try:
+        from ..display import open_display
+        from ..display.video import VideoWriter
+    except ImportError as exc:
+        raise DanceboxError(f"--video: the display module is not available here ({exc})") from None
+    try:
+        width, height = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size {args.size!r}: expected WIDTHxHEIGHT, e.g. 960x540") from None
+    audio = args.audio or db.header.get("song", {}).get("path")
+    if audio and not Path(audio).is_file():
+        if args.audio:
+            raise ConfigError(f"--audio {audio}: no such file")
+        print(f"dancebox render: song audio {audio} not found; the video will be silent", file=sys.stderr)
+        audio = None
+    figure_height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
+    if not figure_height > 0:
+        from ..motion import figure_height as measure
+
+        figure_height = measure(db.skeleton())
+    display = open_display("offscreen", width, height)
+    try:
+        writer = VideoWriter(args.video, width, height, args.fps, audio=audio, audio_offset=args.start)
+    except Exception:
+        display.close()
+        raise
+    return _VideoOut(display, writer, db, figure_height)

@@ -1,0 +1,337 @@
+"""``dancebox-build eval``: score a rendered dance against its song database.
+
+    dancebox-build eval --db SONG.dbx --dance dance.bvh [--sensor replay://take.jsonl]
+                        [--log decisions.jsonl] [--baseline random] [--json]
+
+Measures, each next to the same measure on the library itself so that numbers mean something:
+
+* **Beat alignment score** (Bailando, Li et al. 2022, eq. 9; the code of lisiyao21/Bailando)::
+
+      BAS = 1/|B_m| * sum_{t_m in B_m} exp(-min_{t_d in B_d} (t_d - t_m)^2 / (2 sigma^2))
+
+  ``B_m`` the music beats (from the database) inside the dance, ``B_d`` the kinematic beats: local
+  minima of the mean (over joints) per-frame joint speed, smoothed by a Gaussian of 5 frames at
+  60 fps (scaled to the dance's frame rate). Bailando sets sigma = 3 frames at 60 fps; here sigma is
+  in seconds, 0.05 s by default (the same), and stated in the output.
+* The same score for a **baseline** of random, unaligned excerpts of the same library (the
+  database's candidates played from each music segment's start at their own rate), so the
+  alignment the engine adds is visible.
+* **Largest joint jump**: the largest per-frame displacement of any joint, against the library's
+  own 99.9th percentile of per-frame joint displacement (at the dance's frame rate).
+* **Foot skating**: mean horizontal foot speed while the foot is on the floor (low and slow),
+  against the library's own.
+* With ``--sensor``: the **Pearson correlation** between the change of the user's intensity (the
+  engine's own measure, eq. 2 with its adaptive range) and the change of the dance's intensity
+  (mean joint angular speed), per decision window. The decision windows are those of ``--log``
+  when given, else the song's bars; the motion change is taken one window after the user change
+  (the engine decides at a window's end and the motion follows in the next), lag 0 is shown too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from appliance.errors import AnalysisError
+
+SIGMA_S = 0.05
+SMOOTH_FRAMES_AT_60 = 5.0
+BASELINE_TRIALS = 8
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("eval", help="score a rendered dance: beat alignment, joint jumps, foot skating, response")
+    p.add_argument("--db", required=True, help="the song database the dance was rendered from")
+    p.add_argument("--dance", required=True, help="the rendered BVH")
+    p.add_argument("--sensor", help="the take the render was driven by (replay://take.jsonl)")
+    p.add_argument("--sensor-offset", type=float, default=0.0, help="as given to dancebox render")
+    p.add_argument("--log", help="the render's decision log (decision windows for the correlation)")
+    p.add_argument("--start", type=float, default=0.0, help="song second of the dance's first frame")
+    p.add_argument("--baseline", choices=("random", "none"), default="random")
+    p.add_argument("--sigma", type=float, default=SIGMA_S, help="beat alignment sigma, seconds (default 0.05)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(handler=_command)
+
+
+def _command(args: argparse.Namespace) -> int:
+    from appliance.database import SongDatabase
+    from appliance.motion import load_bvh
+
+    db = SongDatabase.load(args.db)
+    dance = load_bvh(args.dance)
+    if len(dance.parents) != len(db.parents):
+        raise AnalysisError(f"{args.dance}: {len(dance.parents)} joints, but {args.db} has "
+                            f"{len(db.parents)}: was it rendered from another database?")
+    log = read_log(args.log) if args.log else None
+    samples = None
+    if args.sensor and args.sensor != "none":
+        from appliance.engine.render import load_sensor
+
+        samples = load_sensor(args.sensor, args.sensor_offset)
+    report = evaluate(db, dance, start=args.start, sigma=args.sigma, baseline=args.baseline,
+                      samples=samples, log=log, seed=args.seed)
+    report["dance"], report["db"] = args.dance, args.db
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_report(report))
+    return 0
+
+
+# ============================================================================= the measures
+def evaluate(db, dance, *, start: float = 0.0, sigma: float = SIGMA_S, baseline: str = "random",
+             samples: np.ndarray | None = None, log: list[dict] | None = None, seed: int = 0) -> dict:
+    """All measures of one dance (a :class:`Motion` on the database's skeleton) as a dict."""
+    fps = dance.fps
+    positions = dance.world_positions()
+    times = start + np.arange(dance.num_frames) / fps
+    beats = np.asarray(db.beats, dtype=np.float64)
+    inside = beats[(beats >= times[0]) & (beats <= times[-1])]
+    report: dict[str, Any] = {"ok": True, "frames": dance.num_frames, "fps": fps, "seconds": dance.duration,
+                              "sigma_s": sigma, "music_beats": int(len(inside))}
+    kinematic = kinematic_beats(positions, fps) + start
+    report["kinematic_beats"] = int(len(kinematic))
+    report["beat_alignment"] = beat_alignment(inside, kinematic, sigma)
+    if baseline == "random":
+        report["baseline_random"] = random_baseline(db, sigma, seed=seed)
+        base = report["baseline_random"]["beat_alignment"]
+        report["alignment_vs_baseline"] = report["beat_alignment"] / base if base > 0 else None
+    library = library_motion_stats(db, fps)
+    jumps = np.linalg.norm(np.diff(positions, axis=0), axis=2)
+    report["joint_jump_max"] = float(jumps.max()) if jumps.size else 0.0
+    report["joint_jump_p999"] = float(np.percentile(jumps, 99.9)) if jumps.size else 0.0
+    report["library_joint_step_p999"] = library["step_p999"]
+    report["library_joint_step_max"] = library["step_max"]
+    report["frames_over_library_p999"] = int(np.sum(jumps.max(axis=1) > library["step_p999"])) if jumps.size else 0
+    report["joint_jump_ratio"] = report["joint_jump_max"] / library["step_p999"] if library["step_p999"] else None
+    feet = foot_joints(dance)
+    if feet:
+        skate = foot_skating(positions, fps, feet, library["height"])
+        report["foot_skating"] = skate
+        report["library_foot_skating"] = library["skating"]
+        report["foot_skating_ratio"] = skate / library["skating"] if library["skating"] else None
+    if samples is not None:
+        report["response"] = intensity_response(db, dance, start, samples, log)
+    return report
+
+
+def kinematic_beats(positions: np.ndarray, fps: float) -> np.ndarray:
+    """Kinematic beat times (seconds from the first frame) of world positions ``(F, J, 3)``.
+
+    Bailando's definition: the mean over joints of the per-frame joint speed, Gaussian-smoothed
+    (5 frames at 60 fps), local minima.
+    """
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.signal import argrelextrema
+
+    if len(positions) < 3:
+        return np.zeros(0)
+    speed = np.linalg.norm(np.diff(positions, axis=0), axis=2).mean(axis=1)
+    smooth = gaussian_filter1d(speed, SMOOTH_FRAMES_AT_60 * fps / 60.0)
+    return argrelextrema(smooth, np.less)[0] / fps
+
+
+def beat_alignment(music_beats: np.ndarray, motion_beats: np.ndarray, sigma: float) -> float:
+    """Bailando's BAS of music beats and kinematic beats (seconds), sigma in seconds."""
+    if len(music_beats) == 0:
+        return 0.0
+    if len(motion_beats) == 0:
+        return 0.0
+    nearest = np.min(np.abs(music_beats[:, None] - motion_beats[None, :]), axis=1)
+    return float(np.mean(np.exp(-nearest ** 2 / (2.0 * sigma ** 2))))
+
+
+def random_baseline(db, sigma: float, *, seed: int = 0, trials: int = BASELINE_TRIALS) -> dict:
+    """BAS of random library excerpts, each played from a music segment's start at its own rate."""
+    rng = np.random.default_rng(seed)
+    skeleton = db.skeleton()
+    scores, weights = [], []
+    candidates = db.num_candidates
+    beats = np.asarray(db.beats, dtype=np.float64)
+    for m0, m1 in np.asarray(db.segments):
+        seg_beats = beats[(beats >= m0) & (beats <= m1)]
+        if len(seg_beats) == 0:
+            continue
+        for c in rng.integers(0, candidates, size=trials):
+            lo, n = int(db.cand_start[c]), int(db.cand_frames[c])
+            n = min(n, int((m1 - m0) * db.fps) + 1)
+            if n < 8:
+                continue
+            motion = _pool_motion(db, skeleton, lo, lo + n)
+            kin = kinematic_beats(motion.world_positions(), db.fps) + m0
+            scores.append(beat_alignment(seg_beats, kin, sigma))
+            weights.append(len(seg_beats))
+    if not scores:
+        return {"beat_alignment": 0.0, "excerpts": 0}
+    return {"beat_alignment": float(np.average(scores, weights=weights)), "excerpts": len(scores),
+            "how": "random candidates of any segment, own rate, from each segment's start"}
+
+
+def _pool_motion(db, skeleton, lo: int, hi: int):
+    from dataclasses import replace
+
+    return replace(skeleton, rotations=np.asarray(db.pool_rotations[lo:hi], dtype=np.float64),
+                   root_translation=np.asarray(db.pool_root[lo:hi], dtype=np.float64))
+
+
+def library_motion_stats(db, fps: float, max_frames: int = 60000) -> dict:
+    """Per-frame joint steps (at ``fps``) and foot skating of the database's own frames."""
+    skeleton = db.skeleton()
+    spans = _contiguous_spans(db)
+    steps, skating, weights = [], [], []
+    height = _height(db)
+    feet = foot_joints(skeleton)
+    used = 0
+    for lo, hi in spans:
+        if used >= max_frames:
+            break
+        hi = min(hi, lo + max_frames - used)
+        if hi - lo < 3:
+            continue
+        used += hi - lo
+        positions = _pool_motion(db, skeleton, lo, hi).world_positions()
+        steps.append(np.linalg.norm(np.diff(positions, axis=0), axis=2).ravel() * db.fps / fps)
+        if feet:
+            skating.append(foot_skating(positions, db.fps, feet, height))
+            weights.append(hi - lo)
+    all_steps = np.concatenate(steps) if steps else np.zeros(1)
+    return {"step_p999": float(np.percentile(all_steps, 99.9)), "step_max": float(all_steps.max()),
+            "skating": float(np.average(skating, weights=weights)) if skating else 0.0, "height": height}
+
+
+def _contiguous_spans(db) -> list[tuple[int, int]]:
+    """Runs of pool frames that follow each other in a clip (union of the candidates' ranges)."""
+    starts = np.asarray(db.cand_start, dtype=np.int64)
+    stops = starts + np.asarray(db.cand_frames, dtype=np.int64)
+    order = np.argsort(starts)
+    spans: list[list[int]] = []
+    for lo, hi in zip(starts[order], stops[order]):
+        if spans and lo <= spans[-1][1]:
+            spans[-1][1] = max(spans[-1][1], int(hi))
+        else:
+            spans.append([int(lo), int(hi)])
+    return [(lo, hi) for lo, hi in spans]
+
+
+def _height(db) -> float:
+    height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
+    if height > 0:
+        return height
+    from appliance.motion import figure_height
+
+    return figure_height(db.skeleton())
+
+
+def foot_joints(motion) -> list[int]:
+    from appliance.motion import find_joint
+
+    feet = []
+    for role in ("left_toe", "right_toe", "left_foot", "right_foot"):
+        try:
+            j = find_joint(motion, role)
+        except KeyError:
+            continue
+        side = role.split("_")[0]
+        if not any(s == side for s, _ in feet):
+            feet.append((side, j))
+    return [j for _, j in feet]
+
+
+def foot_skating(positions: np.ndarray, fps: float, feet: list[int], height: float) -> float:
+    """Mean horizontal speed (figure heights per second) of feet while they touch the floor.
+
+    A foot is on the floor when it is within 3 % of the figure's height of the lowest foot height
+    of the take (its 2nd percentile) and moves slower than 0.5 heights per second vertically.
+    """
+    foot = positions[:, feet]
+    floor = np.percentile(foot[..., 1], 2.0)
+    vertical = np.abs(np.diff(foot[..., 1], axis=0)) * fps / height
+    low = foot[1:, :, 1] < floor + 0.03 * height
+    contact = low & (vertical < 0.5)
+    horizontal = np.linalg.norm(np.diff(foot[..., [0, 2]], axis=0), axis=2) * fps / height
+    return float(horizontal[contact].mean()) if contact.any() else 0.0
+
+
+def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[dict] | None) -> dict:
+    """Pearson correlation of the user's and the dance's intensity changes per decision window."""
+    from appliance.engine import EngineSettings, UserIntensity
+
+    settings = EngineSettings.from_mapping((log[0].get("settings") if log and "settings" in log[0] else {}) or {})
+    end = start + dance.duration
+    if log:
+        edges = np.array(sorted({float(r["t"]) for r in log if start < float(r["t"]) < end}))
+        source = "log"
+    else:
+        beats, in_bar = np.asarray(db.beats), np.asarray(db.beat_in_bar)
+        edges = beats[in_bar == 1] if (in_bar == 1).any() else beats[::4]
+        edges = edges[(edges > start) & (edges < end)]
+        source = "bars"
+    edges = np.concatenate([[start], edges, [end]])
+    if len(edges) < 5:
+        raise AnalysisError("eval --sensor: fewer than 4 decision windows in the dance; render longer")
+    user = UserIntensity(settings)
+    user.push(samples[samples[:, 0] < end])
+    level = np.array([user.window_intensity(b, b - a) for a, b in zip(edges[:-1], edges[1:])])
+    speed = dance.angular_speed().mean(axis=1)
+    frame_t = start + np.arange(dance.num_frames) / dance.fps
+    motion = np.array([speed[(frame_t >= a) & (frame_t < b)].mean() if np.any((frame_t >= a) & (frame_t < b))
+                       else np.nan for a, b in zip(edges[:-1], edges[1:])])
+    du, dm = np.diff(level), np.diff(motion)
+    result = {"windows": int(len(level)), "windows_from": source,
+              "pearson_lag1": _pearson(du[:-1], dm[1:]), "pearson_lag0": _pearson(du, dm),
+              "user_intensity": np.round(level, 4).tolist(), "motion_intensity": np.round(motion, 4).tolist()}
+    if log:
+        claimed = [(r["dI_usr"], r["I_motion"]) for r in log if "dI_usr" in r]
+        if len(claimed) > 3:
+            d_user = np.array([c[0] for c in claimed[1:]])
+            d_motion = np.diff([c[1] for c in claimed])
+            result["pearson_engine"] = _pearson(d_user, d_motion)
+    return result
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
+    keep = np.isfinite(a) & np.isfinite(b)
+    a, b = a[keep], b[keep]
+    if len(a) < 3 or a.std() == 0 or b.std() == 0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def read_log(path: str) -> list[dict]:
+    records = []
+    with open(path, encoding="utf-8") as handle:
+        for number, line in enumerate(handle, 1):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except ValueError as exc:
+                raise AnalysisError(f"{path}:{number}: not a JSON decision record ({exc})") from None
+    return records
+
+
+def format_report(report: dict) -> str:
+    lines = [f"{report.get('dance', 'dance')}: {report['frames']} frames at {report['fps']:g} fps"]
+    base = report.get("baseline_random", {}).get("beat_alignment")
+    lines.append(f"  beat alignment (Bailando, sigma {report['sigma_s']} s): {report['beat_alignment']:.3f}"
+                 + (f"  random excerpts: {base:.3f}  ratio {report['alignment_vs_baseline']:.2f}" if base else ""))
+    lines.append(f"  largest joint jump {report['joint_jump_max']:.4g} per frame; library p99.9 "
+                 f"{report['library_joint_step_p999']:.4g} (ratio {report['joint_jump_ratio']:.2f}); "
+                 f"{report['frames_over_library_p999']} frames above")
+    if "foot_skating" in report:
+        lines.append(f"  foot skating {report['foot_skating']:.3f} heights/s; library "
+                     f"{report['library_foot_skating']:.3f}")
+    if "response" in report:
+        r = report["response"]
+        lines.append(f"  intensity response over {r['windows']} windows ({r['windows_from']}): "
+                     f"pearson lag1 {r['pearson_lag1']}, lag0 {r['pearson_lag0']}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit("use: dancebox-build eval ...")
