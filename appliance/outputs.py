@@ -80,14 +80,18 @@ class BvhRecorder:
         if self._count == self.capacity:
             self.flush()
 
-    def flush(self) -> None:
-        """Hand the frames gathered so far to the writer thread (no-op when empty)."""
+    def flush(self, timeout: float = 0.0) -> None:
+        """Hand the frames gathered so far to the writer thread (no-op when empty).
+
+        The main loop never waits (`timeout` 0): when the writer is still busy with the previous
+        file, this one is dropped and counted in `dropped_files`.
+        """
         if self._count == 0:
             return
         job = (self._rotations[:self._count].copy(), self._root[:self._count].copy())
         self._count = 0
         try:
-            self._jobs.put_nowait(job)
+            self._jobs.put(job, timeout=timeout) if timeout > 0 else self._jobs.put_nowait(job)
         except queue.Full:
             self.dropped_files += 1
             log.warning("BVH recording: the writer is behind; %d frames not recorded", len(job[0]))
@@ -124,9 +128,13 @@ class BvhRecorder:
             except OSError:
                 pass
 
+    def wait(self) -> None:
+        """Block until every file handed over is written."""
+        self._jobs.join()
+
     def close(self, timeout: float = 10.0) -> None:
         """Write what is left and wait for the writer."""
-        self.flush()
+        self.flush(timeout)
         deadline = time.monotonic() + timeout
         while self._thread.is_alive() and time.monotonic() < deadline:
             try:
@@ -180,7 +188,9 @@ class OscSender:
         now = time.monotonic() if now is None else now
         if now < self._next_time:
             return False
-        self._next_time = max(self._next_time + self.period, now - self.period)
+        # A steady schedule while on time (no aliasing against the frame rate); far behind, restart it.
+        late = now - self._next_time
+        self._next_time = self._next_time + self.period if late < self.period else now + self.period
         bundle = self._bundle_builder.OscBundleBuilder(self._bundle_builder.IMMEDIATELY)
         bundle.add_content(self._message("/frame", [float(frame.t), float(frame.user_intensity),
                                                     float(frame.motion_intensity), int(frame.segment)]))
