@@ -96,16 +96,30 @@ def split_long_segments(segments: np.ndarray, energy: np.ndarray, bars: np.ndarr
 # ------------------------------------------------------------------------------ kinematics
 def forward_kinematics(rotations: np.ndarray, root: np.ndarray, offsets: np.ndarray,
                        parents: np.ndarray) -> np.ndarray:
-    """World joint positions ``(n, J, 3)`` of frames given as local rotations ``(n, J, 4)``, root ``(n, 3)``."""
+    """World joint positions ``(n, J, 3)`` of frames given as local rotations ``(n, J, 4)``, root ``(n, 3)``.
+
+    Quaternion components as separate arrays: numpy's small batched matrix products and
+    ``np.cross`` cost several times more for the tens of thousands of junction frames of a build.
+    """
     n, joints = rotations.shape[:2]
-    world_rot = np.empty((n, joints, 4))
+    rot = np.asarray(rotations, dtype=np.float64)
+    world_q: list[tuple[np.ndarray, ...]] = [()] * joints
     world_pos = np.empty((n, joints, 3))
     for j, p in enumerate(parents):
+        local = tuple(rot[:, j, k] for k in range(4))
         if p < 0:
-            world_rot[:, j], world_pos[:, j] = rotations[:, j], root
+            world_q[j], world_pos[:, j] = local, root
             continue
-        world_rot[:, j] = quat.qmul(world_rot[:, p], rotations[:, j])
-        world_pos[:, j] = world_pos[:, p] + quat.qrot(world_rot[:, p], np.broadcast_to(offsets[j], (n, 3)))
+        pw, px, py, pz = world_q[p]
+        lw, lx, ly, lz = local
+        world_q[j] = (pw * lw - px * lx - py * ly - pz * lz, pw * lx + px * lw + py * lz - pz * ly,
+                      pw * ly - px * lz + py * lw + pz * lx, pw * lz + px * ly - py * lx + pz * lw)
+        ox, oy, oz = (float(v) for v in offsets[j])
+        # v' = v + 2w (u x v) + 2 u x (u x v), u = (px, py, pz): the parent's rotation of the offset
+        cx, cy, cz = py * oz - pz * oy, pz * ox - px * oz, px * oy - py * ox
+        world_pos[:, j, 0] = world_pos[:, p, 0] + ox + 2 * (pw * cx + py * cz - pz * cy)
+        world_pos[:, j, 1] = world_pos[:, p, 1] + oy + 2 * (pw * cy + pz * cx - px * cz)
+        world_pos[:, j, 2] = world_pos[:, p, 2] + oz + 2 * (pw * cz + px * cy - py * cx)
     return world_pos
 
 
@@ -154,7 +168,7 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     clock = time.perf_counter()
     reference = clips[0].motion
     height = figure_height(reference)
-    root_scale = np.array([height / figure_height(c.motion) for c in clips])
+    root_scale = _root_scales(clips, height)
     dance = joint_weights(reference) > 0  # eq. 1's joints; closed under parents, so FK needs no others
     ends, starts = _junctions(candidates, clips, reference, root_scale, dance, height, settings.connectivity)
     transitions = connect(ends, starts, settings.connectivity)
@@ -179,6 +193,18 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     summary = _summary(music, segments, candidates, transitions, clips, arrays, digest, out, family, timings)
     return BuildResult(summary=summary, segments=segments, segment_energy=energy, candidates=candidates,
                        transitions=transitions, clips=clips, timings=timings)
+
+
+def _root_scales(clips: list[AnalysedClip], height: float) -> np.ndarray:
+    """Database height / clip height per clip (root translations are scaled by it); one FK per rig."""
+    heights: dict[bytes, float] = {}
+    out = np.empty(len(clips))
+    for i, clip in enumerate(clips):
+        key = np.ascontiguousarray(clip.motion.offsets).tobytes()
+        if key not in heights:
+            heights[key] = figure_height(clip.motion)
+        out[i] = height / heights[key]
+    return out
 
 
 def _check_every_segment_has_candidates(candidates: Candidates, segments: np.ndarray,
@@ -210,16 +236,20 @@ def _junctions(candidates: Candidates, clips: list[AnalysedClip], reference: Mot
     which = np.stack([last - 1, last, start, start + 1], axis=1)
     lengths = np.array([c.motion.num_frames for c in clips])
     which = np.clip(which, 0, (lengths[clip] - 1)[:, None])
-    rotations = np.empty(which.shape + (reference.num_joints, 4))
-    root = np.empty(which.shape + (3,))
-    for c in np.unique(clip):  # gather per clip (a loop over clips, not over frames)
-        rows = clip == c
-        rotations[rows] = clips[c].motion.rotations[which[rows]]
-        root[rows] = clips[c].motion.root_translation[which[rows]] * root_scale[c]
     kept = np.flatnonzero(dance)
     remap = np.full(reference.num_joints, -1)
     remap[kept] = np.arange(len(kept))
-    flat_rot = rotations[:, :, kept].reshape(-1, len(kept), 4)
+    rotations = np.empty(which.shape + (len(kept), 4))
+    root = np.empty(which.shape + (3,))
+    order = np.argsort(clip, kind="stable")
+    bounds = np.searchsorted(clip[order], np.arange(len(clips) + 1))
+    for c in range(len(clips)):  # gather per clip (a loop over clips, not over frames)
+        rows = order[bounds[c]:bounds[c + 1]]
+        if len(rows):
+            frames = which[rows]
+            rotations[rows] = clips[c].motion.rotations[frames][:, :, kept]
+            root[rows] = clips[c].motion.root_translation[frames] * root_scale[c]
+    flat_rot = rotations.reshape(-1, len(kept), 4)
     positions = forward_kinematics(flat_rot, root.reshape(-1, 3), reference.offsets[kept],
                                    np.where(reference.parents[kept] >= 0, remap[reference.parents[kept]], -1))
     positions = positions.reshape(which.shape + (len(kept), 3))

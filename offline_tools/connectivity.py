@@ -123,6 +123,30 @@ def pairwise_costs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(squared, 0.0))
 
 
+def _cheapest_under(cost: np.ndarray, threshold: float, limit: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row, the entries under ``threshold`` (at most ``limit``, cheapest first), else the row's minimum.
+
+    Returns ``rows, cols, costs, fallback`` sorted by row then cost. Only the few entries under the
+    threshold are sorted, never whole rows.
+    """
+    rows, cols = np.nonzero(cost < threshold)
+    values = cost[rows, cols]
+    empty = np.ones(len(cost), dtype=bool)
+    empty[rows] = False
+    lonely = np.flatnonzero(empty)
+    nearest = np.argmin(cost[lonely], axis=1) if len(lonely) else np.zeros(0, dtype=np.int64)
+    rows = np.concatenate([rows, lonely])
+    cols = np.concatenate([cols, nearest])
+    values = np.concatenate([values, cost[lonely, nearest]])
+    fallback = np.concatenate([np.zeros(len(values) - len(lonely), np.uint8), np.ones(len(lonely), np.uint8)])
+    order = np.lexsort((values, rows))
+    rows, cols, values, fallback = rows[order], cols[order], values[order], fallback[order]
+    starts = np.searchsorted(rows, np.arange(len(cost)))
+    keep = (np.arange(len(rows)) - starts[rows]) < limit
+    return rows[keep], cols[keep], values[keep], fallback[keep]
+
+
 def connect(ends: list[np.ndarray], starts: list[np.ndarray], settings: ConnectivitySettings = ConnectivitySettings()
             ) -> Transitions:
     """Transitions between the candidates of consecutive segments.
@@ -148,22 +172,13 @@ def connect(ends: list[np.ndarray], starts: list[np.ndarray], settings: Connecti
             continue
         if sizes[s + 1] == 0:
             raise AnalysisError(f"music segment {s + 1} has no candidates: segment {s} cannot be connected")
-        keep = min(settings.max_per_candidate, sizes[s + 1])
         for lo in range(0, sizes[s], settings.chunk_rows):
             cost = pairwise_costs(ends[s][lo:lo + settings.chunk_rows], starts[s + 1])
-            order = np.argpartition(cost, keep - 1, axis=1)[:, :keep] if keep < cost.shape[1] else \
-                np.broadcast_to(np.arange(cost.shape[1]), cost.shape)
-            chosen = np.take_along_axis(cost, order, axis=1)
-            resort = np.argsort(chosen, axis=1, kind="stable")
-            order, chosen = np.take_along_axis(order, resort, axis=1), np.take_along_axis(chosen, resort, axis=1)
-            under = chosen < settings.threshold
-            none = ~under.any(axis=1)
-            under[none, 0] = True  # the nearest one, marked as a fallback
-            rows, cols = np.nonzero(under)
-            per_candidate[first[s] + lo + np.arange(len(cost))] = under.sum(axis=1)
-            targets.append(first[s + 1] + order[rows, cols])
-            costs.append(chosen[rows, cols])
-            fallbacks.append(none[rows].astype(np.uint8))
+            rows, cols, kept_cost, fallback = _cheapest_under(cost, settings.threshold, settings.max_per_candidate)
+            per_candidate[first[s] + lo: first[s] + lo + len(cost)] = np.bincount(rows, minlength=len(cost))
+            targets.append(first[s + 1] + cols)
+            costs.append(kept_cost)
+            fallbacks.append(fallback)
     offsets = np.concatenate([[0], np.cumsum(per_candidate)]).astype(np.int64)
     cat = (lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype))
     return Transitions(offsets=offsets, target=cat(targets, np.int64), cost=cat(costs, np.float64),

@@ -170,13 +170,11 @@ def impulse_train(times: np.ndarray, start: float, end: float, rate: float, sigm
         return out
     sigma = max(sigma, 1e-3)
     half = int(np.ceil(4 * sigma * rate))
-    taps = np.arange(-half, half + 1)
-    for t in np.asarray(times, dtype=float):  # one short add per keyframe: K << samples
-        centre = (t - start) * rate
-        index = int(np.round(centre)) + taps
-        keep = (index >= 0) & (index < count)
-        if keep.any():
-            out[index[keep]] += np.exp(-0.5 * ((index[keep] - centre) / (sigma * rate)) ** 2)
+    centre = (np.asarray(times, dtype=float) - start) * rate  # (K,) in samples
+    index = np.round(centre).astype(np.int64)[:, None] + np.arange(-half, half + 1)  # (K, taps)
+    value = np.exp(-0.5 * ((index - centre[:, None]) / (sigma * rate)) ** 2)
+    keep = (index >= 0) & (index < count)
+    out += np.bincount(index[keep], weights=value[keep], minlength=count)
     return out
 
 
