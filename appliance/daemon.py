@@ -631,15 +631,16 @@ class Daemon:
         from .sensors import ButtonEvent, Sample, SensorState
 
         position = self.session.player.position() if self.session is not None else 0.0
-        batch: list[tuple[float, float, float, float]] = []
+        batch: list[np.ndarray] = []
         for link in self.links:
+            samples = []
             while True:
                 try:
                     item = link.queue.get_nowait()
                 except queue.Empty:
                     break
                 if isinstance(item, Sample):
-                    batch.append(self._to_song_time(link, item, position))
+                    samples.append(item)
                 elif isinstance(item, ButtonEvent):
                     if item.pressed:
                         self._button(item.button)
@@ -647,17 +648,26 @@ class Daemon:
                     link.state, link.detail = item.state, item.detail
                     if item.state != "connected":
                         link.offset = None
+            if samples:
+                batch.append(self._to_song_time(link, samples, position))
         self._update_presence()
         if batch and self.session is not None and not self.waiting_for_start:
-            samples = np.asarray(batch, dtype=np.float64)
+            samples = np.concatenate(batch)
             self.session.engine.push_samples(samples[np.argsort(samples[:, 0], kind="stable")])
 
-    def _to_song_time(self, link: SensorLink, sample, position: float) -> tuple[float, float, float, float]:
-        """Sample times keep the device's spacing, anchored to the song clock (re-anchored on a jump)."""
-        if link.offset is None or abs(sample.t + link.offset - position) > RESYNC_S:
-            link.offset = position - sample.t
-        link.samples += 1
-        return (sample.t + link.offset, sample.ax, sample.ay, sample.az)
+    def _to_song_time(self, link: SensorLink, samples: list, position: float) -> np.ndarray:
+        """``(N, 4)`` samples on song time: the device's spacing kept, the newest one at "now".
+
+        The anchor is set when the sensor (re)connects or its clock jumps (a song loop, a
+        replayed take starting over); samples never land in the song's future.
+        """
+        array = np.asarray(samples, dtype=np.float64)
+        newest = array[-1, 0]
+        if link.offset is None or abs(newest + link.offset - position) > RESYNC_S:
+            link.offset = position - newest
+        array[:, 0] = np.minimum(array[:, 0] + link.offset, position)
+        link.samples += len(array)
+        return array
 
     def _update_presence(self) -> None:
         present = any(link.state == "connected" for link in self.links)
