@@ -230,6 +230,14 @@ def test_corrupt_database_halts_without_exiting_and_recovers(tmp_path, song_db):
         notify.wait_for(lambda m: m.startswith("STATUS=steady-120bpm"), timeout=10)
         assert ctl_status(tmp_path)["halted"] is None
 
+        (tmp_path / "none.toml").write_text("[engine]\nalpha = 2.5\n")
+        proc.send_signal(signal.SIGHUP)  # systemctl reload
+        log.wait_for(r"config reloaded", timeout=10)
+        (tmp_path / "none.toml").write_text("[engine]\nalpha = 25.0\n")
+        proc.send_signal(signal.SIGHUP)
+        log.wait_for(r"reload refused, keeping the running config: .*none.toml: line 2: engine.alpha", timeout=10)
+        assert proc.poll() is None and ctl_status(tmp_path)["halted"] is None
+
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
     finally:
