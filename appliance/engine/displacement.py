@@ -79,11 +79,27 @@ def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, lin
         along = _quat.qmul(line.start, _quat.qexp(float(u) * line.step))
         deviation = _quat.qlog(_quat.qmul(_quat.qconj(along), rotations))
         root_along = line.root_start + float(u) * (line.root_end - line.root_start)
-        return _quat.qmul(along, _quat.qexp(d * deviation)), root_along + d * (root - root_along)
+        scaled = deviation * _factors(deviation, d)[:, None]
+        return _quat.qmul(along, _quat.qexp(scaled)), root_along + d * (root - root_along)
     along, root_along = line.at(u)
     deviation = quat.qlog(quat.qmul(quat.qconj(along), rotations))
-    displaced = quat.qmul(along, quat.qexp(d * deviation))
+    displaced = quat.qmul(along, quat.qexp(deviation * _factors(deviation, d)[..., None]))
     return displaced, root_along + d * (np.asarray(root) - root_along)
+
+
+_TAPER_FROM = 2.2   # radians
+
+
+def _factors(deviation: np.ndarray, d: float) -> np.ndarray:
+    """Per-joint factor: ``d``, easing to 1 as the deviation nears pi.
+
+    A deviation of pi is the same rotation whichever way it points, and ``log`` flips its axis
+    there from one frame to the next; scaling both by ``d`` would turn that harmless flip into a
+    jump of up to ``|d - 1| * pi``. Easing to 1 towards pi keeps the result continuous.
+    """
+    angle = np.sqrt(np.sum(deviation * deviation, axis=-1))
+    x = np.clip((np.pi - angle) / (np.pi - _TAPER_FROM), 0.0, 1.0)
+    return 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
 
 
 def target_d(change: float, settings: EngineSettings) -> float:

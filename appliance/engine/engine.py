@@ -121,7 +121,11 @@ class DanceEngine:
         self._segments = np.asarray(db.segments, dtype=np.float64)
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
-        self._keyframes = np.sort(np.asarray(db.pool_keyframes, dtype=np.int64))
+        kinematic, violent = analyse_pool(db)
+        self._keyframes = (kinematic if self.settings.warp_keys == "kinematic"
+                           else np.sort(np.asarray(db.pool_keyframes, dtype=np.int64)))
+        self.selector.set_motion_beats(self._keyframes)
+        self.selector.set_violent_frames(violent)
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
@@ -421,6 +425,18 @@ class ForwardKinematics:
         self._local[:, 3, 3] = 1.0
         self._local[:, :3, 3] = np.asarray(offsets, dtype=np.float64)[self.order]
 
+    def positions_batch(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
+        """World positions ``(F, J, 3)`` of many frames ``(F, J, 4)``, roots ``(F, 3)``."""
+        frames, joints = rotations.shape[:2]
+        world = np.broadcast_to(self._local, (frames,) + self._local.shape).copy()
+        world[..., :3, :3] = quat.to_matrix(rotations[:, self.order])
+        world[:, : self.roots, :3, 3] = root[:, None, :]
+        for lo, hi, parent in self.blocks:
+            world[:, lo:hi] = world[:, parent] @ world[:, lo:hi]
+        out = np.empty((frames, joints, 3))
+        out[:, self.order] = world[..., :3, 3]
+        return out
+
     def positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
         """World positions ``(J, 3)`` of local rotations ``(J, 4)`` with the root at ``root (3,)``."""
         world = self._local.copy()
@@ -431,6 +447,57 @@ class ForwardKinematics:
         out = np.empty((len(rotations), 3))
         out[self.order] = world[:, :3, 3]
         return out
+
+
+def analyse_pool(db: SongDatabase, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Motion beats and violent frames of the pool: ``(K,)`` frame indices, ``(P,)`` bool.
+
+    Motion beats are the pool frames where the body is stillest: local minima of the mean joint
+    speed. Violent frames are the 0.1 % of frames whose fastest joint moves most (capture glitches,
+    marker swaps): candidates holding them are avoided.
+
+    The database's keyframes are minima of the Weight Effort (joint *angular* speeds, eq. 1); what
+    a viewer (and the Bailando beat measure) sees as the motion's beat is where the joints'
+    *positions* stop, which can be a tenth of a second away. Computed once per database, in chunks
+    so memory stays small: forward kinematics of every pool frame, the speed smoothed by a
+    Gaussian of 1/12 s, minima kept at least 0.15 s apart.
+    """
+    fk = ForwardKinematics(db.parents, db.offsets)
+    rotations, roots = db.pool_rotations, db.pool_root
+    speed = np.empty(len(rotations))
+    fastest = np.zeros(len(rotations))
+    previous = None
+    for lo in range(0, len(rotations), chunk):
+        hi = min(lo + chunk, len(rotations))
+        positions = fk.positions_batch(np.asarray(rotations[lo:hi], dtype=np.float64),
+                                       np.asarray(roots[lo:hi], dtype=np.float64))
+        if previous is not None:
+            positions = np.concatenate([previous, positions])
+        steps = np.linalg.norm(np.diff(positions, axis=0), axis=2)
+        speed[lo + (0 if previous is not None else 1): hi] = steps.mean(axis=1)
+        fastest[lo + (0 if previous is not None else 1): hi] = steps.max(axis=1)
+        previous = positions[-1:]
+    speed[0] = speed[1] if len(speed) > 1 else 0.0
+    sigma = db.fps / 12.0
+    radius = max(int(3 * sigma), 1)
+    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    smooth = np.convolve(np.pad(speed, radius, mode="edge"), kernel / kernel.sum(), mode="valid")
+    minima = np.flatnonzero((smooth[1:-1] < smooth[:-2]) & (smooth[1:-1] <= smooth[2:])) + 1
+    gap = max(int(0.15 * db.fps), 1)
+    kept = [int(m) for m in minima[:1]]
+    for m in minima[1:]:
+        if m - kept[-1] >= gap:
+            kept.append(int(m))
+        elif smooth[m] < smooth[kept[-1]]:
+            kept[-1] = int(m)
+    # Steps across the boundary of two clips stored side by side are not motion: leave them out.
+    starts = np.asarray(db.cand_start, dtype=np.int64)
+    inside = np.zeros(len(rotations) + 1, dtype=np.int64)
+    np.add.at(inside, starts + 1, 1)
+    np.add.at(inside, starts + np.asarray(db.cand_frames, dtype=np.int64), -1)
+    covered = np.cumsum(inside)[:-1] > 0
+    limit = np.percentile(fastest[covered], 99.9) if covered.any() else np.inf
+    return np.array(kept, dtype=np.int64), covered & (fastest > limit)
 
 
 def _check_database(db: SongDatabase) -> None:

@@ -62,6 +62,30 @@ class Selector:
         self._starts = np.asarray(db.cand_start, dtype=np.int64)
         self._frames = np.asarray(db.cand_frames, dtype=np.int64)
         self.recent: deque[tuple[int, int]] = deque(maxlen=max(settings.recent_count, 1))
+        self.rhythm_misfit = np.zeros(db.num_candidates)
+        self.violent = np.zeros(db.num_candidates, dtype=bool)
+
+    def set_violent_frames(self, violent: np.ndarray) -> None:
+        """Penalize candidates holding any of the pool's most violent frames ``(P,)`` bool."""
+        counts = np.concatenate([[0], np.cumsum(violent)])
+        held = counts[self._starts + self._frames] - counts[self._starts + 1]
+        self.violent = held > 0
+
+    def set_motion_beats(self, beats: np.ndarray) -> None:
+        """Rate each candidate by how its motion beats (sorted pool frames) fit its segment's beats.
+
+        The time warp can put one motion beat on each music beat only if the candidate has about
+        as many of them as its segment has beats; ``1 - min(n_motion/n_music, n_music/n_motion)``
+        is the misfit, 0 for a candidate that stops once per beat. Vectorized, once per database.
+        """
+        counts = (np.searchsorted(beats, self._starts + self._frames) - np.searchsorted(beats, self._starts))
+        music = np.asarray(self.db.beats, dtype=np.float64)
+        segments = np.asarray(self.db.segments, dtype=np.float64)
+        per_segment = np.searchsorted(music, segments[:, 1]) - np.searchsorted(music, segments[:, 0])
+        owner = np.repeat(np.arange(len(segments)), np.diff(np.asarray(self.db.segment_cand_offsets)))
+        wanted = np.maximum(per_segment[owner], 1).astype(np.float64)
+        have = np.maximum(counts, 1e-9).astype(np.float64)
+        self.rhythm_misfit = 1.0 - np.minimum(have / wanted, wanted / have)
 
     # ----------------------------------------------------------------- eq. 4
     def target(self, current_intensity: float, user_change: float, user_level: float) -> float:
@@ -71,8 +95,13 @@ class Selector:
         return float(np.clip(aim, 0.0, 1.0))
 
     def eq4_cost(self, candidates: np.ndarray, target: float) -> np.ndarray:
-        """``|I_mc^l - target|`` for candidates ``(n,)``."""
-        return np.abs(self.intensity[candidates] - target)
+        """``|I_mc^l - target|`` for candidates ``(n,)``, plus the weighted rhythm misfit."""
+        cost = np.abs(self.intensity[candidates] - target)
+        if self.settings.rhythm_weight:
+            cost = cost + self.settings.rhythm_weight * self.rhythm_misfit[candidates]
+        if self.settings.violent_penalty:
+            cost = cost + self.settings.violent_penalty * self.violent[candidates]
+        return cost
 
     # ----------------------------------------------------------------- choices
     def at_boundary(self, current: int, next_segment: int, target: float, shown: np.ndarray,

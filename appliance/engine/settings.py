@@ -13,6 +13,7 @@ from typing import Any
 from ..errors import ConfigError
 
 SWITCH_POINTS = ("bar", "beat", "segment")
+WARP_KEYS = ("kinematic", "keyframes")
 GRAVITY_MODES = ("track", "magnitude", "keep")
 
 
@@ -49,6 +50,12 @@ class EngineSettings:
         Weight of the posture/velocity difference (radians per joint, mean) in a switch's cost.
     transition_weight : float
         Weight of the database's junction cost when choosing among allowed transitions.
+    rhythm_weight : float
+        Weight of a candidate's rhythm misfit (how far its count of motion beats is from its music
+        segment's count of beats, 0..1) next to eq. 4: the time warp can only align what is there.
+    violent_penalty : float
+        Cost added to a candidate holding one of the library's 0.1 % most violent frames (by the
+        fastest joint's step): capture glitches and marker swaps are not danced.
     recent_penalty : float
         Cost added to a candidate that replays frames used in the last ``recent_count`` choices.
     recent_count : int
@@ -75,6 +82,10 @@ class EngineSettings:
         Largest local deviation of the time warp from the candidate's own scale (fraction).
     beat_snap_fraction : float
         A keyframe is moved onto a beat only when it is nearer than this fraction of a beat period.
+    warp_keys : str
+        What the time warp puts on the beats: ``"kinematic"`` (default) the moments the joints'
+        positions stop (minima of mean joint speed, computed from the pool when the engine
+        starts), ``"keyframes"`` the database's Weight Effort minima (``pool_keyframes``).
     """
 
     alpha: float = 1.0
@@ -90,6 +101,8 @@ class EngineSettings:
     switch_hysteresis: float = 0.08
     pose_weight: float = 0.5
     transition_weight: float = 0.2
+    rhythm_weight: float = 0.5
+    violent_penalty: float = 1.0
     recent_penalty: float = 0.6
     recent_count: int = 6
     shortlist: int = 24
@@ -101,8 +114,9 @@ class EngineSettings:
     range_high_pct: float = 90.0
     range_min_decades: float = 0.6
     neutral_intensity: float = 0.5
-    max_warp: float = 0.12
-    beat_snap_fraction: float = 0.3
+    max_warp: float = 0.2
+    beat_snap_fraction: float = 0.45
+    warp_keys: str = "kinematic"
 
     def __post_init__(self) -> None:
         problems = [p for f in fields(self) if (p := _check(f.name, getattr(self, f.name)))]
@@ -146,12 +160,13 @@ _BOUNDS: dict[str, tuple] = {
     "d_ramp_s": (float, 0.0, 10.0), "margin_s": (float, 0.05, 5.0), "blend_s": (float, 0.0, 3.0),
     "switch_at": (str, SWITCH_POINTS), "switch_hysteresis": (float, 0.0, 10.0),
     "pose_weight": (float, 0.0, 100.0), "transition_weight": (float, 0.0, 100.0),
-    "recent_penalty": (float, 0.0, 100.0), "recent_count": (int, 0, 64), "shortlist": (int, 1, 4096),
+    "rhythm_weight": (float, 0.0, 100.0), "violent_penalty": (float, 0.0, 100.0), "recent_penalty": (float, 0.0, 100.0), "recent_count": (int, 0, 64), "shortlist": (int, 1, 4096),
     "gravity": (str, GRAVITY_MODES), "gravity_tau_s": (float, 0.05, 60.0),
     "window_min_s": (float, 0.1, 30.0), "range_tau_s": (float, 1.0, 36000.0),
     "range_low_pct": (float, 0.0, 100.0), "range_high_pct": (float, 0.0, 100.0),
     "range_min_decades": (float, 0.0, 6.0), "neutral_intensity": (float, 0.0, 1.0),
     "max_warp": (float, 0.0, 0.5), "beat_snap_fraction": (float, 0.0, 0.5),
+    "warp_keys": (str, WARP_KEYS),
 }
 
 
