@@ -248,8 +248,7 @@ class Daemon:
             log.error("halted: %s", self.config_error)
         self._open_display()
         self._open_control()
-        self._load_songs()
-        self._open_outputs()
+        self._load_songs()  # opens the outputs too, once a song is there
         self._open_sensors()
         self._publish_status()
         self.notifier.ready(self.status_line())
@@ -453,9 +452,10 @@ class Daemon:
             self.notes.append(f"reload refused: {error.splitlines()[0]}")
             self.notifier.ready(self.status_line())
             return {"ok": False, "error": f"reload refused, keeping the running config: {error}"}
-        was_halted_on_config = self.config_error is not None
+        # Halted (bad config before, or no song): a reload is also the operator's "try again".
+        retry_song = self.config_error is not None or self.session is None
         self.config_error = None
-        problems = self.apply(new, force_song=was_halted_on_config)
+        problems = self.apply(new, force_song=retry_song)
         log.info("config reloaded from %s", self.config_path)
         self.notifier.ready(self.status_line())
         return {"ok": not problems, **({"error": "; ".join(problems)} if problems else {})}
