@@ -18,6 +18,7 @@ import numpy as np
 from ..errors import DisplayError
 from . import figure, font
 from ._gl import gles2
+from .floor import GRID_LINE_WIDTH, FloorMesh
 from .overlay import FLOATS_PER_VERTEX, build_overlay
 from .scene import Scene
 
@@ -30,9 +31,8 @@ CAMERA_HEIGHT = 0.78  # figure heights above the floor
 TARGET_HEIGHT = 0.5
 CAMERA_LAG = 0.3  # seconds: time constant of the camera following the dancer
 FLOOR_RISE = 4.0  # seconds for the tracked floor to come up (it drops at once)
-FLOOR_SIZE = 30.0  # figure heights
 SHADOW_DARKNESS = 0.7  # share of light the blob shadow takes at most
-SHADOW_AREA = 4.0  # figure heights: side of the floor square the shadow map covers
+SHADOW_AREA = 2.8  # figure heights: side of the floor square the shadow map covers
 SHADOW_TEXELS = 64
 
 _SCENE_VERTEX = """
@@ -66,27 +66,20 @@ uniform sampler2D u_shadow;
 uniform vec4 u_shadow_area;  // x0, z0, 1 / width, 1 / depth of the shadow map on the floor
 uniform vec3 u_eye;
 uniform vec3 u_light;
-uniform vec3 u_center;       // floor point under the dancer
-uniform vec4 u_grid;         // spacing, half line width, light radius, fog radius
-uniform float u_pixel_angle; // radians per pixel, for grid antialiasing
+uniform vec2 u_grid;         // spacing, half line width
 uniform vec3 u_background;
 
+// Floor: v_normal = (pixel size on the floor, grid-line visibility, -), v_color = (stage light,
+// fog, -), all interpolated from the floor mesh's vertices (see floor.py).
 vec3 floor_color() {
     vec2 cell = abs(fract(v_world.xz / u_grid.x - 0.5) - 0.5) * u_grid.x;
-    vec3 to_eye = u_eye - v_world;
-    float dist = length(to_eye);
-    float grazing = max(abs(to_eye.y) / dist, 0.2);
-    float pixel = dist * u_pixel_angle / grazing;
-    float line = 1.0 - smoothstep(u_grid.y, u_grid.y + pixel, min(cell.x, cell.y));
-    line *= 1.0 - smoothstep(0.08, 0.35, pixel / u_grid.x);  // lines closer than pixels: fade
-    vec3 base = mix(vec3(0.30, 0.315, 0.35), vec3(0.46, 0.49, 0.54), line);
-    vec2 uv = (v_world.xz - u_shadow_area.xy) * u_shadow_area.zw;
-    if (uv.x > 0.0 && uv.x < 1.0 && uv.y > 0.0 && uv.y < 1.0) {
-        base *= texture2D(u_shadow, uv).r;
-    }
-    float r = length(v_world.xz - u_center.xz);
-    float spot = 1.0 - 0.55 * smoothstep(0.0, u_grid.z, r);
-    return mix(base * spot, u_background, smoothstep(0.25 * u_grid.w, u_grid.w, r));
+    float line = 1.0 - smoothstep(u_grid.y, u_grid.y + v_normal.x, min(cell.x, cell.y));
+    vec3 base = mix(vec3(0.30, 0.315, 0.35), vec3(0.46, 0.49, 0.54), line * v_normal.y) * v_color.r;
+#ifdef SHADOWED
+    vec2 uv = clamp((v_world.xz - u_shadow_area.xy) * u_shadow_area.zw, 0.0, 1.0);
+    base *= texture2D(u_shadow, uv).r;
+#endif
+    return mix(base, u_background, v_color.g);
 }
 
 // The shadow map: drawn top-down into a small texture, the sum of soft blobs under the joints.
@@ -97,6 +90,9 @@ vec3 shadow_map_color() {
         vec2 d = (v_world.xz - u_blobs[i].xy) / u_blobs[i].z;
         occlusion += u_blobs[i].w * exp(-dot(d, d));
     }
+    // Fade to no shadow at the map's edge: the floor clamps to edge texels beyond it.
+    vec2 edge = abs((v_world.xz - u_shadow_area.xy) * u_shadow_area.zw - 0.5) * 2.0;
+    occlusion *= 1.0 - smoothstep(0.85, 1.0, max(edge.x, edge.y));
     return vec3(1.0 - u_shadow_darkness * (1.0 - exp(-occlusion)));
 }
 
@@ -165,12 +161,20 @@ class Renderer:
         attributes = ["a_position", "a_normal", "a_color"]
         self._body_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT, attributes)
         self._floor_program = _Program(_SCENE_VERTEX, "#define FLOOR\n" + _SCENE_FRAGMENT, attributes)
+        self._shadowed_floor_program = _Program(
+            _SCENE_VERTEX, "#define FLOOR\n#define SHADOWED\n" + _SCENE_FRAGMENT, attributes)
+        self._floor_mesh = FloorMesh()
         self._shadow_program = _Program(_SCENE_VERTEX, "#define SHADOW_MAP\n" + _SCENE_FRAGMENT, attributes)
         self._overlay_program = _Program(_OVERLAY_VERTEX, _OVERLAY_FRAGMENT,
                                          ["a_pixel", "a_uv", "a_rgba"])
         self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo, self._overlay_vbo = (
             int(b) for b in gl.glGenBuffers(5)
         )
+        self._floor_mesh_vbo, self._floor_inner_ibo, self._floor_outer_ibo = (int(b) for b in gl.glGenBuffers(3))
+        for buffer, indices in ((self._floor_inner_ibo, self._floor_mesh.inner_indices),
+                                (self._floor_outer_ibo, self._floor_mesh.outer_indices)):
+            gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, buffer)
+            gl.glBufferData(gl.GL_ELEMENT_ARRAY_BUFFER, indices.nbytes, indices, gl.GL_STATIC_DRAW)
         self._font_texture, self._atlas_shape = _font_texture()
         self._shadow_target = _TextureTarget(SHADOW_TEXELS, SHADOW_TEXELS)
         self._layout_key = None
@@ -183,7 +187,6 @@ class Renderer:
         self._floor_y = None
         self._framing = None
         self._last_time = None
-        self._read_buffer = np.empty((self.height, self.width, 4), dtype=np.uint8)
 
     def draw(self, scene: Scene, advance: bool = True) -> None:
         """Draw one frame into the bound framebuffer (the caller swaps or reads it).
@@ -215,18 +218,23 @@ class Renderer:
 
     def read_pixels(self) -> np.ndarray:
         """Read the bound framebuffer: np.ndarray [shape=(H, W, 3), dtype=uint8], top row first."""
+        # A fresh buffer each time: the caller keeps the frame, and handing out a flipped view
+        # of it spares a 2.7 MB copy per snapshot.
+        pixels = np.empty((self.height, self.width, 4), dtype=np.uint8)
         gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
         _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
-                         self._read_buffer.ctypes.data_as(ctypes.c_void_p))
-        return np.ascontiguousarray(self._read_buffer[::-1, :, :3])
+                         pixels.ctypes.data_as(ctypes.c_void_p))
+        return pixels[::-1, :, :3]
 
     def release(self) -> None:
         """Free GL objects (the context must still be current)."""
-        gl.glDeleteBuffers(5, [self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo,
-                               self._overlay_vbo])
+        gl.glDeleteBuffers(8, [self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo,
+                               self._overlay_vbo, self._floor_mesh_vbo, self._floor_inner_ibo,
+                               self._floor_outer_ibo])
         gl.glDeleteTextures(1, [self._font_texture])
         self._shadow_target.delete()
-        for program in (self._body_program, self._floor_program, self._shadow_program):
+        for program in (self._body_program, self._floor_program, self._shadowed_floor_program,
+                        self._shadow_program):
             program.delete()
         self._overlay_program.delete()
 
@@ -292,7 +300,6 @@ class Renderer:
             blobs[:count, 2] = 0.1 * height + 0.25 * above
             # Joints high above the floor cast fainter and wider shadows.
             blobs[:count, 3] = (3.0 / max(count, 1)) * np.exp(-above / (0.9 * height))
-            center = casters.mean(axis=0)
         side = SHADOW_AREA * height
         x0, z0 = float(center[0]) - side / 2, float(center[2]) - side / 2
         # Top-down orthographic view of the square: x -> screen x, z -> screen y.
@@ -307,30 +314,41 @@ class Renderer:
         gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE, np.ascontiguousarray(ortho.T))
         gl.glUniform4fv(program.uniform("u_blobs"), 16, blobs)
         gl.glUniform1f(program.uniform("u_shadow_darkness"), SHADOW_DARKNESS)
+        gl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
         self._draw_strip(program, quad)
         gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self._target_framebuffer)
         return x0, z0, side
 
     def _draw_floor(self, scene: Scene, eye, view_proj, shadow_area) -> None:
         height = scene.figure_height
-        half = FLOOR_SIZE * height / 2
-        x, z, y = float(self._target[0]), float(self._target[2]), self._floor_y
-        quad = np.array([[x - half, y, z - half], [x - half, y, z + half],
-                         [x + half, y, z - half], [x + half, y, z + half]], dtype=np.float32)
-        program = self._floor_program
-        gl.glUseProgram(program.id)
-        _set_camera(program, eye, view_proj)
-        gl.glUniform3f(program.uniform("u_center"), x, y, z)
         spacing = _nice_spacing(height / 4.0)
-        gl.glUniform4f(program.uniform("u_grid"), spacing, spacing * 0.012, 2.2 * height, 9.0 * height)
-        gl.glUniform1f(program.uniform("u_pixel_angle"), math.radians(FIELD_OF_VIEW) / self.height)
-        gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+        vertices = self._floor_mesh.vertices(
+            float(self._target[0]), float(self._target[2]), self._floor_y, height, eye,
+            math.radians(FIELD_OF_VIEW) / self.height, spacing,
+        )
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_mesh_vbo)
+        gl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices, gl.GL_STREAM_DRAW)
+        gl.glDisable(gl.GL_CULL_FACE)
         x0, z0, side = shadow_area
-        gl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
-        gl.glActiveTexture(gl.GL_TEXTURE0)
-        gl.glBindTexture(gl.GL_TEXTURE_2D, self._shadow_target.texture)
-        gl.glUniform1i(program.uniform("u_shadow"), 0)
-        self._draw_strip(program, quad)
+        # The inner disk samples the shadow map; the rest of the floor, most of its pixels, not.
+        for program, indices, count in (
+            (self._shadowed_floor_program, self._floor_inner_ibo, self._floor_mesh.inner_indices.size),
+            (self._floor_program, self._floor_outer_ibo, self._floor_mesh.outer_indices.size),
+        ):
+            gl.glUseProgram(program.id)
+            _set_camera(program, eye, view_proj)
+            gl.glUniform2f(program.uniform("u_grid"), spacing, spacing * GRID_LINE_WIDTH)
+            gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+            if program is self._shadowed_floor_program:
+                gl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
+                gl.glActiveTexture(gl.GL_TEXTURE0)
+                gl.glBindTexture(gl.GL_TEXTURE_2D, self._shadow_target.texture)
+                gl.glUniform1i(program.uniform("u_shadow"), 0)
+            _attribute(program.attribute("a_position"), 3, 36, 0)
+            _attribute(program.attribute("a_normal"), 3, 36, 12)
+            _attribute(program.attribute("a_color"), 3, 36, 24)
+            gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, indices)
+            gl.glDrawElements(gl.GL_TRIANGLES, count, gl.GL_UNSIGNED_SHORT, ctypes.c_void_p(0))
 
     def _draw_strip(self, program: "_Program", strip: np.ndarray) -> None:
         """Draw a 4-vertex triangle strip with an upward normal and white colour."""
