@@ -67,9 +67,20 @@ def test_rank_intensity_spreads_over_unit_interval():
 
 
 # ------------------------------------------------------------------------------ eqs. 5-6
+def wobbly_motion(rng, frames: int, joints: int, deviation: float = 1.2) -> np.ndarray:
+    """Rotations ``(F, J, 4)`` that wander up to ``deviation`` radians off a geodesic."""
+    ends = random_rotations(rng, (2, joints))
+    u = np.linspace(0, 1, frames)[:, None]
+    line = quat.slerp(np.broadcast_to(ends[0], (frames, joints, 4)), np.broadcast_to(ends[1], (frames, joints, 4)), u)
+    wander = rng.normal(size=(frames, joints, 3))
+    wander *= (deviation * rng.uniform(0, 1, (frames, joints, 1)) / np.linalg.norm(wander, axis=-1, keepdims=True))
+    wander[[0, -1]] = 0.0
+    return quat.qmul(line, quat.qexp(wander))
+
+
 def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
     rng = np.random.default_rng(1)
-    frames = quat.make_continuous(random_rotations(rng, (11, 6)))
+    frames = wobbly_motion(rng, 11, 6)
     root = rng.normal(size=(11, 3))
     line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
     u = np.linspace(0, 1, 11)
@@ -84,7 +95,7 @@ def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
 
 def test_eq6_keeps_the_segment_ends_and_scales_the_deviation():
     rng = np.random.default_rng(2)
-    frames = quat.make_continuous(random_rotations(rng, (9, 4)))
+    frames = wobbly_motion(rng, 9, 4, deviation=1.5)
     line = SegmentLine.between(frames[0], frames[-1], np.zeros(3), np.zeros(3))
     u = np.linspace(0, 1, 9)
     big, _ = displace(frames, np.zeros((9, 3)), u, line, 1.5)
@@ -93,13 +104,22 @@ def test_eq6_keeps_the_segment_ends_and_scales_the_deviation():
     along, _ = line.at(u)
     angle_before = quat.qangle(quat.qmul(quat.qconj(along), frames))
     angle_after = quat.qangle(quat.qmul(quat.qconj(along), big))
-    small = angle_before < 2.0  # away from the pi wrap the deviation angle scales exactly
-    np.testing.assert_allclose(angle_after[small], np.minimum(1.5 * angle_before[small], np.pi), atol=1e-9)
+    np.testing.assert_allclose(angle_after, 1.5 * angle_before, atol=1e-9)
+
+
+def test_eq6_stays_continuous_where_the_deviation_wraps_at_pi():
+    # A joint turning through pi away from its line: log flips the axis there; the result must not.
+    angles = np.linspace(np.pi - 0.2, np.pi + 0.2, 41)
+    frames = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), angles)[:, None, :]
+    line = SegmentLine.between(quat.identity((1,)), quat.identity((1,)), np.zeros(3), np.zeros(3))
+    out, _ = displace(frames, np.zeros((41, 3)), np.linspace(0, 1, 41), line, 1.6)
+    steps = quat.qangle(quat.qmul(quat.qconj(out[:-1]), out[1:]))
+    assert steps.max() < 0.05
 
 
 def test_fast_single_pose_path_matches_the_batch_path():
     rng = np.random.default_rng(3)
-    frames = quat.make_continuous(random_rotations(rng, (5, 7)))
+    frames = wobbly_motion(rng, 5, 7)
     root = rng.normal(size=(5, 3))
     line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
     batch, batch_root = displace(frames, root, np.linspace(0, 1, 5), line, 0.6)

@@ -329,7 +329,7 @@ class DanceEngine:
             incoming.align = RootAlignment.centred(root)
             self._playing = incoming
         else:
-            self._switch(incoming, t)
+            self._switch(incoming, t, shown=self._shown)
         self._log(t, _INSIDE, Choice(choice.candidate, choice.cost, "start"), self.user.meter(t), 0.0,
                   float(self.selector.intensity[choice.candidate]))
 
@@ -346,9 +346,13 @@ class DanceEngine:
         return _Playing(candidate, segment, offset, start, frames, warp_t + offset, warp_f, line,
                         float(self.selector.intensity[candidate]), RootAlignment.identity())
 
-    def _switch(self, incoming: _Playing, t: float) -> None:
-        """Make ``incoming`` the playing segment at ``t``: align its root, blend from the shown pose."""
-        shown_rot, shown_root = self._pose(self._playing, t)
+    def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Make ``incoming`` the playing segment at ``t``: align its root, blend from the shown pose.
+
+        ``shown`` defaults to the outgoing segment's pose at ``t``; a restart passes the last pose
+        displayed, since the clock jumped.
+        """
+        shown_rot, shown_root = shown if shown is not None else self._pose(self._playing, t)
         raw_rot, raw_root = self._raw_pose(incoming, t)
         incoming.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
         aligned_rot, aligned_root = incoming.align.apply(raw_rot, raw_root)

@@ -1,0 +1,152 @@
+"""The engine as the daemon drives it: continuity, determinism, fallback, sensor loss, settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from appliance.database import SongDatabase
+from appliance.engine import DECISION_LOG_LENGTH, DanceEngine, EngineSettings, PoseFrame
+from appliance.errors import ConfigError
+from engine_fixtures import real_database, synthetic_database
+
+
+@pytest.fixture(scope="module")
+def synthetic_db(tmp_path_factory) -> SongDatabase:
+    return SongDatabase.load(synthetic_database(tmp_path_factory.mktemp("db") / "syn.dbx"))
+
+
+@pytest.fixture(scope="module")
+def stranded_db(tmp_path_factory) -> SongDatabase:
+    """No transitions at all: every boundary is a fallback."""
+    path = tmp_path_factory.mktemp("db") / "stranded.dbx"
+    return SongDatabase.load(synthetic_database(path, with_transitions=False, segments=6))
+
+
+@pytest.fixture(scope="module")
+def salsa_db(tmp_path_factory, shared_data) -> SongDatabase:
+    files = sorted((shared_data / "mocap" / "cmu_60_61_salsa").glob("*.bvh"))[:2]
+    path = tmp_path_factory.mktemp("db") / "salsa.dbx"
+    return SongDatabase.load(real_database(path, files, seconds=16.0, max_frames=1200, stride=20))
+
+
+def calm_energetic_calm(seconds: float, rate: float = 100.0, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * rate)) / rate
+    sigma = np.where((t > seconds / 3) & (t < 2 * seconds / 3), 1.0, 0.04)
+    accel = np.array([0.0, 1.0, 0.0]) + rng.normal(size=(len(t), 3)) * sigma[:, None]
+    return np.column_stack([t, accel])
+
+
+def run(db, seconds, fps=60.0, samples=None, settings=None, seed=0):
+    engine = DanceEngine(db, settings=settings or EngineSettings(), seed=seed)
+    if samples is None:
+        engine.set_sensor_present(False)
+    frames, fed = [], 0
+    for k in range(int(seconds * fps)):
+        t = k / fps
+        if samples is not None:
+            upto = int(np.searchsorted(samples[:, 0], t, side="right"))
+            engine.push_samples(samples[fed:upto])
+            fed = upto
+        frames.append(engine.frame(t))
+    return engine, frames
+
+
+def test_frames_have_the_promised_shape(synthetic_db):
+    engine, frames = run(synthetic_db, 1.0)
+    f = frames[-1]
+    assert isinstance(f, PoseFrame)
+    joints = len(synthetic_db.parents)
+    assert f.rotations.shape == (joints, 4) and f.root.shape == (3,) and f.positions.shape == (joints, 3)
+    assert 0.0 <= f.user_intensity <= 1.0 and 0.0 <= f.motion_intensity <= 1.0
+    assert isinstance(f.clip, str) and f.d > 0
+    np.testing.assert_allclose(np.linalg.norm(f.rotations, axis=1), 1.0, atol=1e-9)
+
+
+def test_same_inputs_give_the_same_dance(salsa_db):
+    samples = calm_energetic_calm(16.0)
+    a, frames_a = run(salsa_db, 16.0, samples=samples)
+    b, frames_b = run(salsa_db, 16.0, samples=samples)
+    assert list(a.decisions) == list(b.decisions)
+    for fa, fb in zip(frames_a, frames_b):
+        np.testing.assert_array_equal(fa.positions, fb.positions)
+
+
+def test_dance_is_continuous_across_every_switch(salsa_db):
+    engine, frames = run(salsa_db, 16.0, fps=120.0, samples=calm_energetic_calm(16.0))
+    positions = np.stack([f.positions for f in frames])
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=2).max(axis=1)
+    library = np.asarray(salsa_db.pool_rotations)  # the library's own motion at its frame rate
+    skeleton = salsa_db.skeleton(library[:1200].astype(np.float64), np.asarray(salsa_db.pool_root[:1200], dtype=np.float64))
+    own = np.linalg.norm(np.diff(skeleton.world_positions(), axis=0), axis=2).max(axis=1) * salsa_db.fps / 120.0
+    assert steps.max() <= np.percentile(own, 99.9) * 1.5
+    switches = [d["t"] for d in engine.decisions if d["how"] in ("transition", "switch", "fallback")]
+    assert len(switches) >= 3
+    # The root never jumps across the floor: the largest horizontal root step stays a walking step.
+    roots = np.stack([f.root for f in frames])
+    floor_steps = np.linalg.norm(np.diff(roots[:, [0, 2]], axis=0), axis=1)
+    assert floor_steps.max() * 120.0 < 3.0 * 1.0   # under 3 m/s for a metre-scale skeleton
+
+
+def test_fallback_never_freezes_nor_loops_one_clip(stranded_db):
+    engine, frames = run(stranded_db, 24.0 * 2, fps=30.0)
+    how = [d["how"] for d in engine.decisions if d["kind"] == "segment"]
+    assert how and all(h == "fallback" for h in how)
+    chosen = [d["candidate"] for d in engine.decisions if d["kind"] == "segment"]
+    assert all(a != b for a, b in zip(chosen, chosen[1:]))
+    ranges = [(d["start_frame"], d["start_frame"] + d["frames"]) for d in engine.decisions if d["kind"] == "segment"]
+    for previous, current in zip(ranges, ranges[1:]):
+        assert not (current[0] < previous[1] and current[1] > previous[0])   # no replay of the frames just used
+    positions = np.stack([f.positions for f in frames])
+    moving = np.linalg.norm(np.diff(positions, axis=0), axis=2).max(axis=1)
+    window = 15  # half a second
+    still = np.convolve(moving < 1e-6, np.ones(window), mode="valid")
+    assert still.max() < window    # never half a second without motion
+
+
+def test_user_intensity_steers_the_motion(salsa_db):
+    engine, _ = run(salsa_db, 16.0, samples=calm_energetic_calm(16.0))
+    rows = [d for d in engine.decisions if d["how"] != "start"]
+    t = np.array([d["t"] for d in rows])
+    aim = np.array([d["target"] for d in rows])
+    energetic = (t > 16 / 3 + 1.0) & (t < 2 * 16 / 3 + 0.5)
+    assert aim[energetic].mean() > aim[~energetic].mean() + 0.2
+    d = np.array([d["d"] for d in rows])
+    assert d.max() > 1.0 and d.min() < 1.0
+
+
+def test_sensor_loss_goes_neutral(synthetic_db):
+    engine = DanceEngine(synthetic_db, settings=EngineSettings(neutral_intensity=0.3))
+    engine.push_samples(calm_energetic_calm(3.0))
+    engine.frame(0.0)
+    engine.set_sensor_present(False)
+    frame = engine.frame(1.0)
+    assert frame.user_intensity == pytest.approx(0.3)
+
+
+def test_decision_log_is_bounded_and_restart_keeps_dancing(synthetic_db):
+    engine = DanceEngine(synthetic_db, settings=EngineSettings(switch_at="beat"))
+    assert engine.decisions.maxlen == DECISION_LOG_LENGTH
+    seen = []
+    engine.on_decision = seen.append
+    last = None
+    for k in range(0, 60 * 20):  # 20 s of an 8 s song: it loops on its own
+        last = engine.frame(k / 60.0)
+    assert len(seen) > 20
+    before = last.positions.copy()
+    engine.restart(0.0)
+    again = engine.frame(0.0)
+    # Restarting blends from the pose shown: no jump at the restart.
+    assert np.abs(again.positions - before).max() < 1e-6 + 0.05 * np.ptp(before)
+
+
+def test_live_settings_are_validated(synthetic_db):
+    engine = DanceEngine(synthetic_db)
+    engine.update_settings(alpha=2.0, switch_at="segment")
+    assert engine.settings.alpha == 2.0
+    with pytest.raises(ConfigError, match="beta"):
+        engine.update_settings(beta=-1.0)
+    with pytest.raises(ConfigError, match="did you mean 'margin_s'"):
+        engine.update_settings(margins=0.5)
+    engine.frame(0.5)
