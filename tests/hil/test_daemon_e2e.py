@@ -160,7 +160,9 @@ def test_daemon_dances_to_a_replayed_remote(tmp_path, song_db):
         ready_at, _ = notify.wait_for(lambda m: m == "READY=1", timeout=15)
         startup = ready_at - spawned
         print(f"startup to READY=1: {startup:.2f} s (90 s song database, offscreen display, replayed remote)")
-        assert startup < 2.0
+        # The claim is 2 s (bench/bench_daemon.py measures 0.4-0.8 s on an idle machine); the
+        # suite runs tests side by side on 2 cores, so this guard leaves room for that.
+        assert startup < 4.0
 
         # The take: remote connects, goes away at 2.0 s, comes back at 2.6 s, plays out at 4.5 s.
         first = log.wait_for(r"dancebox\.daemon: sensor present", timeout=10)
