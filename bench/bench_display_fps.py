@@ -38,19 +38,24 @@ def scenes(path: Path, frames: int) -> list[Scene]:
     ]
 
 
-def measure(display, frames: list[Scene], snapshot: bool) -> tuple[float, float]:
-    """Return (frames per second, Python milliseconds per frame spent outside GL waits)."""
+def measure(display, frames: list[Scene], snapshot: bool) -> tuple[float, float, float]:
+    """Return (frames per second, main-thread ms per frame, whole-process CPU ms per frame).
+
+    The process CPU time includes llvmpipe's rasterizer threads: on a busy machine, where the
+    frame rate depends on what else runs, it still tells how much work a frame is.
+    """
     for scene in frames[:5]:
         display.draw(scene)
     display.finish()
-    start, cpu = time.perf_counter(), time.thread_time()
+    start, main, process = time.perf_counter(), time.thread_time(), time.process_time()
     for scene in frames:
         display.draw(scene)
         if snapshot:
             display.snapshot()
     display.finish()
-    wall = time.perf_counter() - start
-    return len(frames) / wall, (time.thread_time() - cpu) / len(frames) * 1000
+    count = len(frames)
+    return (count / (time.perf_counter() - start), (time.thread_time() - main) / count * 1000,
+            (time.process_time() - process) / count * 1000)
 
 
 def main() -> int:
@@ -70,14 +75,16 @@ def main() -> int:
         for label, path in cases:
             frames = scenes(path, args.frames)
             for snapshot in (False, True):
-                fps, python_ms = measure(display, frames, snapshot)
+                fps, main_ms, cpu_ms = measure(display, frames, snapshot)
                 worst = min(worst, fps)
                 what = "with snapshot" if snapshot else "draw only"
-                print(f"  {label:30s} {what:14s} {fps:6.1f} fps   main thread {python_ms:5.1f} ms/frame")
+                print(f"  {label:30s} {what:14s} {fps:6.1f} fps   main thread {main_ms:5.1f} ms/frame"
+                      f"   all threads {cpu_ms:5.1f} CPU ms/frame")
     finally:
         display.close()
     verdict = "meets" if worst >= TARGET_FPS else "MISSES"
-    print(f"slowest {worst:.1f} fps: {verdict} the {TARGET_FPS:.0f} fps target")
+    print(f"slowest {worst:.1f} fps: {verdict} the {TARGET_FPS:.0f} fps target"
+          f" (load {os.getloadavg()[0]:.2f}; measure on an otherwise idle machine)")
     return 0 if worst >= TARGET_FPS else 1
 
 

@@ -40,13 +40,24 @@ attribute vec3 a_position;
 attribute vec3 a_normal;
 attribute vec3 a_color;
 uniform mat4 u_view_proj;
+#ifdef FLOOR
+// The floor needs fewer varyings: each one costs interpolation on every floor pixel.
+varying vec2 v_floor_xz;
+varying vec4 v_floor;  // pixel size, grid visibility, stage light, fog
+#else
 varying vec3 v_world;
 varying vec3 v_normal;
 varying vec3 v_color;
+#endif
 void main() {
+#ifdef FLOOR
+    v_floor_xz = a_position.xz;
+    v_floor = vec4(a_normal.xy, a_color.xy);
+#else
     v_world = a_position;
     v_normal = a_normal;
     v_color = a_color;
+#endif
     gl_Position = u_view_proj * vec4(a_position, 1.0);
 }
 """
@@ -57,9 +68,14 @@ precision highp float;
 #else
 precision mediump float;
 #endif
+#ifdef FLOOR
+varying vec2 v_floor_xz;
+varying vec4 v_floor;
+#else
 varying vec3 v_world;
 varying vec3 v_normal;
 varying vec3 v_color;
+#endif
 uniform vec4 u_blobs[16];    // x, z, radius, strength
 uniform float u_shadow_darkness;
 uniform sampler2D u_shadow;
@@ -69,18 +85,20 @@ uniform vec3 u_light;
 uniform vec2 u_grid;         // spacing, half line width
 uniform vec3 u_background;
 
-// Floor: v_normal = (pixel size on the floor, grid-line visibility, -), v_color = (stage light,
-// fog, -), all interpolated from the floor mesh's vertices (see floor.py).
+#ifdef FLOOR
+// Floor: v_floor = (pixel size on the floor, grid-line visibility, stage light, fog), all
+// interpolated from the floor mesh's vertices (see floor.py).
 vec3 floor_color() {
-    vec2 cell = abs(fract(v_world.xz / u_grid.x - 0.5) - 0.5) * u_grid.x;
-    float line = 1.0 - smoothstep(u_grid.y, u_grid.y + v_normal.x, min(cell.x, cell.y));
-    vec3 base = mix(vec3(0.30, 0.315, 0.35), vec3(0.46, 0.49, 0.54), line * v_normal.y) * v_color.r;
+    vec2 cell = abs(fract(v_floor_xz / u_grid.x - 0.5) - 0.5) * u_grid.x;
+    float line = 1.0 - smoothstep(u_grid.y, u_grid.y + v_floor.x, min(cell.x, cell.y));
+    vec3 base = mix(vec3(0.30, 0.315, 0.35), vec3(0.46, 0.49, 0.54), line * v_floor.y) * v_floor.z;
 #ifdef SHADOWED
-    vec2 uv = clamp((v_world.xz - u_shadow_area.xy) * u_shadow_area.zw, 0.0, 1.0);
+    vec2 uv = clamp((v_floor_xz - u_shadow_area.xy) * u_shadow_area.zw, 0.0, 1.0);
     base *= texture2D(u_shadow, uv).r;
 #endif
-    return mix(base, u_background, v_color.g);
+    return mix(base, u_background, v_floor.w);
 }
+#else
 
 // The shadow map: drawn top-down into a small texture, the sum of soft blobs under the joints.
 // Only 64x64 texels run this loop; the floor then pays one texture fetch per pixel.
@@ -105,6 +123,7 @@ vec3 body_color() {
     float rim = pow(1.0 - max(dot(n, view), 0.0), 3.0);
     return v_color * (ambient + 0.75 * key) + 0.22 * spec + 0.18 * rim * vec3(0.7, 0.8, 1.0);
 }
+#endif
 
 void main() {
 #if defined(FLOOR)
@@ -160,9 +179,10 @@ class Renderer:
         self._mesh = figure.capsule_mesh()
         attributes = ["a_position", "a_normal", "a_color"]
         self._body_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT, attributes)
-        self._floor_program = _Program(_SCENE_VERTEX, "#define FLOOR\n" + _SCENE_FRAGMENT, attributes)
-        self._shadowed_floor_program = _Program(
-            _SCENE_VERTEX, "#define FLOOR\n#define SHADOWED\n" + _SCENE_FRAGMENT, attributes)
+        floor = "#define FLOOR\n"
+        self._floor_program = _Program(floor + _SCENE_VERTEX, floor + _SCENE_FRAGMENT, attributes)
+        shadowed = "#define FLOOR\n#define SHADOWED\n"
+        self._shadowed_floor_program = _Program(shadowed + _SCENE_VERTEX, shadowed + _SCENE_FRAGMENT, attributes)
         self._floor_mesh = FloorMesh()
         self._shadow_program = _Program(_SCENE_VERTEX, "#define SHADOW_MAP\n" + _SCENE_FRAGMENT, attributes)
         self._overlay_program = _Program(_OVERLAY_VERTEX, _OVERLAY_FRAGMENT,
@@ -329,6 +349,9 @@ class Renderer:
         gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_mesh_vbo)
         gl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices, gl.GL_STREAM_DRAW)
         gl.glDisable(gl.GL_CULL_FACE)
+        # Drawn first over a cleared screen, the floor needs no depth test or depth writes; the
+        # dancer is tested against itself only, so toes through the floor still show.
+        gl.glDisable(gl.GL_DEPTH_TEST)
         x0, z0, side = shadow_area
         # The inner disk samples the shadow map; the rest of the floor, most of its pixels, not.
         for program, indices, count in (
@@ -369,6 +392,7 @@ class Renderer:
             self._mesh, positions[layout.starts], positions[layout.ends], layout.radii, self._vertices
         )
         program = self._body_program
+        gl.glEnable(gl.GL_DEPTH_TEST)
         gl.glUseProgram(program.id)
         _set_camera(program, eye, view_proj)
         gl.glUniform3f(program.uniform("u_light"), *_light_direction(self.azimuth))
