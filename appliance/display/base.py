@@ -48,6 +48,9 @@ class Display:
         self._check_usable("snapshot")
         return self._snapshot()
 
+    def finish(self) -> None:
+        """Wait until every frame drawn so far is rendered (timing measurements); default: no-op."""
+
     def close(self) -> None:
         """Release the context and the device; a second call does nothing."""
         if self._closed:

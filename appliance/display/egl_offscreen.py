@@ -63,6 +63,7 @@ class OffscreenDisplay(Display):
 
     def finish(self) -> None:
         """Wait until every frame drawn so far is rendered (for timing measurements)."""
+        self._check_usable("finish")
         self._context.make_current()
         self._gl.glFinish()
 
