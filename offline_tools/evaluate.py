@@ -22,7 +22,7 @@ Measures, each next to the same measure on the library itself so that numbers me
   against the library's own.
 * With ``--sensor``: the **Pearson correlation** between the change of the user's intensity (the
   engine's own measure, eq. 2 with its adaptive range) and the change of the dance's intensity
-  (mean joint angular speed), per decision window. The decision windows are those of ``--log``
+  (eq. 1's Weight Effort with the builder's joint weights), per decision window. The decision windows are those of ``--log``
   when given, else the song's bars; the motion change is taken one window after the user change
   (the engine decides at a window's end and the motion follows in the next), lag 0 is shown too.
 """
@@ -277,7 +277,10 @@ def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[d
     user = UserIntensity(settings)
     user.push(samples[samples[:, 0] < end])
     level = np.array([user.window_intensity(b, b - a) for a, b in zip(edges[:-1], edges[1:])])
-    speed = dance.angular_speed().mean(axis=1)
+    from .motion_analysis import joint_weights
+
+    # The dance's intensity as the database measures its candidates: eq. 1's Weight Effort.
+    speed = dance.angular_speed() @ joint_weights(dance)
     frame_t = start + np.arange(dance.num_frames) / dance.fps
     motion = np.array([speed[(frame_t >= a) & (frame_t < b)].mean() if np.any((frame_t >= a) & (frame_t < b))
                        else np.nan for a, b in zip(edges[:-1], edges[1:])])

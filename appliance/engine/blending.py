@@ -15,6 +15,7 @@ Two parts, both fixed at the moment of a switch and cheap per frame:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +39,11 @@ class RootAlignment:
     target: np.ndarray        # (3,)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "matrix", quat.to_matrix(np.asarray(self.turn, dtype=np.float64)))
+        w, x, y, z = (float(v) for v in self.turn)
+        matrix = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                           [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                           [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        object.__setattr__(self, "matrix", matrix)
 
     @classmethod
     def identity(cls) -> "RootAlignment":
@@ -48,8 +53,8 @@ class RootAlignment:
     def matching(cls, shown_root_rotation: np.ndarray, shown_root: np.ndarray,
                  incoming_root_rotation: np.ndarray, incoming_root: np.ndarray) -> "RootAlignment":
         """The alignment that puts the incoming heading and floor position on the shown ones."""
-        yaw = quat.yaw_of(shown_root_rotation, _UP) - quat.yaw_of(incoming_root_rotation, _UP)
-        turn = quat.yaw_quaternion(np.asarray(yaw), _UP)
+        yaw = _yaw(shown_root_rotation) - _yaw(incoming_root_rotation)
+        turn = np.array([math.cos(0.5 * yaw), 0.0, math.sin(0.5 * yaw), 0.0])
         return cls(turn, _floor(incoming_root), _floor(shown_root))
 
     @classmethod
@@ -76,7 +81,7 @@ class Blend:
     @classmethod
     def between(cls, t0: float, duration: float, shown: np.ndarray, shown_root: np.ndarray,
                 incoming: np.ndarray, incoming_root: np.ndarray) -> "Blend":
-        offset = quat.qlog(quat.qmul(shown, quat.qconj(incoming)))
+        offset = _quat.qlog(_quat.qmul(shown, _quat.qconj(incoming)))
         return cls(t0, duration, offset, np.asarray(shown_root) - np.asarray(incoming_root))
 
     def weight(self, t: float) -> float:
@@ -94,6 +99,15 @@ class Blend:
         if w <= 0.0:
             return rotations, root
         return _quat.qmul(_quat.qexp(w * self.offset), rotations), root + w * self.root_offset
+
+
+def _yaw(q: np.ndarray) -> float:
+    """Heading about Y of one rotation: the angle of its forward (+Z) axis on the floor.
+
+    Same as ``quaternions.yaw_of`` for Y up, on four floats.
+    """
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))
 
 
 def _floor(position: np.ndarray) -> np.ndarray:

@@ -42,7 +42,7 @@ class SegmentLine:
                 root_last: np.ndarray) -> "SegmentLine":
         """The line from pose ``first (J, 4)`` to pose ``last (J, 4)`` and roots ``(3,)``."""
         first = np.asarray(first, dtype=np.float64)
-        step = quat.qlog(quat.qmul(quat.qconj(first), np.asarray(last, dtype=np.float64)))
+        step = _quat.qlog(_quat.qmul(_quat.qconj(first), np.asarray(last, dtype=np.float64)))
         return cls(first, step, np.asarray(root_first, dtype=np.float64),
                    np.asarray(root_last, dtype=np.float64))
 

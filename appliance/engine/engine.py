@@ -124,7 +124,7 @@ class DanceEngine:
         kinematic, violent = analyse_pool(db)
         self._keyframes = (kinematic if self.settings.warp_keys == "kinematic"
                            else np.sort(np.asarray(db.pool_keyframes, dtype=np.int64)))
-        self.selector.set_motion_beats(self._keyframes)
+        self.selector.set_motion_beats(self._keyframes, self.settings.beat_snap_fraction)
         self.selector.set_violent_frames(violent)
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()

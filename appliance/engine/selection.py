@@ -64,6 +64,14 @@ class Selector:
         self.recent: deque[tuple[int, int]] = deque(maxlen=max(settings.recent_count, 1))
         self.rhythm_misfit = np.zeros(db.num_candidates)
         self.violent = np.zeros(db.num_candidates, dtype=bool)
+        # Each segment's candidates sorted by intensity: a free choice looks only at those near
+        # the target (a window of 4 shortlists), so its cost does not grow with the library.
+        offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
+        self._sorted = []
+        for s in range(db.num_segments):
+            cands = np.arange(offsets[s], offsets[s + 1])
+            order = np.argsort(self.intensity[cands], kind="stable")
+            self._sorted.append((cands[order], self.intensity[cands][order]))
 
     def set_violent_frames(self, violent: np.ndarray) -> None:
         """Penalize candidates holding any of the pool's most violent frames ``(P,)`` bool."""
@@ -71,21 +79,39 @@ class Selector:
         held = counts[self._starts + self._frames] - counts[self._starts + 1]
         self.violent = held > 0
 
-    def set_motion_beats(self, beats: np.ndarray) -> None:
-        """Rate each candidate by how its motion beats (sorted pool frames) fit its segment's beats.
+    def set_motion_beats(self, beats: np.ndarray, snap_fraction: float = 0.45) -> None:
+        """Rate each candidate by how many of its segment's beats the time warp can hit.
 
-        The time warp can put one motion beat on each music beat only if the candidate has about
-        as many of them as its segment has beats; ``1 - min(n_motion/n_music, n_music/n_motion)``
-        is the misfit, 0 for a candidate that stops once per beat. Vectorized, once per database.
+        A music beat is "reachable" when one of the candidate's motion beats (sorted pool frames),
+        mapped onto the segment at the candidate's rate, lies within ``snap_fraction`` of a beat
+        period of it: the warp then moves it onto the beat. The misfit is the share of the
+        segment's beats left unreached (0 = every beat gets a motion beat). Vectorized over all
+        candidates at once, when the engine starts.
         """
-        counts = (np.searchsorted(beats, self._starts + self._frames) - np.searchsorted(beats, self._starts))
-        music = np.asarray(self.db.beats, dtype=np.float64)
-        segments = np.asarray(self.db.segments, dtype=np.float64)
-        per_segment = np.searchsorted(music, segments[:, 1]) - np.searchsorted(music, segments[:, 0])
-        owner = np.repeat(np.arange(len(segments)), np.diff(np.asarray(self.db.segment_cand_offsets)))
-        wanted = np.maximum(per_segment[owner], 1).astype(np.float64)
-        have = np.maximum(counts, 1e-9).astype(np.float64)
-        self.rhythm_misfit = 1.0 - np.minimum(have / wanted, wanted / have)
+        db = self.db
+        music = np.asarray(db.beats, dtype=np.float64)
+        segments = np.asarray(db.segments, dtype=np.float64)
+        owner = np.repeat(np.arange(len(segments)), np.diff(np.asarray(db.segment_cand_offsets)))
+        per_segment = np.searchsorted(music, segments[:, 1]) - np.searchsorted(music, segments[:, 0], side="right")
+        lo = np.searchsorted(beats, self._starts)
+        hi = np.searchsorted(beats, self._starts + self._frames)
+        counts = hi - lo
+        if len(music) < 2 or counts.sum() == 0:
+            self.rhythm_misfit = np.ones(db.num_candidates) * (len(music) > 0)
+            return
+        cand = np.repeat(np.arange(len(counts)), counts)
+        first = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        frame = beats[np.arange(len(cand)) + first]
+        m0, m1 = segments[owner[cand], 0], segments[owner[cand], 1]
+        when = m0 + (frame - self._starts[cand]) / np.maximum(self._frames[cand] - 1, 1) * (m1 - m0)
+        right = np.clip(np.searchsorted(music, when), 1, len(music) - 1)
+        nearest = np.where(np.abs(music[right - 1] - when) <= np.abs(music[right] - when), right - 1, right)
+        period = np.median(np.diff(music))
+        close = (np.abs(music[nearest] - when) <= snap_fraction * period) & (music[nearest] > m0) & (music[nearest] < m1)
+        pairs = np.unique(cand[close].astype(np.int64) * (len(music) + 1) + nearest[close])
+        hits = np.bincount(pairs // (len(music) + 1), minlength=db.num_candidates)
+        wanted = np.maximum(per_segment[owner], 1)
+        self.rhythm_misfit = 1.0 - np.minimum(hits / wanted, 1.0)
 
     # ----------------------------------------------------------------- eq. 4
     def target(self, current_intensity: float, user_change: float, user_level: float) -> float:
@@ -125,7 +151,7 @@ class Selector:
                        frame_of) -> Choice:
         """Carry on with ``current`` or switch to another candidate of the same segment (bar/beat)."""
         keep_cost = float(self.eq4_cost(np.array([current]), target)[0])
-        others = self.db.segment_candidates(segment)
+        others = self._near(segment, target)
         others = others[others != current]
         if len(others) == 0:
             return Choice(current, keep_cost, "keep")
@@ -139,7 +165,7 @@ class Selector:
         """Best of a shortlist by eq. 4 + posture distance to ``shown`` + recent use."""
         rate_cost = 0.0
         if pool is None:
-            pool = self.db.segment_candidates(segment)
+            pool = self._near(segment, target)
         if len(pool) == 0:  # a segment without candidates: borrow any, penalizing a foreign rate
             pool = np.arange(self.db.num_candidates)
             rate_cost = self._rate_cost(pool, segment)
@@ -177,6 +203,16 @@ class Selector:
             self.recent = deque(self.recent, maxlen=max(settings.recent_count, 1))
 
     # ----------------------------------------------------------------- helpers
+    def _near(self, segment: int, target: float) -> np.ndarray:
+        """The segment's candidates nearest ``target`` in intensity (4 shortlists of them)."""
+        cands, values = self._sorted[segment]
+        width = 4 * self.settings.shortlist
+        if len(cands) <= 2 * width:
+            return cands
+        middle = int(np.searchsorted(values, target))
+        lo = min(max(middle - width, 0), len(cands) - 2 * width)
+        return cands[lo:lo + 2 * width]
+
     def _allowed(self, current: int, next_segment: int):
         targets, costs, flags = self.db.transitions(current)
         if len(targets) == 0:

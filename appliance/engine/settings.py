@@ -24,7 +24,9 @@ class EngineSettings:
     Attributes
     ----------
     alpha : float
-        Eq. 4: how strongly a change of the user's intensity moves the motion's intensity.
+        Eq. 4: how strongly a change of the user's intensity moves the motion's intensity. Both
+        are on [0, 1]; 2 (not 1) because the library's own bar-to-bar variation of intensity is
+        large and a change of the user must stand out of it to be seen.
     anchor : float
         Pull of the target motion intensity towards the user's absolute level, per decision, in
         [0, 1]. 0 is the paper's pure eq. 4 (a random walk of the motion intensity over a long
@@ -51,8 +53,9 @@ class EngineSettings:
     transition_weight : float
         Weight of the database's junction cost when choosing among allowed transitions.
     rhythm_weight : float
-        Weight of a candidate's rhythm misfit (how far its count of motion beats is from its music
-        segment's count of beats, 0..1) next to eq. 4: the time warp can only align what is there.
+        Weight of a candidate's rhythm misfit (the share of its segment's beats that none of its
+        motion beats is near enough to be warped onto, 0..1) next to eq. 4: the time warp can only
+        align what is there.
     violent_penalty : float
         Cost added to a candidate holding one of the library's 0.1 % most violent frames (by the
         fastest joint's step): capture glitches and marker swaps are not danced.
@@ -88,20 +91,20 @@ class EngineSettings:
         starts), ``"keyframes"`` the database's Weight Effort minima (``pool_keyframes``).
     """
 
-    alpha: float = 1.0
+    alpha: float = 2.0
     anchor: float = 0.2
-    beta: float = 1.0
+    beta: float = 2.0
     threshold: float = 0.08
     d_min: float = 0.5
     d_max: float = 1.6
-    d_ramp_s: float = 0.4
+    d_ramp_s: float = 0.25
     margin_s: float = 0.5
-    blend_s: float = 0.35
+    blend_s: float = 0.3
     switch_at: str = "bar"
     switch_hysteresis: float = 0.08
     pose_weight: float = 0.5
     transition_weight: float = 0.2
-    rhythm_weight: float = 0.5
+    rhythm_weight: float = 1.5
     violent_penalty: float = 1.0
     recent_penalty: float = 0.6
     recent_count: int = 6
@@ -114,7 +117,7 @@ class EngineSettings:
     range_high_pct: float = 90.0
     range_min_decades: float = 0.6
     neutral_intensity: float = 0.5
-    max_warp: float = 0.2
+    max_warp: float = 0.25
     beat_snap_fraction: float = 0.45
     warp_keys: str = "kinematic"
 

@@ -21,8 +21,6 @@ Without a sensor (or when no sample arrived for a while) the intensity is ``neut
 from __future__ import annotations
 
 import math
-from collections import deque
-
 import numpy as np
 
 from .settings import EngineSettings
@@ -31,7 +29,7 @@ _BIN_LOW, _BIN_HIGH, _BINS = -5.0, 1.5, 130          # log10 of g^2: still noise
 _PRIOR_LOW, _PRIOR_HIGH, _PRIOR_WEIGHT_S = -2.5, -0.3, 8.0
 _METER_TAU_S = 0.25
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
-_HISTORY_S = 40.0
+_CAPACITY = 1 << 14                                  # samples of history (160 s at 100 Hz)
 
 
 class UserIntensity:
@@ -49,7 +47,9 @@ class UserIntensity:
         self._magnitude_mean = 1.0
         self._last_sample_t: float | None = None
         self._meter = None                           # short exponential average of energy
-        self._history: deque[tuple[float, float]] = deque(maxlen=int(_HISTORY_S * 1000))
+        self._times = np.empty(_CAPACITY)
+        self._energy = np.empty(_CAPACITY)
+        self._count = 0
         self._hist = np.zeros(_BINS)
         self._centers = np.linspace(_BIN_LOW, _BIN_HIGH, _BINS)
         self._seed_prior()
@@ -62,10 +62,23 @@ class UserIntensity:
         if len(samples) == 0:
             return
         energies = self._energies(samples)
-        for t, e in zip(samples[:, 0].tolist(), energies.tolist()):
-            self._history.append((t, e))
+        for t, e in zip(samples[-8:, 0].tolist(), energies[-8:].tolist()):
             self._update_meter(t, e)
-            self._last_sample_t = t
+        self._remember(samples[:, 0], energies)
+        self._last_sample_t = float(samples[-1, 0])
+
+    def _remember(self, times: np.ndarray, energies: np.ndarray) -> None:
+        """Append to the history; when full, keep the newer half (memory stays flat)."""
+        times, energies = times[-_CAPACITY // 2:], energies[-_CAPACITY // 2:]
+        if self._count + len(times) > _CAPACITY:
+            keep = _CAPACITY // 2 - len(times)
+            self._times[:keep] = self._times[self._count - keep:self._count]
+            self._energy[:keep] = self._energy[self._count - keep:self._count]
+            self._count = keep
+        end = self._count + len(times)
+        self._times[self._count:end] = times
+        self._energy[self._count:end] = energies
+        self._count = end
 
     def _energies(self, samples: np.ndarray) -> np.ndarray:
         """Per-sample energy ``(N,)`` in g^2 after the gravity choice (sequential trackers)."""
@@ -102,16 +115,9 @@ class UserIntensity:
     def window(self, t_end: float, length: float) -> float | None:
         """Eq. 2 over ``[t_end - length, t_end)`` as a mean energy (g^2); None when no samples."""
         length = max(length, self.settings.window_min_s)
-        start = t_end - length
-        total, count = 0.0, 0
-        for t, e in reversed(self._history):
-            if t >= t_end:
-                continue
-            if t < start:
-                break
-            total += e
-            count += 1
-        return total / count if count else None
+        times = self._times[:self._count]
+        lo, hi = np.searchsorted(times, [t_end - length, t_end])
+        return float(self._energy[lo:hi].mean()) if hi > lo else None
 
     def window_intensity(self, t_end: float, length: float) -> float:
         """Window energy mapped to [0, 1] (neutral without a sensor); updates the adaptive range."""
@@ -153,7 +159,7 @@ class UserIntensity:
     # ------------------------------------------------------------------ state
     def restart(self) -> None:
         """The song jumped back: forget the timeline, keep what was learnt about the user."""
-        self._history.clear()
+        self._count = 0
         self._last_sample_t = None
         self._meter = None
 
