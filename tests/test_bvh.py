@@ -63,7 +63,7 @@ def test_position_channels_added_to_offset_are_detected(modern_bvh):
     """CC_Base files keep the hip height in the root OFFSET and small channel values."""
     motion = load_bvh(modern_bvh)
     height = figure_height(motion)
-    assert 0.6 * height < motion.root_translation[:, 1].mean() < 0.95 * height
+    assert 0.45 * height < motion.root_translation[:, 1].mean() < 0.75 * height
     replaced = load_bvh(modern_bvh, position_mode="replace")
     assert replaced.root_translation[:, 1].mean() < 0.1 * height  # Blender's reading: hips at the floor
 

@@ -97,29 +97,67 @@ def skeleton_family(motion: Motion) -> str:
     return f"{convention}-{len(names)}-{skeleton_signature(motion)}"
 
 
+def _stance(motion: Motion) -> np.ndarray | None:
+    """Mean head-minus-feet vector over (a sample of) the animation, or None without those roles."""
+    try:
+        head = find_joint(motion, "head")
+        feet = [find_joint(motion, "left_foot"), find_joint(motion, "right_foot")]
+    except KeyError:
+        return None
+    step = max(1, motion.num_frames // 200)
+    sample = replace(motion, rotations=motion.rotations[::step], root_translation=motion.root_translation[::step],
+                     translations=None if motion.translations is None else motion.translations[::step])
+    positions = sample.world_positions()
+    return (positions[:, head] - positions[:, feet].mean(axis=1)).mean(axis=0)
+
+
 def up_axis(motion: Motion) -> int:
-    """Index (0=X, 1=Y, 2=Z) of the axis along which the rest pose stands tallest."""
+    """Index (0=X, 1=Y, 2=Z) of the world axis the dancer stands along.
+
+    Taken from the animation (head above the feet on average), because some rigs' rest pose, with
+    every rotation at identity, is not a standing figure (Character Creator's legs point up).
+    """
+    stance = _stance(motion)
+    if stance is not None and np.linalg.norm(stance) > 0:
+        return int(np.argmax(np.abs(stance)))
     rest = motion.rest_positions()
     return int(np.argmax(np.ptp(rest, axis=0)))
 
 
+def _chain_length(motion: Motion, joint: int) -> float:
+    """Summed bone lengths from the root down to ``joint``."""
+    length = 0.0
+    while motion.parents[joint] >= 0:
+        length += float(np.linalg.norm(motion.offsets[joint]))
+        joint = int(motion.parents[joint])
+    return length
+
+
 def figure_height(motion: Motion) -> float:
-    """Standing height of the figure in the file's units (rest pose extent along the up axis)."""
-    rest = motion.rest_positions()
-    height = float(np.ptp(rest[:, up_axis(motion)]))
-    if height <= 0.0:
-        height = float(np.ptp(motion.world_positions()[0], axis=0).max()) or 1.0
-    return height
+    """Standing height of the figure in the file's units.
+
+    The longer leg chain (root to foot) plus the chain from the root to the head and the head's
+    End Site: independent of the pose and of how the rest pose is set up. Falls back to the rest
+    pose's extent for skeletons without recognisable feet and head.
+    """
+    try:
+        head = find_joint(motion, "head")
+        legs = max(_chain_length(motion, find_joint(motion, side)) for side in ("left_foot", "right_foot"))
+    except KeyError:
+        rest = motion.rest_positions()
+        return float(np.ptp(rest, axis=0).max()) or 1.0
+    head_top = [np.linalg.norm(o) for p, o in zip(motion.end_site_parents, motion.end_site_offsets) if p == head]
+    height = legs + _chain_length(motion, head) + (max(head_top) if head_top else 0.0)
+    return height if height > 0 else 1.0
 
 
 def _head_points_down(motion: Motion, axis: int) -> bool:
-    """Whether the figure stands along the negative ``axis`` (head below the hips at rest)."""
-    rest = motion.rest_positions()
-    try:
-        head = find_joint(motion, "head")
-    except KeyError:  # no head by name: the tallest branch is taken as the head's side
-        return rest[:, axis].max() - rest[0, axis] < rest[0, axis] - rest[:, axis].min()
-    return rest[head, axis] < rest[0, axis]
+    """Whether the figure stands along the negative ``axis`` (head below the feet)."""
+    stance = _stance(motion)
+    if stance is not None:
+        return bool(stance[axis] < 0)
+    rest = motion.rest_positions()  # no head by name: the tallest branch is taken as the head's side
+    return rest[:, axis].max() - rest[0, axis] < rest[0, axis] - rest[:, axis].min()
 
 
 def to_y_up(motion: Motion) -> Motion:
