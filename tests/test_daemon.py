@@ -136,16 +136,17 @@ def test_buttons_reach_the_engine(dbs):
     clock = VirtualClock()
     daemon = make(dbs, clock)
     link = attach_sensor(daemon)
+    alpha, beta = daemon.session.engine.settings.alpha, daemon.session.engine.settings.beta
     try:
         link.queue.put(ButtonEvent(0.0, "plus", True))
         link.queue.put(ButtonEvent(0.1, "plus", False))  # releases do nothing
         daemon.step()
-        assert daemon.session.engine.settings.alpha == pytest.approx(1.25)
-        assert daemon.session.engine.settings.beta == pytest.approx(1.25)
+        assert daemon.session.engine.settings.alpha == pytest.approx(1.25 * alpha)
+        assert daemon.session.engine.settings.beta == pytest.approx(1.25 * beta)
         link.queue.put(ButtonEvent(0.2, "minus", True))
         link.queue.put(ButtonEvent(0.3, "minus", True))
         daemon.step()
-        assert daemon.config["engine.alpha"] == pytest.approx(0.8)
+        assert daemon.config["engine.alpha"] == pytest.approx(0.8 * alpha)
         run_for(daemon, clock, 2.0)
         link.queue.put(ButtonEvent(0.4, "A", True))  # start: from the top
         daemon.step()
