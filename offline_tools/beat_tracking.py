@@ -8,7 +8,8 @@ The tracker is librosa's dynamic-programming beat tracker (Ellis 2007) fed with 
   120 BPM with a one-octave spread (people tap near 120 BPM), with the peak lag refined by parabolic
   interpolation. librosa's own estimate snaps to whole lags, which at 43 frames/s is 3-5 % apart above
   120 BPM; a beat grid that far off drifts off the beat within a few bars;
-* beats: `librosa.beat.beat_track` with that tempo (tightness 100, librosa's default).
+* beats: librosa's DP (`librosa.beat.beat_track`) with that tempo, on the envelope interpolated to
+  4x the frame rate (librosa rounds the period to whole frames, which would undo the sub-frame tempo).
 
 Measured on the 30 annotated GTZAN clips (bench/bench_beats.py): see the report there. The other
 choices tried (superflux-style median aggregation, multi-band flux, HPSS percussive flux, a comb
@@ -28,7 +29,13 @@ HOP_LENGTH = 512
 TEMPO_PRIOR_BPM = 120.0
 TEMPO_PRIOR_OCTAVES = 1.0
 MIN_BPM, MAX_BPM = 50.0, 320.0  # below 50 BPM a dancer feels the half bar, not the beat
-TIGHTNESS = 100.0  # librosa's default; 200-400 measured no better on the held-back half
+# librosa's DP rounds the beat period to whole frames: at 43 frames/s that is up to 2-3 % off at
+# 100-170 BPM, so a sub-frame tempo would be thrown away. The DP runs on the envelope interpolated
+# to DP_UPSAMPLE times the frame rate, where the rounding costs at most 0.5 %.
+DP_UPSAMPLE = 4
+# Penalty on log(interval / period)^2. On the coarse grid the 1-frame quantisation itself held the
+# beats to the period; on the 4x grid a 1-frame step is only 1 %, so the penalty must do that work.
+TIGHTNESS = 800.0
 
 
 @dataclass(frozen=True)
@@ -112,16 +119,28 @@ def _parabolic_offset(three: np.ndarray) -> float:
 
 def track_beats(envelope: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> tuple[float, np.ndarray]:
     """Tempo (BPM) and beat frames (shape (B,), int) from an onset envelope."""
-    import librosa
-
     frame_rate = sr / hop_length
     tempo = estimate_tempo(envelope, frame_rate)
     if tempo <= 0:
         return 0.0, np.zeros(0, dtype=int)
-    _, frames = librosa.beat.beat_track(
-        onset_envelope=envelope, sr=sr, hop_length=hop_length, bpm=tempo, tightness=TIGHTNESS, units="frames"
+    return tempo, dp_beats(envelope, frame_rate, tempo)
+
+
+def dp_beats(envelope: np.ndarray, frame_rate: float, tempo: float, *, tightness: float = TIGHTNESS) -> np.ndarray:
+    """Beat frames (shape (B,), int, increasing) of `envelope` (shape (T,)) at `tempo` BPM.
+
+    Ellis's dynamic program (librosa's), run at DP_UPSAMPLE times the frame rate so that the beat
+    period keeps its sub-frame precision; the beats are rounded back to envelope frames.
+    """
+    import librosa
+
+    fine = np.interp(np.arange(len(envelope) * DP_UPSAMPLE) / DP_UPSAMPLE, np.arange(len(envelope)), envelope)
+    # librosa only uses sr / hop_length (the frame rate); any pair with the fine rate will do.
+    _, fine_frames = librosa.beat.beat_track(
+        onset_envelope=fine, sr=frame_rate * DP_UPSAMPLE, hop_length=1, bpm=tempo, tightness=tightness, units="frames"
     )
-    return tempo, np.asarray(frames, dtype=int)
+    frames = np.round(np.asarray(fine_frames, dtype=np.float64) / DP_UPSAMPLE).astype(int)
+    return np.unique(np.clip(frames, 0, len(envelope) - 1))
 
 
 def estimate_bars(
