@@ -150,3 +150,16 @@ def test_live_settings_are_validated(synthetic_db):
     with pytest.raises(ConfigError, match="did you mean 'margin_s'"):
         engine.update_settings(margins=0.5)
     engine.frame(0.5)
+
+
+def test_all_settings_at_once_as_the_daemon_sends_them(synthetic_db):
+    engine = DanceEngine(synthetic_db)
+    engine.frame(0.0)
+    wanted = EngineSettings(warp_keys="keyframes", beat_snap_fraction=0.2, switch_at="beat").as_dict()
+    engine.update_settings(**wanted)
+    assert engine.settings.as_dict() == wanted
+    np.testing.assert_array_equal(engine._keyframes, np.sort(synthetic_db.pool_keyframes))
+    for k in range(1, 120):
+        engine.frame(k / 60.0)
+    engine.recalibrate()
+    assert engine.frame(2.1).user_intensity == pytest.approx(engine.settings.neutral_intensity)

@@ -10,46 +10,57 @@ from __future__ import annotations
 import numpy as np
 
 
+def _product_table() -> np.ndarray:
+    """``(4, 16)`` table T with ``a * b = ((a @ T).reshape(4, 4)) @ b`` (Hamilton product)."""
+    table = np.zeros((4, 4, 4))
+    basis = np.eye(4)
+    for j in range(4):
+        for k in range(4):
+            w1, x1, y1, z1 = basis[j]
+            w2, x2, y2, z2 = basis[k]
+            table[j, :, k] = (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                              w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+    return table.reshape(4, 16)
+
+
+_PRODUCT = _product_table()
+
+
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products ``a * b`` of ``(J, 4)`` arrays (either may be a single ``(4,)``)."""
-    aw, ax, ay, az = a.T
-    bw, bx, by, bz = b.T
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
+    """Hamilton products ``a * b`` of ``(J, 4)`` arrays (either may be a single ``(4,)``).
+
+    Two matrix products instead of sixteen elementwise ones: the per-call overhead of numpy is
+    what costs at these sizes.
+    """
+    if a.ndim == 1:
+        return (a @ _PRODUCT).reshape(4, 4) @ b.T if b.ndim == 1 else ((a @ _PRODUCT).reshape(4, 4) @ b.T).T
+    return ((a @ _PRODUCT).reshape(-1, 4, 4) @ b[:, :, None])[:, :, 0]
 
 
 def qconj(q: np.ndarray) -> np.ndarray:
-    out = -q
-    out[..., 0] = q[..., 0]
-    return out
+    return q * _CONJ
+
+
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def qexp(v: np.ndarray) -> np.ndarray:
     """Rotation vectors ``(J, 3)`` to unit quaternions ``(J, 4)``."""
     angle = np.sqrt(np.einsum("ij,ij->i", v, v))
-    half = 0.5 * angle
-    small = angle < 1e-8
-    scale = np.where(small, 0.5, np.sin(half) / np.where(small, 1.0, angle))
     out = np.empty((len(v), 4))
+    half = 0.5 * angle
     out[:, 0] = np.cos(half)
-    out[:, 1:] = v * scale[:, None]
+    # sin(half) / angle tends to 1/2; at exactly 0 the vector part is 0 whatever the scale.
+    out[:, 1:] = v * (np.sin(half) / np.maximum(angle, 1e-300))[:, None]
     return out
 
 
 def qlog(q: np.ndarray) -> np.ndarray:
     """Unit quaternions ``(J, 4)`` to rotation vectors ``(J, 3)`` (shorter arc)."""
-    w = q[:, 0]
-    sign = np.where(w < 0.0, -1.0, 1.0)
-    v = q[:, 1:] * sign[:, None]
+    v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
     vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
-    angle = 2.0 * np.arctan2(vnorm, w * sign)
-    small = vnorm < 1e-8
-    scale = np.where(small, 2.0, angle / np.where(small, 1.0, vnorm))
-    return v * scale[:, None]
+    # 2 atan2(|v|, |w|) / |v|: finite for |v| -> 0 (and v = 0 gives 0 whatever the scale).
+    return v * (2.0 * np.arctan2(vnorm, np.abs(q[:, 0])) / np.maximum(vnorm, 1e-300))[:, None]
 
 
 def nlerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:

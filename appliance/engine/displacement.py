@@ -77,9 +77,8 @@ def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, lin
         return rotations, root
     if rotations.ndim == 2:  # one pose per displayed frame: the fast path
         along = _quat.qmul(line.start, _quat.qexp(float(u) * line.step))
-        deviation = _quat.qlog(_quat.qmul(_quat.qconj(along), rotations))
+        scaled = _scaled_log(_quat.qmul(_quat.qconj(along), rotations), d)
         root_along = line.root_start + float(u) * (line.root_end - line.root_start)
-        scaled = deviation * _factors(deviation, d)[:, None]
         return _quat.qmul(along, _quat.qexp(scaled)), root_along + d * (root - root_along)
     along, root_along = line.at(u)
     deviation = quat.qlog(quat.qmul(quat.qconj(along), rotations))
@@ -88,6 +87,16 @@ def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, lin
 
 
 _TAPER_FROM = 2.2   # radians
+
+
+def _scaled_log(q: np.ndarray, d: float) -> np.ndarray:
+    """``log(q) * factor`` for one pose ``(J, 4)``, as :func:`_factors`, sharing the angle."""
+    v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
+    vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
+    angle = 2.0 * np.arctan2(vnorm, np.abs(q[:, 0]))
+    x = np.clip((np.pi - angle) * (1.0 / (np.pi - _TAPER_FROM)), 0.0, 1.0)
+    factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
+    return v * (angle * factor / np.maximum(vnorm, 1e-300))[:, None]
 
 
 def _factors(deviation: np.ndarray, d: float) -> np.ndarray:

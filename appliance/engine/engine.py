@@ -39,6 +39,7 @@ from .user_intensity import UserIntensity
 DECISION_LOG_LENGTH = 4096
 _END, _INSIDE = 0, 1
 _REWIND_S = 0.5   # a clock going back further than this is a restart of the song
+_HOLD_S = 0.035   # a switch this soon after the last frame blends from that frame
 
 
 @dataclass
@@ -121,10 +122,9 @@ class DanceEngine:
         self._segments = np.asarray(db.segments, dtype=np.float64)
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
-        kinematic, violent = analyse_pool(db)
-        self._keyframes = (kinematic if self.settings.warp_keys == "kinematic"
-                           else np.sort(np.asarray(db.pool_keyframes, dtype=np.int64)))
-        self.selector.set_motion_beats(self._keyframes, self.settings.beat_snap_fraction)
+        self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
+        self._kinematic, violent = analyse_pool(db)
+        self._use_motion_beats()
         self.selector.set_violent_frames(violent)
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()
@@ -147,13 +147,21 @@ class DanceEngine:
         """False: the user intensity goes neutral (the remote is gone)."""
         self.user.present = bool(present)
 
+    def recalibrate(self) -> None:
+        """Learn the user afresh: the adaptive range and the gravity estimate start over."""
+        self.user = UserIntensity(self.settings)
+        self._user_level = self.settings.neutral_intensity
+
     def update_settings(self, **changes: Any) -> None:
         """Change settings live; validated like the config (raises ConfigError)."""
         new = self.settings.updated(**changes)
-        reschedule = new.switch_at != self.settings.switch_at or new.margin_s != self.settings.margin_s
+        old = self.settings
+        reschedule = new.switch_at != old.switch_at or new.margin_s != old.margin_s
         self.settings = new
         self.selector.update_settings(new)
         self.user.update_settings(new)
+        if (new.warp_keys, new.beat_snap_fraction) != (old.warp_keys, old.beat_snap_fraction):
+            self._use_motion_beats()
         if reschedule:
             self._schedule = self._build_schedule()
             if self._last_t is not None:
@@ -194,6 +202,11 @@ class DanceEngine:
             user_intensity=self.user.meter(t), motion_intensity=playing.intensity,
             segment=playing.segment, candidate=playing.candidate,
             clip=self._clip_name(playing.candidate), d=self._d)
+
+    def _use_motion_beats(self) -> None:
+        self._keyframes = (self._kinematic if self.settings.warp_keys == "kinematic"
+                           else np.sort(np.asarray(self.db.pool_keyframes, dtype=np.int64)))
+        self.selector.set_motion_beats(self._keyframes, self.settings.beat_snap_fraction)
 
     # ================================================================ timeline
     def _build_schedule(self) -> np.ndarray:
@@ -339,7 +352,7 @@ class DanceEngine:
         m0, m1 = (float(v) for v in self._segments[segment])
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
-                                    self.settings)
+                                    self.settings, self._beat_period)
         last = start + frames - 1
         line = SegmentLine.between(self._rotations[start], self._rotations[last],
                                    self._roots[start], self._roots[last])
@@ -352,6 +365,8 @@ class DanceEngine:
         ``shown`` defaults to the outgoing segment's pose at ``t``; a restart passes the last pose
         displayed, since the clock jumped.
         """
+        if shown is None and self._shown is not None and 0.0 <= t - self._last_t <= _HOLD_S:
+            shown = self._shown  # what is on screen, a frame ago at most: no need to pose it again
         shown_rot, shown_root = shown if shown is not None else self._pose(self._playing, t)
         raw_rot, raw_root = self._raw_pose(incoming, t)
         incoming.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
@@ -393,6 +408,8 @@ class DanceEngine:
             self._d = self._d_target
         elif dt > 0.0:
             self._d += (self._d_target - self._d) * (1.0 - math.exp(-dt / self.settings.d_ramp_s))
+            if abs(self._d - self._d_target) < 1e-3:
+                self._d = self._d_target  # arrived: d = 1 then skips the mapping altogether
 
     def _clip_name(self, candidate: int) -> str:
         index = int(self.db.cand_clip[candidate])

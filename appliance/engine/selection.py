@@ -64,6 +64,7 @@ class Selector:
         self.recent: deque[tuple[int, int]] = deque(maxlen=max(settings.recent_count, 1))
         self.rhythm_misfit = np.zeros(db.num_candidates)
         self.violent = np.zeros(db.num_candidates, dtype=bool)
+        self._refresh_static()
         # Each segment's candidates sorted by intensity: a free choice looks only at those near
         # the target (a window of 4 shortlists), so its cost does not grow with the library.
         offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
@@ -78,6 +79,7 @@ class Selector:
         counts = np.concatenate([[0], np.cumsum(violent)])
         held = counts[self._starts + self._frames] - counts[self._starts + 1]
         self.violent = held > 0
+        self._refresh_static()
 
     def set_motion_beats(self, beats: np.ndarray, snap_fraction: float = 0.45) -> None:
         """Rate each candidate by how many of its segment's beats the time warp can hit.
@@ -98,6 +100,7 @@ class Selector:
         counts = hi - lo
         if len(music) < 2 or counts.sum() == 0:
             self.rhythm_misfit = np.ones(db.num_candidates) * (len(music) > 0)
+            self._refresh_static()
             return
         cand = np.repeat(np.arange(len(counts)), counts)
         first = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
@@ -112,6 +115,7 @@ class Selector:
         hits = np.bincount(pairs // (len(music) + 1), minlength=db.num_candidates)
         wanted = np.maximum(per_segment[owner], 1)
         self.rhythm_misfit = 1.0 - np.minimum(hits / wanted, 1.0)
+        self._refresh_static()
 
     # ----------------------------------------------------------------- eq. 4
     def target(self, current_intensity: float, user_change: float, user_level: float) -> float:
@@ -122,12 +126,12 @@ class Selector:
 
     def eq4_cost(self, candidates: np.ndarray, target: float) -> np.ndarray:
         """``|I_mc^l - target|`` for candidates ``(n,)``, plus the weighted rhythm misfit."""
-        cost = np.abs(self.intensity[candidates] - target)
-        if self.settings.rhythm_weight:
-            cost = cost + self.settings.rhythm_weight * self.rhythm_misfit[candidates]
-        if self.settings.violent_penalty:
-            cost = cost + self.settings.violent_penalty * self.violent[candidates]
-        return cost
+        return np.abs(self.intensity[candidates] - target) + self._static[candidates]
+
+    def _refresh_static(self) -> None:
+        """The parts of a candidate's cost that do not depend on the moment, summed once."""
+        self._static = (self.settings.rhythm_weight * self.rhythm_misfit
+                        + self.settings.violent_penalty * self.violent)
 
     # ----------------------------------------------------------------- choices
     def at_boundary(self, current: int, next_segment: int, target: float, shown: np.ndarray,
@@ -154,6 +158,9 @@ class Selector:
         others = self._near(segment, target)
         others = others[others != current]
         if len(others) == 0:
+            return Choice(current, keep_cost, "keep")
+        # Posture only adds cost: when even the cheapest by eq. 4 cannot beat carrying on, stop here.
+        if (self.eq4_cost(others, target) + self._recent_cost(others)).min() + self.settings.switch_hysteresis >= keep_cost:
             return Choice(current, keep_cost, "keep")
         best = self.free(segment, target, shown, frame_of, how="switch", pool=others)
         if best.cost + self.settings.switch_hysteresis < keep_cost:
@@ -199,6 +206,7 @@ class Selector:
 
     def update_settings(self, settings: EngineSettings) -> None:
         self.settings = settings
+        self._refresh_static()
         if self.recent.maxlen != max(settings.recent_count, 1):
             self.recent = deque(self.recent, maxlen=max(settings.recent_count, 1))
 
@@ -263,5 +271,5 @@ def posture_distance(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
 
     The root joint is left out: its heading is re-aligned at a switch anyway.
     """
-    dots = np.abs(np.einsum("jk,njk->nj", shown[1:], poses[:, 1:]))
+    dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
     return 2.0 * np.arccos(np.minimum(dots, 1.0)).mean(axis=1)

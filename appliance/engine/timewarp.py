@@ -16,7 +16,7 @@ from .settings import EngineSettings
 
 
 def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: np.ndarray,
-               settings: EngineSettings) -> tuple[np.ndarray, np.ndarray]:
+               settings: EngineSettings, typical_period: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Anchors of the music-time -> source-frame map of one candidate.
 
     Parameters
@@ -29,6 +29,8 @@ def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: 
         Keyframes of the candidate, as frame numbers inside it, sorted.
     beats : np.ndarray [shape=(B,)]
         Beat times of the whole song, sorted.
+    typical_period : float, optional
+        The song's median beat period (computed from ``beats`` when not given).
 
     Returns
     -------
@@ -38,12 +40,17 @@ def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: 
     last = float(max(frames - 1, 1))
     span = max(m1 - m0, 1e-6)
     nominal = last / span                                    # frames per music second
-    inside = beats[(beats > m0) & (beats < m1)]
+    lo, hi = np.searchsorted(beats, [m0, m1], side="right")
+    inside = beats[lo:hi]
+    if len(inside) and inside[-1] >= m1:
+        inside = inside[:-1]
     if len(keyframes) == 0 or len(inside) == 0 or settings.max_warp == 0.0:
         return np.array([m0, m1]), np.array([0.0, last])
     key_times = m0 + np.asarray(keyframes, dtype=np.float64) / nominal
     nearest = _nearest(key_times, inside)
-    period = _beat_periods(inside, beats)
+    if typical_period is None:
+        typical_period = float(np.median(np.diff(beats))) if len(beats) > 1 else 0.5
+    period = _beat_periods(inside, typical_period)
     close = np.abs(key_times[nearest] - inside) <= settings.beat_snap_fraction * period
     low, high = nominal * (1.0 - settings.max_warp), nominal * (1.0 + settings.max_warp)
     times, frames_out = [m0], [0.0]
@@ -75,9 +82,8 @@ def _nearest(values: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return np.where(np.abs(values[left] - targets) <= np.abs(values[right] - targets), left, right)
 
 
-def _beat_periods(inside: np.ndarray, beats: np.ndarray) -> np.ndarray:
-    """Local beat period at each beat (median spacing of the song when a neighbour is missing)."""
-    typical = float(np.median(np.diff(beats))) if len(beats) > 1 else 0.5
+def _beat_periods(inside: np.ndarray, typical: float) -> np.ndarray:
+    """Local beat period at each beat (the song's typical period when a neighbour is missing)."""
     if len(inside) < 2:
         return np.full(len(inside), typical)
     gaps = np.diff(inside)

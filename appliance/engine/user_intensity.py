@@ -26,6 +26,7 @@ import numpy as np
 from .settings import EngineSettings
 
 _BIN_LOW, _BIN_HIGH, _BINS = -5.0, 1.5, 130          # log10 of g^2: still noise .. hard shaking
+_BIN_STEP = (_BIN_HIGH - _BIN_LOW) / (_BINS - 1)
 _PRIOR_LOW, _PRIOR_HIGH, _PRIOR_WEIGHT_S = -2.5, -0.3, 8.0
 _METER_TAU_S = 0.25
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
@@ -52,6 +53,7 @@ class UserIntensity:
         self._count = 0
         self._hist = np.zeros(_BINS)
         self._centers = np.linspace(_BIN_LOW, _BIN_HIGH, _BINS)
+        self._range: tuple[float, float] | None = None
         self._seed_prior()
 
     # ------------------------------------------------------------------ input
@@ -144,10 +146,15 @@ class UserIntensity:
     def normalize(self, level: float) -> float:
         """Map a level in decades of g^2 to [0, 1] with the current adaptive range."""
         low, high = self.range()
-        return float(min(1.0, max(0.0, (level - low) / (high - low))))
+        return min(1.0, max(0.0, (level - low) / (high - low)))
 
     def range(self) -> tuple[float, float]:
-        """Current (low, high) of the adaptive range in decades of g^2."""
+        """Current (low, high) of the adaptive range in decades of g^2 (cached until it learns)."""
+        if self._range is None:
+            self._range = self._percentile_range()
+        return self._range
+
+    def _percentile_range(self) -> tuple[float, float]:
         cumulative = np.cumsum(self._hist)
         total = cumulative[-1]
         low = float(np.interp(self.settings.range_low_pct / 100.0 * total, cumulative, self._centers))
@@ -165,10 +172,12 @@ class UserIntensity:
 
     def update_settings(self, settings: EngineSettings) -> None:
         self.settings = settings
+        self._range = None
 
     def _learn(self, level: float, seconds: float) -> None:
+        self._range = None
         self._hist *= math.exp(-seconds / self.settings.range_tau_s)
-        index = int(np.clip(np.searchsorted(self._centers, level), 0, _BINS - 1))
+        index = min(max(int(math.ceil((level - _BIN_LOW) / _BIN_STEP)), 0), _BINS - 1)
         self._hist[index] += seconds
 
     def _seed_prior(self) -> None:
