@@ -8,6 +8,23 @@ half (even positions in name order) and the held-back half (odd positions), and 
 (SIMAC, GTZAN 22 kHz, the silver Frets-on-Fire charts) separately.
 
 Run: .venv/bin/python bench/bench_beats.py
+
+Measured (mean F over the 30 GTZAN clips: all / tuning half / held-back half):
+
+    librosa beat_track, defaults                          0.812 / 0.764 / 0.860
+    ours, DP on whole-frame periods, tightness 100        0.826 / 0.805 / 0.848
+    ours, DP at 4x frame rate, tightness 800 (current)    0.839 / 0.816 / 0.861
+      same, tightness 400 / 1200 / 1600                   0.826 / 0.829 / 0.831
+      same at 2x frame rate, tightness 400                0.833 / 0.808 / 0.859
+    ours with the annotated metrical level (oracle)       0.895 / 0.894 / 0.895
+
+Tried and dropped (none improved both halves): tempo from ACF x DFT salience (Peeters), alone
+0.772, or only to pick the tempo family 0.820; SuperFlux envelope (lag 2, 3-band max filter)
+0.797; PLP pulse as the DP's envelope 0.583; time-varying tempo from the tempogram 0.825.
+The remaining loss is the metrical level: 8 clips are annotated at 2x, 1/2x or 4/3x our tempo, in
+both directions at overlapping tempi (annotated 176 where we say 88, 68 where we say 136, while
+clips at 91-95 and 134-139 are right), and no per-clip cue measured here (between-beat strength,
+low-band or high-band periodicity, DFT harmonics) separates them.
 """
 
 from __future__ import annotations
