@@ -48,32 +48,42 @@ def _db_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dancebox", description="dancebox: live music-driven dance on a small box")
-    subparsers = parser.add_subparsers(dest="command", required=True)
-    _register_db(subparsers)
-    for module_name in COMMAND_MODULES:
+def register_modules(subparsers: argparse._SubParsersAction, module_names: tuple[str, ...]) -> None:
+    """Let each command module that is installed add its commands (a box lacks the workstation's)."""
+    for module_name in module_names:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
             if exc.name is None or not module_name.startswith(exc.name):
-                raise
-            continue  # a command group not installed on this box
+                raise  # the module exists but something it imports is missing: say so
+            continue
         module.register(subparsers)
-    return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
+    """Parse, run the chosen handler, and turn a DanceboxError into one clear line (exit 2)."""
+    args = parser.parse_args(argv)
     try:
         return int(args.handler(args) or 0)
     except DanceboxError as exc:
         if getattr(args, "json", False):
             print(json.dumps({"ok": False, "error": str(exc), "kind": type(exc).__name__}))
-        print(f"dancebox: error: {exc}", file=sys.stderr)
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dancebox", description="dancebox: live music-driven dance on a small box")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    _register_db(subparsers)
+    register_modules(subparsers, COMMAND_MODULES)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":
