@@ -89,13 +89,15 @@ def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
     np.testing.assert_array_equal(same_root, root)
     flat, flat_root = displace(frames, root, u, line, 0.0)
     expected = quat.slerp(np.broadcast_to(frames[0], frames.shape), np.broadcast_to(frames[-1], frames.shape), u[:, None])
-    assert np.allclose(np.abs(np.sum(flat * expected, axis=-1)), 1.0, atol=1e-9)
+    # Every joint but the root (the body's orientation is left as captured) lies on its line.
+    assert np.allclose(np.abs(np.sum(flat[:, 1:] * expected[:, 1:], axis=-1)), 1.0, atol=1e-9)
+    assert np.allclose(np.abs(np.sum(flat[:, 0] * frames[:, 0], axis=-1)), 1.0, atol=1e-9)
     np.testing.assert_allclose(flat_root, root[0] + u[:, None] * (root[-1] - root[0]), atol=1e-12)
 
 
 def test_eq6_keeps_the_segment_ends_and_scales_the_deviation():
     rng = np.random.default_rng(2)
-    frames = wobbly_motion(rng, 9, 4, deviation=1.5)
+    frames = wobbly_motion(rng, 9, 4, deviation=1.4)
     line = SegmentLine.between(frames[0], frames[-1], np.zeros(3), np.zeros(3))
     u = np.linspace(0, 1, 9)
     big, _ = displace(frames, np.zeros((9, 3)), u, line, 1.5)
@@ -104,17 +106,23 @@ def test_eq6_keeps_the_segment_ends_and_scales_the_deviation():
     along, _ = line.at(u)
     angle_before = quat.qangle(quat.qmul(quat.qconj(along), frames))
     angle_after = quat.qangle(quat.qmul(quat.qconj(along), big))
-    np.testing.assert_allclose(angle_after, 1.5 * angle_before, atol=1e-9)
+    np.testing.assert_allclose(angle_after[:, 1:], 1.5 * angle_before[:, 1:], atol=1e-9)
 
 
 def test_eq6_stays_continuous_where_the_deviation_wraps_at_pi():
     # A joint turning through pi away from its line: log flips the axis there; the result must not.
     angles = np.linspace(np.pi - 0.2, np.pi + 0.2, 41)
-    frames = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), angles)[:, None, :]
-    line = SegmentLine.between(quat.identity((1,)), quat.identity((1,)), np.zeros(3), np.zeros(3))
+    frames = np.repeat(quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), angles)[:, None, :], 2, axis=1)
+    line = SegmentLine.between(quat.identity((2,)), quat.identity((2,)), np.zeros(3), np.zeros(3))
     out, _ = displace(frames, np.zeros((41, 3)), np.linspace(0, 1, 41), line, 1.6)
     steps = quat.qangle(quat.qmul(quat.qconj(out[:-1]), out[1:]))
     assert steps.max() < 0.05
+    # And with d = 0.5 no joint turns more than twice as fast as captured, even near pi.
+    angles = np.linspace(0.0, 2 * np.pi, 401)
+    frames = np.repeat(quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), angles)[:, None, :], 2, axis=1)
+    out, _ = displace(frames, np.zeros((401, 3)), np.linspace(0, 1, 401), line, 0.5)
+    steps = quat.qangle(quat.qmul(quat.qconj(out[:-1]), out[1:]))[:, 1]
+    assert steps.max() <= 2.0 * (angles[1] - angles[0])
 
 
 def test_fast_single_pose_path_matches_the_batch_path():

@@ -92,3 +92,20 @@ def test_render_video_writes_an_mp4(tmp_path, db_path):
                            capture_output=True, text=True, check=True)
     stream = json.loads(probe.stdout)["streams"][0]
     assert (stream["width"], stream["height"]) == (320, 240) and int(stream["nb_read_frames"]) == 31
+
+
+def test_render_and_eval_of_a_real_build(tmp_path, shared_data, capsys):
+    """The builder's own database of a shared song: the dance keeps to the beat, never jumps."""
+    from offline_tools.cli import main as dancebox_build
+
+    db = tmp_path / "blues.dbx"
+    song = shared_data / "music" / "gtzan" / "blues.00017.wav"
+    assert dancebox_build(["db", "--music", str(song), "--library", str(shared_data / "mocap" / "cmu_60_61_salsa"),
+                           "--out", str(db), "--json"]) == 0
+    dance, log = tmp_path / "dance.bvh", tmp_path / "log.jsonl"
+    assert dancebox(["render", "--db", str(db), "--out", str(dance), "--log", str(log), "--seconds", "20"]) == 0
+    capsys.readouterr()
+    assert dancebox_build(["eval", "--db", str(db), "--dance", str(dance), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["beat_alignment"] > 1.3 * report["baseline_random"]["beat_alignment"]
+    assert report["joint_jump_ratio"] <= 1.0

@@ -6,7 +6,9 @@ first rotation ``q_s`` to the last ``q_e``: ``line(u) = q_s exp(u log(q_s^-1 q_e
 rotation vector ``log(line(u)^-1 m(u))``; eq. 6 scales it by ``d`` and maps it back with ``exp``.
 Working on quaternions (never Euler channels) keeps +-180 degree wraps from turning into wild
 swings. The root position is handled the same way with a linear line. Both ends of a segment are
-left where they are for any ``d``, so transitions chosen for their junction stay valid.
+left where they are for any ``d``, so transitions chosen for their junction stay valid. The root
+joint's rotation (the whole body's orientation) is not scaled: exaggerating a spin would whirl
+every limb through space far faster than anything in the library.
 """
 
 from __future__ import annotations
@@ -56,14 +58,14 @@ class SegmentLine:
 
 def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, line: SegmentLine,
              d: float) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 6: scale the deviation of a pose from its segment's line by ``d``.
+    """Eq. 6: scale the deviation of a motion from its segment's line by ``d``.
 
     Parameters
     ----------
-    rotations : np.ndarray [shape=(..., J, 4)]
+    rotations : np.ndarray [shape=(J, 4)] or [shape=(F, J, 4)]
         Local rotations of the motion at fractions ``u``.
-    root : np.ndarray [shape=(..., 3)]
-    u : float or np.ndarray [shape=(...)]
+    root : np.ndarray [shape=(3,)] or [shape=(F, 3)]
+    u : float or np.ndarray [shape=(F,)]
         Position in the segment, 0 at its first frame, 1 at its last.
     line : SegmentLine
     d : float
@@ -71,44 +73,44 @@ def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, lin
 
     Returns
     -------
-    (np.ndarray [shape=(..., J, 4)], np.ndarray [shape=(..., 3)])
+    (np.ndarray, np.ndarray)
+        Rotations and root of the same shapes.
     """
     if d == 1.0:
         return rotations, root
-    if rotations.ndim == 2:  # one pose per displayed frame: the fast path
-        along = _quat.qmul(line.start, _quat.qexp(float(u) * line.step))
-        scaled = _scaled_log(_quat.qmul(_quat.qconj(along), rotations), d)
-        root_along = line.root_start + float(u) * (line.root_end - line.root_start)
-        return _quat.qmul(along, _quat.qexp(scaled)), root_along + d * (root - root_along)
-    along, root_along = line.at(u)
-    deviation = quat.qlog(quat.qmul(quat.qconj(along), rotations))
-    displaced = quat.qmul(along, quat.qexp(deviation * _factors(deviation, d)[..., None]))
-    return displaced, root_along + d * (np.asarray(root) - root_along)
+    if rotations.ndim == 2:
+        return displace_pose(rotations, root, float(u), line, d)
+    out, out_root = np.empty(rotations.shape), np.empty(np.shape(root))
+    for f in range(len(rotations)):
+        out[f], out_root[f] = displace_pose(rotations[f], root[f], float(u[f]), line, d)
+    return out, out_root
 
 
-_TAPER_FROM = 2.2   # radians
+_TAPER_FROM = 1.5   # radians: deviations beyond this ease towards d = 1 at pi
 
 
-def _scaled_log(q: np.ndarray, d: float) -> np.ndarray:
-    """``log(q) * factor`` for one pose ``(J, 4)``, as :func:`_factors`, sharing the angle."""
+def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: SegmentLine,
+                  d: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 6 for one pose ``(J, 4)`` and root ``(3,)``.
+
+    A deviation of pi is the same rotation whichever way it points, and ``log`` flips its axis
+    there from one frame to the next; scaling both by ``d`` would turn that harmless flip into a
+    jump of up to ``|d - 1| * pi``. So the factor eases from ``d`` to 1 (smoothstep) as the
+    deviation goes from 1.5 rad to pi: continuous everywhere, and for d >= 0.5 no joint turns more
+    than twice as fast as captured (only there, where a joint is far off its line). The root joint's rotation (the whole body's orientation)
+    keeps factor 1: scaling it would scale spins and whirl every limb through space.
+    """
+    along = _quat.qmul(line.start, _quat.qexp(u * line.step))
+    q = _quat.qmul(_quat.qconj(along), rotations)
     v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
     vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
     angle = 2.0 * np.arctan2(vnorm, np.abs(q[:, 0]))
     x = np.clip((np.pi - angle) * (1.0 / (np.pi - _TAPER_FROM)), 0.0, 1.0)
     factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
-    return v * (angle * factor / np.maximum(vnorm, 1e-300))[:, None]
-
-
-def _factors(deviation: np.ndarray, d: float) -> np.ndarray:
-    """Per-joint factor: ``d``, easing to 1 as the deviation nears pi.
-
-    A deviation of pi is the same rotation whichever way it points, and ``log`` flips its axis
-    there from one frame to the next; scaling both by ``d`` would turn that harmless flip into a
-    jump of up to ``|d - 1| * pi``. Easing to 1 towards pi keeps the result continuous.
-    """
-    angle = np.sqrt(np.sum(deviation * deviation, axis=-1))
-    x = np.clip((np.pi - angle) / (np.pi - _TAPER_FROM), 0.0, 1.0)
-    return 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
+    factor[0] = 1.0
+    scaled = v * (angle * factor / np.maximum(vnorm, 1e-300))[:, None]
+    root_along = line.root_start + u * (line.root_end - line.root_start)
+    return _quat.qmul(along, _quat.qexp(scaled)), root_along + d * (root - root_along)
 
 
 def target_d(change: float, settings: EngineSettings) -> float:

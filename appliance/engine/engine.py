@@ -30,7 +30,7 @@ from ..errors import DatabaseError
 from ..motion import quaternions as quat
 from . import _quat
 from .blending import Blend, RootAlignment
-from .displacement import SegmentLine, displace, target_d
+from .displacement import SegmentLine, displace_pose, target_d
 from .selection import Choice, Selector
 from .settings import EngineSettings
 from .timewarp import build_warp
@@ -123,9 +123,10 @@ class DanceEngine:
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
-        self._kinematic, violent = analyse_pool(db)
+        self._kinematic, violent, fastest, limit = analyse_pool(db, self.settings.max_warp)
         self._use_motion_beats()
         self.selector.set_violent_frames(violent)
+        self._d_cap = _speed_caps(db, fastest, limit, self.settings.max_warp)
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
@@ -280,10 +281,15 @@ class DanceEngine:
                 self._switch(self._prepare(choice.candidate, playing.segment, playing.offset), t)
         if choice.candidate != playing.candidate:
             self.selector.remember(choice.candidate)
-        self._d_target = target_d(change, self.settings)
+        # Eq. 6, but never so large that the fastest joint outruns the library's own 99.9th
+        # percentile (exaggerating an already fast segment would read as a jump).
+        self._d_target = min(target_d(change, self.settings), float(self._d_cap[self._incoming_candidate()]))
         self._user_level = level
         self._last_decision_t = t
         self._log(t, kind, choice, level, change, target)
+
+    def _incoming_candidate(self) -> int:
+        return self._pending[1].candidate if self._pending is not None else self._playing.candidate
 
     def _choose_next(self, playing: _Playing, segment: int, offset: float, target: float):
         next_segment, next_offset = segment + 1, offset
@@ -392,8 +398,9 @@ class DanceEngine:
         else:
             rotations = _quat.nlerp(self._rotations[base], self._rotations[base + 1], a)
             root = (1.0 - a) * self._roots[base].astype(np.float64) + a * self._roots[base + 1]
-        u = f / max(playing.frames - 1, 1)
-        return displace(rotations, root, u, playing.line, self._d)
+        if self._d == 1.0:
+            return rotations, root
+        return displace_pose(rotations, root, f / max(playing.frames - 1, 1), playing.line, self._d)
 
     def _pose(self, playing: _Playing, t: float) -> tuple[np.ndarray, np.ndarray]:
         rotations, root = self._raw_pose(playing, t)
@@ -470,12 +477,17 @@ class ForwardKinematics:
         return out
 
 
-def analyse_pool(db: SongDatabase, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-    """Motion beats and violent frames of the pool: ``(K,)`` frame indices, ``(P,)`` bool.
+def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
+                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Motion beats, violent frames, fastest joint step per frame and its 99.9th percentile.
+
+    Returns ``(K,)`` frame indices, ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
+    frame) and the percentile.
 
     Motion beats are the pool frames where the body is stillest: local minima of the mean joint
-    speed. Violent frames are the 0.1 % of frames whose fastest joint moves most (capture glitches,
-    marker swaps): candidates holding them are avoided.
+    speed. Violent frames are those where some joint moves further in one frame than the library's
+    own 99.9th percentile of per-frame joint displacement (capture glitches, marker swaps, the
+    wildest kicks): candidates holding them are avoided.
 
     The database's keyframes are minima of the Weight Effort (joint *angular* speeds, eq. 1); what
     a viewer (and the Bailando beat measure) sees as the motion's beat is where the joints'
@@ -487,6 +499,8 @@ def analyse_pool(db: SongDatabase, chunk: int = 4096) -> tuple[np.ndarray, np.nd
     rotations, roots = db.pool_rotations, db.pool_root
     speed = np.empty(len(rotations))
     fastest = np.zeros(len(rotations))
+    samples: list[np.ndarray] = []   # joint steps for the percentile, at most ~2M of them
+    stride = max(1, int(len(rotations) * len(db.parents) // 2_000_000) + 1)
     previous = None
     for lo in range(0, len(rotations), chunk):
         hi = min(lo + chunk, len(rotations))
@@ -495,6 +509,7 @@ def analyse_pool(db: SongDatabase, chunk: int = 4096) -> tuple[np.ndarray, np.nd
         if previous is not None:
             positions = np.concatenate([previous, positions])
         steps = np.linalg.norm(np.diff(positions, axis=0), axis=2)
+        samples.append(steps[::stride].ravel().astype(np.float32))
         speed[lo + (0 if previous is not None else 1): hi] = steps.mean(axis=1)
         fastest[lo + (0 if previous is not None else 1): hi] = steps.max(axis=1)
         previous = positions[-1:]
@@ -517,8 +532,21 @@ def analyse_pool(db: SongDatabase, chunk: int = 4096) -> tuple[np.ndarray, np.nd
     np.add.at(inside, starts + 1, 1)
     np.add.at(inside, starts + np.asarray(db.cand_frames, dtype=np.int64), -1)
     covered = np.cumsum(inside)[:-1] > 0
-    limit = np.percentile(fastest[covered], 99.9) if covered.any() else np.inf
-    return np.array(kept, dtype=np.int64), covered & (fastest > limit)
+    # The limit is the library's 99.9th percentile of per-frame joint displacement (any joint).
+    limit = float(np.percentile(np.concatenate(samples), 99.9)) if samples else np.inf
+    # The warp may play a piece up to max_warp faster: leave that much room under the limit.
+    violent = covered & (fastest * (1.0 + max_warp) > limit)
+    return np.array(kept, dtype=np.int64), violent, fastest, float(limit)
+
+
+def _speed_caps(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:
+    """Largest d per candidate ``(C,)`` that keeps its fastest joint under ``limit`` (at least 1)."""
+    starts = np.asarray(db.cand_start, dtype=np.int64) + 1
+    stops = np.maximum(starts + np.asarray(db.cand_frames, dtype=np.int64) - 1, starts + 1)
+    bounds = np.stack([starts, np.minimum(stops, len(fastest))], axis=1).ravel()
+    peak = np.maximum.reduceat(np.append(fastest, 0.0), np.minimum(bounds, len(fastest)))[::2]
+    peak = peak * (1.0 + max_warp)   # the warp may play a piece faster
+    return np.maximum(1.0, limit / np.maximum(peak, 1e-12))
 
 
 def _check_database(db: SongDatabase) -> None:
