@@ -295,9 +295,10 @@ class DanceEngine:
         next_segment, next_offset = segment + 1, offset
         if next_segment >= len(self._segments):
             next_segment, next_offset = 0, offset + self._period
-        shown, _ = self._raw_pose(playing, float(self._segments[segment, 1]) + offset)
+        end = float(self._segments[segment, 1]) + offset
         starts = np.asarray(self.db.cand_start)
-        choice = self.selector.at_boundary(playing.candidate, next_segment, target, shown,
+        choice = self.selector.at_boundary(playing.candidate, next_segment, target,
+                                           lambda: self._raw_pose(playing, end)[0],
                                            lambda cands: starts[cands])
         return choice, self._prepare(choice.candidate, next_segment, next_offset)
 

@@ -88,6 +88,8 @@ def run_render(args: argparse.Namespace) -> int:
 
     save_bvh(motion, args.out)
     if args.log:
+        if result["decisions"]:  # eval re-measures the user with the same settings
+            result["decisions"][0] = dict(result["decisions"][0], settings=settings.as_dict())
         write_log(args.log, result["decisions"])
     summary = {
         "ok": True, "out": args.out, "log": args.log, "video": args.video, "frames": count,

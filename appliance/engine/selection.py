@@ -138,8 +138,9 @@ class Selector:
                     frame_of) -> Choice:
         """The candidate to play in ``next_segment`` after ``current``.
 
-        ``shown (J, 4)`` is the pose at the junction and ``frame_of(candidates) -> pool frames`` gives
-        each candidate's frame at that moment; both are used only when no transition is allowed.
+        ``shown`` is the pose at the junction ``(J, 4)``, or a function giving it, and
+        ``frame_of(candidates) -> pool frames`` each candidate's frame at that moment; both are
+        used only when no transition is allowed.
         """
         allowed = self._allowed(current, next_segment)
         if allowed is not None:
@@ -149,7 +150,7 @@ class Selector:
                      + _FALLBACK_FLAG_COST * flags + self._recent_cost(targets))
             best = self._argmin(total)
             return Choice(int(targets[best]), float(total[best]), "transition")
-        return self.free(next_segment, target, shown, frame_of, how="fallback")
+        return self.free(next_segment, target, shown() if callable(shown) else shown, frame_of, how="fallback")
 
     def within_segment(self, current: int, segment: int, target: float, shown: np.ndarray,
                        frame_of) -> Choice:

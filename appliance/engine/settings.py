@@ -108,7 +108,7 @@ class EngineSettings:
     violent_penalty: float = 1.0
     recent_penalty: float = 0.6
     recent_count: int = 6
-    shortlist: int = 24
+    shortlist: int = 16
     gravity: str = "track"
     gravity_tau_s: float = 0.8
     window_min_s: float = 1.0
