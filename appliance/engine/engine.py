@@ -13,6 +13,13 @@ ramped in continuously. A switch aligns the incoming root on the shown one and b
 
 State is a handful of small arrays; the decision log is a bounded deque: memory stays flat over
 weeks. Everything depends only on the database, the samples, the settings and the seed.
+
+A decision record (``engine.decisions``, ``on_decision``, ``dancebox render --log``) holds: ``t``
+(song seconds), ``kind`` (start, segment, bar or beat), ``how`` (start, transition, fallback,
+switch, keep), ``music_segment``, ``candidate``, ``clip``, ``clip_index``, ``start_frame`` (first
+pool frame), ``frames``, ``scale``, ``I_usr`` and ``dI_usr`` (eq. 2 on [0, 1] and its change),
+``I_motion`` (the candidate's intensity rank), ``target`` (what eq. 4 aimed at), ``d`` (eq. 6's
+target factor) and ``cost``.
 """
 
 from __future__ import annotations
