@@ -163,3 +163,27 @@ def test_all_settings_at_once_as_the_daemon_sends_them(synthetic_db):
         engine.frame(k / 60.0)
     engine.recalibrate()
     assert engine.frame(2.1).user_intensity == pytest.approx(engine.settings.neutral_intensity)
+
+
+def test_memory_stays_flat_over_a_long_run(synthetic_db):
+    import tracemalloc
+    from collections import deque
+
+    engine = DanceEngine(synthetic_db, settings=EngineSettings(switch_at="beat"))
+    engine.decisions = deque(maxlen=32)   # the bound under test, small enough to fill quickly
+    rng = np.random.default_rng(3)
+
+    def play(start_s: float, seconds: float, fps: float = 10.0) -> None:
+        for k in range(int(seconds * fps)):
+            t = start_s + k / fps
+            engine.push_samples(np.array([[t, *rng.normal(0.0, 0.3, 3)]]))
+            engine.frame(t)
+
+    play(0.0, 30.0)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    play(30.0, 150.0)        # 15 passes of the looping 8 s song, about 300 decisions
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert len(engine.decisions) == 32
+    assert grown < 64 * 1024, f"memory grew by {grown} bytes"
