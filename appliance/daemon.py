@@ -542,13 +542,8 @@ class Daemon:
     def calibrate(self) -> dict:
         if self.session is None:
             return {"ok": False, "error": "no song is loaded"}
-        engine = self.session.engine
-        # Until the engine has its own recalibrate(): forget the user's timeline, so the reading
-        # from now on is what counts (the learnt range of the user is kept).
-        recalibrate = getattr(engine, "recalibrate", None) or getattr(engine.user, "restart", None)
-        if recalibrate is None:
-            return {"ok": False, "error": "this engine cannot recalibrate"}
-        recalibrate()
+        # A new visitor: the engine learns their range of movement afresh.
+        self.session.engine.recalibrate()
         log.info("sensor recalibrated")
         return {"ok": True}
 

@@ -147,7 +147,8 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
             emit(_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(header_bytes)))
             emit(header_bytes)
             for array in prepared.values():
-                emit(memoryview(array).cast("B"))
+                if array.nbytes:  # a zero-size view cannot be cast to bytes
+                    emit(memoryview(array).cast("B"))
                 emit(b"\0" * _pad(array.nbytes))
             handle.write(TRAILER_TAG + digest.digest())
             handle.flush()

@@ -57,6 +57,20 @@ def test_round_trip_memory_mapped(tmp_path):
     assert db.summary()["candidates_per_segment_mean"] == 3.0
 
 
+def test_empty_arrays_round_trip(tmp_path):
+    """A skeleton without End Sites and a last segment without transitions are normal."""
+    path = tmp_path / "song.dbx"
+    tiny_database(path)
+    db = load_database(path)
+    arrays = {name: np.asarray(getattr(db, name)) for name in SCHEMA}
+    arrays["end_site_parents"] = np.zeros(0)
+    arrays["end_site_offsets"] = np.zeros((0, 3))
+    write_database(tmp_path / "bare.dbx", db.header, arrays)
+    bare = load_database(tmp_path / "bare.dbx")
+    assert bare.end_site_offsets.shape == (0, 3)
+    np.testing.assert_array_equal(bare.pool_rotations, db.pool_rotations)
+
+
 def test_truncated_copy_is_refused(tmp_path):
     path = tmp_path / "song.dbx"
     tiny_database(path)
