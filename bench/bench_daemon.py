@@ -140,10 +140,12 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--display", default="none", choices=("none", "offscreen"))
+    parser.add_argument("--db", type=Path, help="time startup with this database (e.g. a full build by "
+                        "dancebox-build db) instead of the small one built here")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        db = build_db(Path(tmp))
-        print(f"database: {db.stat().st_size / 1e6:.1f} MB for a 90 s song")
+        db = args.db or build_db(Path(tmp))
+        print(f"database: {db.name}, {db.stat().st_size / 1e6:.1f} MB")
         for display in ("offscreen", "none"):
             t = startup_times(db, args.runs, display)
             print(f"startup to READY=1, display {display:9s}: median {np.median(t):.2f} s, max {max(t):.2f} s "
