@@ -377,12 +377,20 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
 def _guess_position_mode(offset: np.ndarray, values: np.ndarray) -> str:
     """'replace' when the channel values sit around the OFFSET, 'add' when they sit around zero.
 
-    ``offset`` is ``(A,)`` for the animated axes, ``values`` ``(F, A)``.
+    ``offset`` is ``(A,)`` for the animated axes, ``values`` ``(F, A)``. Each axis votes by how much
+    closer its median lies to one reading than to the other, in units of its own spread: a root that
+    travels across the floor wanders far from any OFFSET on the ground axes and says little there,
+    while the hips stay near one height, so the up axis decides. (Comparing the whole 3-D median
+    let the travel win: a Mixamo dancer starting 60 cm off-centre read as "add", hips at twice
+    their height.) An axis whose OFFSET is zero reads the same both ways and votes nothing.
     """
     if np.linalg.norm(offset) < 1e-9:
         return "add"  # both readings agree
     median = np.median(values, axis=0)
-    return "replace" if np.linalg.norm(median - offset) < np.linalg.norm(median) else "add"
+    spread = np.percentile(values, 75, axis=0) - np.percentile(values, 25, axis=0)
+    closer_to_offset = np.abs(median) - np.abs(median - offset)
+    votes = closer_to_offset / (spread + 1e-3 * np.abs(offset).max())
+    return "replace" if votes.sum() > 0 else "add"
 
 
 # ---------------------------------------------------------------------------------- writing
