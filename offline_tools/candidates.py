@@ -14,6 +14,10 @@ the denominator are running sums. A position counts only where the window fits i
 Of the scales, each position keeps its best. Positions above ``threshold`` that are the best within
 ``min_separation`` seconds of their clip are kept (non-maximum suppression, so one good match does
 not turn into a dozen near-identical offsets), and of those the ``max_per_segment`` best.
+
+A segment without rhythm (a flat feature: a silent intro, a held chord) correlates 0 with every
+position; it takes offsets spread evenly over the library instead, so the engine picks them by
+intensity alone.
 """
 
 from __future__ import annotations
@@ -243,6 +247,38 @@ def suppress_non_maxima(score: np.ndarray, radius: int) -> np.ndarray:
     return np.flatnonzero(peak & (score > earlier))
 
 
+def _has_no_rhythm(feature: np.ndarray) -> bool:
+    """True for a segment whose rhythm feature is flat (silence, a drone): nothing to correlate."""
+    values = np.asarray(feature, dtype=np.float64)
+    return values.size == 0 or float(np.ptp(values)) <= 1e-9 * max(1.0, float(np.abs(values).max()))
+
+
+def _rhythm_free_offsets(scores: np.ndarray, scales: np.ndarray, radius: int, limit: int
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets for a segment without rhythm: every position fits it equally (score 0), so take them
+    evenly over the library, ``radius`` apart, at the scale nearest 1 that fits, at most ``limit``.
+
+    Without this a song with a silent intro (or a held chord) had no candidate for that segment and
+    could not be built at all: every correlation with a flat template is 0, below any threshold.
+
+    Returns
+    -------
+    which : np.ndarray [shape=(N,), dtype=int]
+        Scale index per position.
+    peaks : np.ndarray [shape=(M,), dtype=int]
+        Chosen positions.
+    """
+    by_closeness = np.argsort(np.abs(scales - 1.0), kind="stable")
+    fits = np.isfinite(scores)  # (scales, N)
+    which = np.argmax(scores, axis=0)
+    for s in by_closeness[::-1]:  # the nearest-to-1 scale that fits is written last
+        which = np.where(fits[s], s, which)
+    positions = np.flatnonzero(fits.any(axis=0))[::max(radius, 1)]
+    if len(positions) > limit:
+        positions = positions[np.linspace(0, len(positions) - 1, limit).round().astype(np.int64)]
+    return which, positions
+
+
 def find_candidates(segment_features: Sequence[np.ndarray], stream: MotionStream,
                     settings: CandidateSettings = CandidateSettings()) -> Candidates:
     """Candidates of every music segment (see the module docstring).
@@ -271,8 +307,11 @@ def find_candidates(segment_features: Sequence[np.ndarray], stream: MotionStream
         which = np.argmax(scores, axis=0)
         top = scores[which, np.arange(scores.shape[1])]
         best.append(float(top.max()) if top.size else -np.inf)
-        peaks = suppress_non_maxima(top, radius)
-        peaks = peaks[top[peaks] >= settings.threshold]
+        if _has_no_rhythm(feature):
+            which, peaks = _rhythm_free_offsets(scores, scales, radius, settings.max_per_segment)
+        else:
+            peaks = suppress_non_maxima(top, radius)
+            peaks = peaks[top[peaks] >= settings.threshold]
         if len(peaks) > settings.max_per_segment:
             keep = np.argpartition(-top[peaks], settings.max_per_segment - 1)[:settings.max_per_segment]
             peaks = peaks[keep]
