@@ -74,7 +74,9 @@ def test_same_inputs_give_the_same_dance(salsa_db):
 
 
 def test_dance_is_continuous_across_every_switch(salsa_db):
-    engine, frames = run(salsa_db, 16.0, fps=120.0, samples=calm_energetic_calm(16.0))
+    # Decisions at every beat: many switches, inside segments and at their ends, to look across.
+    engine, frames = run(salsa_db, 16.0, fps=120.0, samples=calm_energetic_calm(16.0),
+                         settings=EngineSettings(switch_at="beat"))
     positions = np.stack([f.positions for f in frames])
     steps = np.linalg.norm(np.diff(positions, axis=0), axis=2).max(axis=1)
     library = np.asarray(salsa_db.pool_rotations)  # the library's own motion at its frame rate

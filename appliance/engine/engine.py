@@ -38,9 +38,10 @@ from ..motion import quaternions as quat
 from . import _quat
 from .blending import Blend, RootAlignment
 from .displacement import SegmentLine, displace_pose, target_d
-from .selection import Choice, Selector
+from .foot_contact import FootLock
+from .selection import Choice, Selector, Window
 from .settings import EngineSettings
-from .timewarp import build_warp
+from .timewarp import Warp, build_warp
 from .user_intensity import UserIntensity
 
 DECISION_LOG_LENGTH = 4096
@@ -94,8 +95,7 @@ class _Playing:
     offset: float              # song seconds added to the database's times (song loops)
     start: int                 # first pool frame
     frames: int
-    warp_t: np.ndarray         # song seconds of the warp anchors
-    warp_f: np.ndarray         # candidate frames of the anchors
+    warp: Warp                 # song seconds -> candidate frame
     line: SegmentLine
     intensity: float
     align: RootAlignment
@@ -121,6 +121,7 @@ class DanceEngine:
         self.selector = Selector(db, self.settings, seed)
         self.user = UserIntensity(self.settings)
         self.kinematics = ForwardKinematics(db.parents, db.offsets)
+        self.foot_lock = FootLock.for_database(db)  # planted feet stay planted (foot_contact.py)
         self.decisions: deque[dict[str, Any]] = deque(maxlen=DECISION_LOG_LENGTH)
         self.on_decision: Callable[[dict[str, Any]], None] | None = None
         self.last_decision_seconds = 0.0
@@ -134,6 +135,10 @@ class DanceEngine:
         self._use_motion_beats()
         self.selector.set_violent_frames(violent)
         self._d_cap = _speed_caps(db, fastest, limit, self.settings.max_warp)
+        self.selector.set_speed_caps(self._d_cap)
+        self.selector.set_unscaled_effort(unscaled_effort(db))
+        self._effort_sum = self.selector.effort_sum
+        self._fixed_sum = self.selector.fixed_sum
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
@@ -202,6 +207,10 @@ class DanceEngine:
         rotations, root = self._pose(self._playing, t)
         self._shown = (rotations, root)
         self._last_t = t
+        if self.settings.foot_lock:
+            # Only what is displayed gets its planted feet pinned (foot_contact.py): blends and
+            # alignments go on from the engine's own pose, so the lock never feeds back into them.
+            rotations, root = self.foot_lock.apply(t, rotations, root)
         playing = self._playing
         if playing.blend is not None and playing.blend.done(t):
             playing.blend = None
@@ -213,7 +222,7 @@ class DanceEngine:
 
     def _use_motion_beats(self) -> None:
         self._keyframes = (self._kinematic if self.settings.warp_keys == "kinematic"
-                           else np.sort(np.asarray(self.db.pool_keyframes, dtype=np.int64)))
+                           else np.sort(np.asarray(self.db.pool_keyframes, dtype=np.float64)))
         self.selector.set_motion_beats(self._keyframes, self.settings.beat_snap_fraction)
 
     # ================================================================ timeline
@@ -279,46 +288,82 @@ class DanceEngine:
         # reach it, the user's earlier change is not forgotten at the next decision.
         target = self.selector.target(self._aim, change, level)
         self._aim = target
+        # The motion chosen now is seen until the next decision: eq. 4 scores each candidate on
+        # that window, as played (warped and displaced), which is what the viewer (and eval) sees.
+        until = max(self._next_decision_time(), t + 1e-3)
+        d6 = target_d(change, self.settings)
         if kind == _END:
-            choice, incoming = self._choose_next(playing, segment, offset, target)
+            choice, incoming = self._choose_next(playing, segment, offset, target, t, until, d6)
+            incoming.intensity = choice.intensity
             self._pending = (float(self._segments[segment, 1]) + offset, incoming)
+            # The outgoing segment plays the last margin with this d too: keep it under its cap.
+            self._d_target = min(choice.d, float(self._d_cap[playing.candidate]))
         else:
-            choice = self._choose_inside(playing, t, target)
+            choice = self._choose_inside(playing, t, until, target, d6)
             if choice.candidate != playing.candidate:
                 self._switch(self._prepare(choice.candidate, playing.segment, playing.offset), t)
+            self._playing.intensity = choice.intensity
+            self._d_target = choice.d
         if choice.candidate != playing.candidate:
             self.selector.remember(choice.candidate)
-        # Eq. 6, but never so large that the fastest joint outruns the library's own 99.9th
-        # percentile (exaggerating an already fast segment would read as a jump).
-        self._d_target = min(target_d(change, self.settings), float(self._d_cap[self._incoming_candidate()]))
         self._user_level = level
         self._last_decision_t = t
         self._log(t, kind, choice, level, change, target)
 
-    def _incoming_candidate(self) -> int:
-        return self._pending[1].candidate if self._pending is not None else self._playing.candidate
+    def _played_effort(self, playing: _Playing, t0: float, t1: float) -> tuple[float, float]:
+        """Summed W and its unscaled part (rad/s x frames) of the frames ``playing`` shows in [t0, t1]."""
+        f0, f1 = playing.warp(t0), playing.warp(t1)
+        i0, i1 = playing.start + int(f0), playing.start + int(f1)
+        return (float(self._effort_sum[i1] - self._effort_sum[i0]),
+                float(self._fixed_sum[i1] - self._fixed_sum[i0]))
 
-    def _choose_next(self, playing: _Playing, segment: int, offset: float, target: float):
+    def _choose_next(self, playing: _Playing, segment: int, offset: float, target: float,
+                     t: float, until: float, d6: float):
         next_segment, next_offset = segment + 1, offset
         if next_segment >= len(self._segments):
             next_segment, next_offset = 0, offset + self._period
         end = float(self._segments[segment, 1]) + offset
-        starts = np.asarray(self.db.cand_start)
+        starts = self.selector._starts
+        frames = self.selector._frames
+        # Over the next window: the outgoing segment's last frames, then the incoming one's first.
+        outgoing = self._played_effort(playing, t, min(end, until))
+        m0, m1 = self._segments[next_segment]
+        share = max(until - end, 0.0) / max(m1 - m0, 1e-6)
+        seconds = (until - t) * self.db.fps
+
+        def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            first = starts[cands]
+            last = first + (share * (frames[cands] - 1)).astype(np.int64)
+            return ((outgoing[0] + self._effort_sum[last] - self._effort_sum[first]) / seconds,
+                    (outgoing[1] + self._fixed_sum[last] - self._fixed_sum[first]) / seconds)
+
         choice = self.selector.at_boundary(playing.candidate, next_segment, target,
                                            lambda: self._raw_pose(playing, end)[0],
-                                           lambda cands: starts[cands])
+                                           lambda cands: starts[cands], Window(effort_of, d6))
         return choice, self._prepare(choice.candidate, next_segment, next_offset)
 
-    def _choose_inside(self, playing: _Playing, t: float, target: float) -> Choice:
+    def _choose_inside(self, playing: _Playing, t: float, until: float, target: float, d6: float) -> Choice:
         m0, m1 = self._segments[playing.segment] + playing.offset
         fraction = (t - m0) / max(m1 - m0, 1e-6)
-        starts, frames = np.asarray(self.db.cand_start), np.asarray(self.db.cand_frames)
+        later = (min(until, m1) - m0) / max(m1 - m0, 1e-6)
+        starts, frames = self.selector._starts, self.selector._frames
+        kept = self._played_effort(playing, t, min(until, m1))
+        seconds = (min(until, m1) - t) * self.db.fps
 
-        def frame_of(cands: np.ndarray) -> np.ndarray:
-            return starts[cands] + np.round(fraction * (frames[cands] - 1)).astype(np.int64)
+        def frame_of(cands: np.ndarray, at: float = fraction) -> np.ndarray:
+            return starts[cands] + (at * (frames[cands] - 1)).astype(np.int64)
+
+        def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            first, last = frame_of(cands), frame_of(cands, later)
+            total = self._effort_sum[last] - self._effort_sum[first]
+            fixed = self._fixed_sum[last] - self._fixed_sum[first]
+            mine = cands == playing.candidate   # carrying on plays the warped frames
+            total[mine], fixed[mine] = kept
+            return total / seconds, fixed / seconds
 
         shown = self._shown[0] if self._shown is not None else self._raw_pose(playing, t)[0]
-        return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of)
+        return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of,
+                                            Window(effort_of, d6))
 
     def _log(self, t: float, kind: int, choice: Choice, level: float, change: float, target: float) -> None:
         c = choice.candidate
@@ -330,7 +375,8 @@ class DanceEngine:
             "start_frame": int(self.db.cand_start[c]), "frames": int(self.db.cand_frames[c]),
             "scale": round(float(self.db.cand_scale[c]), 6),
             "I_usr": round(level, 6), "dI_usr": round(change, 6),
-            "I_motion": round(float(self.selector.intensity[c]), 6), "target": round(target, 6),
+            "I_motion": round(float(self.selector.intensity[c] if choice.intensity is None else choice.intensity), 6),
+            "target": round(target, 6),
             "d": round(self._d_target, 6), "cost": round(choice.cost, 6),
         }
         self.decisions.append(record)
@@ -370,7 +416,7 @@ class DanceEngine:
         last = start + frames - 1
         line = SegmentLine.between(self._rotations[start], self._rotations[last],
                                    self._roots[start], self._roots[last])
-        return _Playing(candidate, segment, offset, start, frames, warp_t + offset, warp_f, line,
+        return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f), line,
                         float(self.selector.intensity[candidate]), RootAlignment.identity())
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -396,7 +442,7 @@ class DanceEngine:
     # ================================================================ poses
     def _raw_pose(self, playing: _Playing, t: float) -> tuple[np.ndarray, np.ndarray]:
         """The candidate's displaced pose at ``t``, before root alignment and blending."""
-        f = float(np.interp(t, playing.warp_t, playing.warp_f))
+        f = playing.warp(t)
         i0 = min(int(f), max(playing.frames - 2, 0))
         a = f - i0
         base = playing.start + i0
@@ -489,7 +535,7 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
                  chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Motion beats, violent frames, fastest joint step per frame and its 99.9th percentile.
 
-    Returns ``(K,)`` frame indices, ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
+    Returns ``(K,)`` pool positions (fractional frames), ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
     frame) and the percentile.
 
     Motion beats are the pool frames where the body is stillest: local minima of the mean joint
@@ -534,6 +580,7 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
             kept.append(int(m))
         elif smooth[m] < smooth[kept[-1]]:
             kept[-1] = int(m)
+    beats = _stop_times(smooth, np.array(kept, dtype=np.int64))
     # Steps across the boundary of two clips stored side by side are not motion: leave them out.
     starts = np.asarray(db.cand_start, dtype=np.int64)
     inside = np.zeros(len(rotations) + 1, dtype=np.int64)
@@ -544,7 +591,58 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     limit = float(np.percentile(np.concatenate(samples), 99.9)) if samples else np.inf
     # The warp may play a piece up to max_warp faster: leave that much room under the limit.
     violent = covered & (fastest * (1.0 + max_warp) > limit)
-    return np.array(kept, dtype=np.int64), violent, fastest, float(limit)
+    return beats, violent, fastest, float(limit)
+
+
+def _stop_times(smooth: np.ndarray, minima: np.ndarray) -> np.ndarray:
+    """Sub-frame pool positions ``(K,)`` of the speed minima at integer ``minima``.
+
+    At a library's 30 fps a frame is a third of the beat alignment's sigma, so the minimum is
+    placed by a parabola through its two neighbours; and ``smooth[f]`` is the speed of the step
+    from frame f - 1 to f, so the stop itself is half a frame earlier.
+    """
+    if len(minima) == 0:
+        return np.zeros(0)
+    inner = np.clip(minima, 1, len(smooth) - 2)
+    before, at, after = smooth[inner - 1], smooth[inner], smooth[inner + 1]
+    curve = before - 2.0 * at + after
+    shift = np.where(curve > 1e-12, 0.5 * (before - after) / np.maximum(curve, 1e-12), 0.0)
+    return np.maximum(minima + np.clip(shift, -0.5, 0.5) - 0.5, 0.0)
+
+
+def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float = 25.0) -> np.ndarray:
+    """The part of each pool frame's Weight Effort that displacement mapping leaves alone ``(P,)``.
+
+    Eq. 6 scales every joint's deviation from its line except the root joint's (the body's
+    orientation), so a displaced frame's W is about ``root + d * (W - root)`` with ``root`` the root
+    joint's term ``alpha_0 |theta_dot_0|`` of eq. 1. The database stores W but not the builder's
+    joint weights alpha; they are read back from it by least squares over the pool (W is linear in
+    the joints' angular speeds, capped at the builder's 25 rad/s), with the normal equations
+    summed chunk by chunk so memory stays small. Frames across the seam of two clips stored side
+    by side are left out of the fit.
+    """
+    rotations = db.pool_rotations
+    effort = np.asarray(db.pool_weight_effort, dtype=np.float64)
+    joints = rotations.shape[1] if rotations.ndim == 3 else 0
+    if len(rotations) < 3 or joints == 0:
+        return np.zeros(len(rotations))
+    starts = np.asarray(db.cand_start, dtype=np.int64)
+    seam = np.zeros(len(rotations), dtype=bool)
+    seam[np.clip(starts, 0, len(rotations) - 1)] = True
+    root_speed = np.empty(len(rotations))
+    normal, rhs = np.zeros((joints, joints)), np.zeros(joints)
+    for lo in range(0, len(rotations) - 1, chunk):
+        hi = min(lo + chunk, len(rotations) - 1)
+        a = np.asarray(rotations[lo:hi], dtype=np.float64)
+        b = np.asarray(rotations[lo + 1:hi + 1], dtype=np.float64)
+        speed = np.minimum(quat.qangle(quat.qmul(quat.qconj(a), b)) * db.fps, max_joint_speed)
+        root_speed[lo + 1:hi + 1] = speed[:, 0]
+        keep = ~seam[lo + 1:hi + 1]
+        normal += speed[keep].T @ speed[keep]
+        rhs += speed[keep].T @ effort[lo + 1:hi + 1][keep]
+    root_speed[0] = root_speed[1]
+    alpha = np.linalg.lstsq(normal + 1e-9 * np.eye(joints), rhs, rcond=None)[0]
+    return max(float(alpha[0]), 0.0) * root_speed
 
 
 def _speed_caps(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:

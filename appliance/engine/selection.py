@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -39,6 +40,26 @@ class Choice:
     candidate: int
     cost: float
     how: str               # "transition", "fallback", "switch", "keep", "start"
+    intensity: float | None = None   # forecast motion intensity over the next window, [0, 1]
+    d: float = 1.0         # displacement factor to play it with
+
+
+@dataclass(frozen=True)
+class Window:
+    """What the next decision window will show, for eq. 4 to score what is actually played.
+
+    Attributes
+    ----------
+    effort_of : callable
+        ``effort_of(candidates (n,)) -> ((n,), (n,))``: each candidate's mean Weight Effort (eq. 1,
+        rad/s, in music time, i.e. after the time warp) over the frames it would play in the
+        window, before displacement mapping, and the part of it that displacement leaves alone.
+    d : float
+        Eq. 6's factor for the user's change (the selector caps and trims it per candidate).
+    """
+
+    effort_of: Callable[[np.ndarray], np.ndarray]
+    d: float = 1.0
 
 
 class Selector:
@@ -64,6 +85,11 @@ class Selector:
         self.recent: deque[tuple[int, int]] = deque(maxlen=max(settings.recent_count, 1))
         self.rhythm_misfit = np.zeros(db.num_candidates)
         self.violent = np.zeros(db.num_candidates, dtype=bool)
+        self.d_cap = np.full(db.num_candidates, np.inf)
+        self.effort_sum = np.concatenate([[0.0], np.cumsum(np.asarray(db.pool_weight_effort, dtype=np.float64))])
+        self.fixed_sum = np.zeros(len(self.effort_sum))
+        self._effort_range = window_effort_range(self.effort_sum, self._starts, self._frames, db.fps,
+                                                 _bar_seconds(db))
         self._refresh_static()
         # Each segment's candidates sorted by intensity: a free choice looks only at those near
         # the target (a window of 4 shortlists), so its cost does not grow with the library.
@@ -71,8 +97,9 @@ class Selector:
         self._sorted = []
         for s in range(db.num_segments):
             cands = np.arange(offsets[s], offsets[s + 1])
-            order = np.argsort(self.intensity[cands], kind="stable")
-            self._sorted.append((cands[order], self.intensity[cands][order]))
+            mean_effort = np.asarray(db.cand_intensity, dtype=np.float64)[cands]
+            order = np.argsort(mean_effort, kind="stable")
+            self._sorted.append((cands[order], mean_effort[order]))
 
     def set_violent_frames(self, violent: np.ndarray) -> None:
         """Penalize candidates holding any of the pool's most violent frames ``(P,)`` bool."""
@@ -80,6 +107,14 @@ class Selector:
         held = counts[self._starts + self._frames] - counts[self._starts + 1]
         self.violent = held > 0
         self._refresh_static()
+
+    def set_unscaled_effort(self, fixed: np.ndarray) -> None:
+        """Per pool frame ``(P,)``: the part of W that displacement mapping does not scale."""
+        self.fixed_sum = np.concatenate([[0.0], np.cumsum(np.asarray(fixed, dtype=np.float64))])
+
+    def set_speed_caps(self, caps: np.ndarray) -> None:
+        """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""
+        self.d_cap = np.asarray(caps, dtype=np.float64)
 
     def set_motion_beats(self, beats: np.ndarray, snap_fraction: float = 0.45) -> None:
         """Rate each candidate by how many of its segment's beats the time warp can hit.
@@ -128,6 +163,43 @@ class Selector:
         """``|I_mc^l - target|`` for candidates ``(n,)``, plus the weighted rhythm misfit."""
         return np.abs(self.intensity[candidates] - target) + self._static[candidates]
 
+    def motion_rank(self, effort: np.ndarray) -> np.ndarray:
+        """Weight Effort over a window (rad/s) ``(n,)`` on the motion's [0, 1] scale (see
+        :func:`window_effort_range`)."""
+        low, high = self._effort_range
+        return np.clip((effort - low) * (1.0 / (high - low)), 0.0, 1.0)
+
+    def effort_at_rank(self, rank: float) -> float:
+        """The window Weight Effort (rad/s) at ``rank`` in [0, 1]: the inverse of :meth:`motion_rank`."""
+        low, high = self._effort_range
+        return low + rank * (high - low)
+
+    def forecast(self, candidates: np.ndarray, target: float,
+                 window: Window | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eq. 4 on what will be seen: cost, forecast intensity and d per candidate ``(n,)``.
+
+        Without a window this is the paper's eq. 4 on the candidates' mean intensity. With one, a
+        candidate's intensity is the rank of its Weight Effort over the next window (after the time
+        warp) once displaced by its d: eq. 6's factor, capped by the candidate's speed limit and
+        trimmed by up to ``d_trim`` towards the target. Displacement mapping scales the joints'
+        deviations, hence their angular speeds, by about d, all but the root's: a displaced window
+        has W = fixed + d * (W - fixed). What eq. 4 scores is then what ``eval`` measures.
+        """
+        if window is None:
+            ranks = self.intensity[candidates]
+            d = np.minimum(1.0, self.d_cap[candidates])
+            return np.abs(ranks - target) + self._static[candidates], ranks, d
+        s = self.settings
+        effort, fixed = window.effort_of(candidates)
+        scaled = np.maximum(effort - fixed, 1e-9)
+        d = np.full(len(candidates), window.d)
+        if s.d_trim > 0.0:
+            wanted = (self.effort_at_rank(target) - fixed) / scaled
+            d = np.clip(wanted, d / (1.0 + s.d_trim), d * (1.0 + s.d_trim))
+        d = np.clip(d, s.d_min, np.minimum(s.d_max, self.d_cap[candidates]))
+        ranks = self.motion_rank(fixed + d * scaled)
+        return np.abs(ranks - target) + self._static[candidates], ranks, d
+
     def _refresh_static(self) -> None:
         """The parts of a candidate's cost that do not depend on the moment, summed once."""
         self._static = (self.settings.rhythm_weight * self.rhythm_misfit
@@ -135,41 +207,42 @@ class Selector:
 
     # ----------------------------------------------------------------- choices
     def at_boundary(self, current: int, next_segment: int, target: float, shown: np.ndarray,
-                    frame_of) -> Choice:
+                    frame_of, window: Window | None = None) -> Choice:
         """The candidate to play in ``next_segment`` after ``current``.
 
         ``shown`` is the pose at the junction ``(J, 4)``, or a function giving it, and
         ``frame_of(candidates) -> pool frames`` each candidate's frame at that moment; both are
-        used only when no transition is allowed.
+        used only when no transition is allowed. ``window``: see :meth:`forecast`.
         """
         allowed = self._allowed(current, next_segment)
         if allowed is not None:
             targets, costs, flags = allowed
-            total = (self.eq4_cost(targets, target)
-                     + self.settings.transition_weight * costs / self._trans_scale
+            eq4, ranks, d = self.forecast(targets, target, window)
+            total = (eq4 + self.settings.transition_weight / self._trans_scale * costs
                      + _FALLBACK_FLAG_COST * flags + self._recent_cost(targets))
             best = self._argmin(total)
-            return Choice(int(targets[best]), float(total[best]), "transition")
-        return self.free(next_segment, target, shown() if callable(shown) else shown, frame_of, how="fallback")
+            return Choice(int(targets[best]), float(total[best]), "transition", float(ranks[best]), float(d[best]))
+        return self.free(next_segment, target, shown() if callable(shown) else shown, frame_of, how="fallback",
+                         window=window)
 
     def within_segment(self, current: int, segment: int, target: float, shown: np.ndarray,
-                       frame_of) -> Choice:
+                       frame_of, window: Window | None = None) -> Choice:
         """Carry on with ``current`` or switch to another candidate of the same segment (bar/beat)."""
-        keep_cost = float(self.eq4_cost(np.array([current]), target)[0])
-        others = self._near(segment, target)
-        others = others[others != current]
-        if len(others) == 0:
-            return Choice(current, keep_cost, "keep")
+        near = self._near(segment, target)
+        pool = np.concatenate([[current], near[near != current]])
+        eq4, ranks, d = self.forecast(pool, target, window)
+        keep = Choice(current, float(eq4[0]), "keep", float(ranks[0]), float(d[0]))
+        if len(pool) == 1:
+            return keep
         # Posture only adds cost: when even the cheapest by eq. 4 cannot beat carrying on, stop here.
-        if (self.eq4_cost(others, target) + self._recent_cost(others)).min() + self.settings.switch_hysteresis >= keep_cost:
-            return Choice(current, keep_cost, "keep")
-        best = self.free(segment, target, shown, frame_of, how="switch", pool=others)
-        if best.cost + self.settings.switch_hysteresis < keep_cost:
-            return best
-        return Choice(current, keep_cost, "keep")
+        cost = eq4[1:] + self._recent_cost(pool[1:])
+        if cost.min() + self.settings.switch_hysteresis >= keep.cost:
+            return keep
+        best = self._shortlist(pool[1:], cost, ranks[1:], d[1:], shown, frame_of, "switch")
+        return best if best.cost + self.settings.switch_hysteresis < keep.cost else keep
 
     def free(self, segment: int, target: float, shown: np.ndarray, frame_of, how: str,
-             pool: np.ndarray | None = None) -> Choice:
+             pool: np.ndarray | None = None, window: Window | None = None) -> Choice:
         """Best of a shortlist by eq. 4 + posture distance to ``shown`` + recent use."""
         rate_cost = 0.0
         if pool is None:
@@ -177,14 +250,19 @@ class Selector:
         if len(pool) == 0:  # a segment without candidates: borrow any, penalizing a foreign rate
             pool = np.arange(self.db.num_candidates)
             rate_cost = self._rate_cost(pool, segment)
-        cost = self.eq4_cost(pool, target) + self._recent_cost(pool) + rate_cost
+        eq4, ranks, d = self.forecast(pool, target, window)
+        return self._shortlist(pool, eq4 + self._recent_cost(pool) + rate_cost, ranks, d, shown, frame_of, how)
+
+    def _shortlist(self, pool: np.ndarray, cost: np.ndarray, ranks: np.ndarray, d: np.ndarray,
+                   shown: np.ndarray, frame_of, how: str) -> Choice:
+        """The best of the ``shortlist`` cheapest once the posture distance to ``shown`` is added."""
         keep = min(self.settings.shortlist, len(pool))
         short = np.argpartition(cost, keep - 1)[:keep] if keep < len(pool) else np.arange(len(pool))
-        short_cands = pool[short]
-        posture = posture_distance(shown, np.asarray(self.db.pool_rotations[frame_of(short_cands)]))
+        posture = posture_distance(shown, np.asarray(self.db.pool_rotations[frame_of(pool[short])]))
         total = cost[short] + self.settings.pose_weight * posture
-        best = self._argmin(total)
-        return Choice(int(short_cands[best]), float(total[best]), how)
+        pick = self._argmin(total)
+        best = int(short[pick])
+        return Choice(int(pool[best]), float(total[pick]), how, float(ranks[best]), float(d[best]))
 
     def first(self, segment: int, level: float) -> Choice:
         """The opening candidate: the one nearest the user's level (neutral without a sensor)."""
@@ -218,7 +296,7 @@ class Selector:
         width = 4 * self.settings.shortlist
         if len(cands) <= 2 * width:
             return cands
-        middle = int(np.searchsorted(values, target))
+        middle = int(np.searchsorted(values, self.effort_at_rank(target)))
         lo = min(max(middle - width, 0), len(cands) - 2 * width)
         return cands[lo:lo + 2 * width]
 
@@ -274,3 +352,48 @@ def posture_distance(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """
     dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
     return 2.0 * np.arccos(np.minimum(dots, 1.0)).mean(axis=1)
+
+
+def window_effort_range(effort_sum: np.ndarray, starts: np.ndarray, frames: np.ndarray, fps: float,
+                        window_s: float, samples_per_candidate: int = 8,
+                        percentiles: tuple[float, float] = (5.0, 95.0)) -> tuple[float, float]:
+    """The Weight Effort (rad/s) of a calm and of an energetic window of the library: the motion's 0 and 1.
+
+    Eq. 4 matches a change of the motion's intensity against ``alpha`` times a change of the
+    user's (on [0, 1], spread by the adaptive range). The motion's scale is linear in W, so that
+    eq. 4's differences stay proportional to differences of W (a rank scale would squeeze the
+    ends), from the 5th to the 95th percentile of the mean W over windows of ``window_s`` taken
+    from every candidate (``samples_per_candidate`` evenly spaced in each).
+
+    Parameters
+    ----------
+    effort_sum : np.ndarray [shape=(P + 1,)]
+        Cumulative sum of the pool's W, starting at 0.
+    starts, frames : np.ndarray [shape=(C,)]
+        The candidates' first pool frame and length.
+
+    Returns
+    -------
+    (float, float)
+        W at motion intensity 0 and 1 (the second always above the first).
+    """
+    if len(starts) == 0:
+        return 0.0, 1.0
+    length = np.clip(np.round(window_s * fps), 1, np.maximum(frames, 1)).astype(np.int64)
+    room = np.maximum(frames - length, 0)
+    first = starts[:, None] + np.round(np.linspace(0.0, 1.0, samples_per_candidate)[None, :] * room[:, None]).astype(np.int64)
+    values = (effort_sum[first + length[:, None]] - effort_sum[first]) / length[:, None]
+    low, high = (float(v) for v in np.percentile(values.ravel(), percentiles))
+    return low, max(high, low + 1e-6 * max(abs(low), 1.0))
+
+
+def _bar_seconds(db: SongDatabase) -> float:
+    """The song's typical bar (a decision window at ``switch_at = "bar"``), seconds."""
+    beats = np.asarray(db.beats, dtype=np.float64)
+    if len(beats) < 2:
+        return 2.0
+    in_bar = np.asarray(db.beat_in_bar)
+    downbeats = beats[in_bar == 1] if len(in_bar) == len(beats) else beats[:0]
+    if len(downbeats) > 1:
+        return float(np.median(np.diff(downbeats)))
+    return 4.0 * float(np.median(np.diff(beats)))

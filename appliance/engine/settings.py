@@ -25,8 +25,9 @@ class EngineSettings:
     ----------
     alpha : float
         Eq. 4: how strongly a change of the user's intensity moves the motion's intensity. Both
-        are on [0, 1]; 2 (not 1) because the library's own bar-to-bar variation of intensity is
-        large and a change of the user must stand out of it to be seen.
+        are on [0, 1] and the motion's is forecast over the window it will be seen in (after the
+        warp and displacement), so 1 means "as much more as the user"; larger values saturate the
+        target at the ends of the scale and lose the proportion eq. 4 is after.
     anchor : float
         Pull of the target motion intensity towards the user's absolute level, per decision, in
         [0, 1]. 0 is the paper's pure eq. 4 (a random walk of the motion intensity over a long
@@ -37,6 +38,11 @@ class EngineSettings:
         Eq. 6: smallest change of user intensity (on the [0, 1] scale) that rescales motion.
     d_min, d_max : float
         Clamp on the displacement factor d.
+    d_trim : float
+        Beyond eq. 6: d may be trimmed by up to this fraction (``d / (1 + d_trim)`` ..
+        ``d * (1 + d_trim)``) so that the chosen candidate's Weight Effort over the next window
+        lands on the intensity eq. 4 aims at; the library's own bar-to-bar variation would
+        otherwise read as changes nobody asked for. 0 is the paper's eq. 6 alone.
     d_ramp_s : float
         Time constant (seconds) with which d moves to its new target: continuous, never a step.
     margin_s : float
@@ -89,14 +95,19 @@ class EngineSettings:
         What the time warp puts on the beats: ``"kinematic"`` (default) the moments the joints'
         positions stop (minima of mean joint speed, computed from the pool when the engine
         starts), ``"keyframes"`` the database's Weight Effort minima (``pool_keyframes``).
+    foot_lock : bool
+        Pin feet planted on the floor in the shown pose (contact detection, leg IK and a small
+        shift of the body, :mod:`~appliance.engine.foot_contact`): blending and displacement would
+        otherwise make them slide more than the captured dancer's.
     """
 
-    alpha: float = 2.0
+    alpha: float = 1.0
     anchor: float = 0.2
     beta: float = 2.0
     threshold: float = 0.08
     d_min: float = 0.5
     d_max: float = 1.6
+    d_trim: float = 0.3
     d_ramp_s: float = 0.25
     margin_s: float = 0.5
     blend_s: float = 0.3
@@ -120,6 +131,7 @@ class EngineSettings:
     max_warp: float = 0.25
     beat_snap_fraction: float = 0.45
     warp_keys: str = "kinematic"
+    foot_lock: bool = True
 
     def __post_init__(self) -> None:
         problems = [p for f in fields(self) if (p := _check(f.name, getattr(self, f.name)))]
@@ -160,6 +172,7 @@ class EngineSettings:
 _BOUNDS: dict[str, tuple] = {
     "alpha": (float, 0.0, 10.0), "anchor": (float, 0.0, 1.0), "beta": (float, 0.0, 10.0),
     "threshold": (float, 0.0, 1.0), "d_min": (float, 0.0, 1.0), "d_max": (float, 1.0, 4.0),
+    "d_trim": (float, 0.0, 1.0),
     "d_ramp_s": (float, 0.0, 10.0), "margin_s": (float, 0.05, 5.0), "blend_s": (float, 0.0, 3.0),
     "switch_at": (str, SWITCH_POINTS), "switch_hysteresis": (float, 0.0, 10.0),
     "pose_weight": (float, 0.0, 100.0), "transition_weight": (float, 0.0, 100.0),
@@ -170,11 +183,14 @@ _BOUNDS: dict[str, tuple] = {
     "range_min_decades": (float, 0.0, 6.0), "neutral_intensity": (float, 0.0, 1.0),
     "max_warp": (float, 0.0, 0.5), "beat_snap_fraction": (float, 0.0, 0.5),
     "warp_keys": (str, WARP_KEYS),
+    "foot_lock": (bool,),
 }
 
 
 def _check(name: str, value: Any) -> str | None:
     spec = _BOUNDS[name]
+    if spec[0] is bool:
+        return None if isinstance(value, bool) else f"{name}: expected true or false, got {value!r}"
     if spec[0] is str:
         if value not in spec[1]:
             return f"{name}: {value!r} is not one of {', '.join(spec[1])}"

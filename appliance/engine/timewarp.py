@@ -10,6 +10,8 @@ candidate's own rate, so the warp never visibly speeds up or stalls the motion.
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 
 from .settings import EngineSettings
@@ -90,3 +92,49 @@ def _beat_periods(inside: np.ndarray, typical: float) -> np.ndarray:
     before = np.concatenate([[typical], gaps])
     after = np.concatenate([gaps, [typical]])
     return np.minimum(before, after)
+
+
+class Warp:
+    """Music time -> candidate frame through the anchors of :func:`build_warp`, without rate jumps.
+
+    A piecewise-linear map changes the playback rate abruptly at every anchor, and an anchor is a
+    moment the body stops: the slower side then drags the stop (the minimum of joint speed, i.e.
+    the kinematic beat the warp put on the music beat) off its beat by tens of milliseconds. A
+    monotone cubic Hermite (Fritsch-Carlson: harmonic-mean slopes) keeps the rate continuous, so
+    the stop stays on the beat. Evaluated on Python floats: one bisection and a cubic per frame.
+
+    Parameters
+    ----------
+    times, frames : np.ndarray [shape=(A,)]
+        Anchors, both strictly increasing (A >= 2).
+    """
+
+    __slots__ = ("times", "frames", "_t", "_f", "_m")
+
+    def __init__(self, times: np.ndarray, frames: np.ndarray):
+        self.times = np.asarray(times, dtype=np.float64)
+        self.frames = np.asarray(frames, dtype=np.float64)
+        secant = np.diff(self.frames) / np.maximum(np.diff(self.times), 1e-12)
+        slopes = np.empty(len(self.times))
+        slopes[0], slopes[-1] = secant[0], secant[-1]
+        if len(secant) > 1:
+            a, b = secant[:-1], secant[1:]
+            slopes[1:-1] = np.where(a * b > 0, 2.0 * a * b / np.maximum(a + b, 1e-12), 0.0)
+        self._t, self._f, self._m = self.times.tolist(), self.frames.tolist(), slopes.tolist()
+
+    def shifted(self, offset: float) -> "Warp":
+        return Warp(self.times + offset, self.frames)
+
+    def __call__(self, t: float) -> float:
+        """The (fractional) candidate frame shown at music time ``t`` (held at the ends)."""
+        times = self._t
+        if t <= times[0]:
+            return self._f[0]
+        if t >= times[-1]:
+            return self._f[-1]
+        k = bisect.bisect_right(times, t) - 1
+        h = times[k + 1] - times[k]
+        s = (t - times[k]) / h
+        s2, s3 = s * s, s * s * s
+        return ((2 * s3 - 3 * s2 + 1) * self._f[k] + (s3 - 2 * s2 + s) * h * self._m[k]
+                + (3 * s2 - 2 * s3) * self._f[k + 1] + (s3 - s2) * h * self._m[k + 1])

@@ -27,7 +27,13 @@ from .settings import EngineSettings
 
 _BIN_LOW, _BIN_HIGH, _BINS = -5.0, 1.5, 130          # log10 of g^2: still noise .. hard shaking
 _BIN_STEP = (_BIN_HIGH - _BIN_LOW) / (_BINS - 1)
-_PRIOR_LOW, _PRIOR_HIGH, _PRIOR_WEIGHT_S = -2.5, -0.3, 8.0
+# The prior range, for a hand-held accelerometer, of gravity-free energy per sample: a calm sway
+# of the hand reads about 0.05 g^2 (0.2 g rms), energetic dancing about 2 g^2 (1.4 g rms).
+# It weighs like this many seconds of the user's windows and fades with its own, shorter time
+# constant: a cold start only, the user's own range takes over within half a minute.
+PRIOR_CALM_G2, PRIOR_ENERGETIC_G2 = 0.05, 2.0
+_PRIOR_LOW, _PRIOR_HIGH = math.log10(PRIOR_CALM_G2), math.log10(PRIOR_ENERGETIC_G2)
+_PRIOR_WEIGHT_S, _PRIOR_TAU_S = 8.0, 15.0
 _METER_TAU_S = 0.25
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
 _CAPACITY = 1 << 14                                  # samples of history (160 s at 100 Hz)
@@ -52,6 +58,8 @@ class UserIntensity:
         self._energy = np.empty(_CAPACITY)
         self._count = 0
         self._hist = np.zeros(_BINS)
+        self._prior = np.zeros(_BINS)
+        self._learnt_s = 0.0
         self._centers = np.linspace(_BIN_LOW, _BIN_HIGH, _BINS)
         self._range: tuple[float, float] | None = None
         self._seed_prior()
@@ -155,7 +163,7 @@ class UserIntensity:
         return self._range
 
     def _percentile_range(self) -> tuple[float, float]:
-        cumulative = np.cumsum(self._hist)
+        cumulative = np.cumsum(self._hist + self._prior * math.exp(-self._learnt_s / _PRIOR_TAU_S))
         total = cumulative[-1]
         low = float(np.interp(self.settings.range_low_pct / 100.0 * total, cumulative, self._centers))
         high = float(np.interp(self.settings.range_high_pct / 100.0 * total, cumulative, self._centers))
@@ -177,12 +185,17 @@ class UserIntensity:
     def _learn(self, level: float, seconds: float) -> None:
         self._range = None
         self._hist *= math.exp(-seconds / self.settings.range_tau_s)
+        self._learnt_s += seconds
         index = min(max(int(math.ceil((level - _BIN_LOW) / _BIN_STEP)), 0), _BINS - 1)
         self._hist[index] += seconds
 
     def _seed_prior(self) -> None:
-        inside = (self._centers >= _PRIOR_LOW) & (self._centers <= _PRIOR_HIGH)
-        self._hist[inside] = _PRIOR_WEIGHT_S / inside.sum()
+        """Spread the prior so that its range percentiles fall on the calm and energetic levels."""
+        share = max(self.settings.range_high_pct - self.settings.range_low_pct, 1.0) / 100.0
+        width = (_PRIOR_HIGH - _PRIOR_LOW) / share
+        low = _PRIOR_LOW - self.settings.range_low_pct / 100.0 * width
+        inside = (self._centers >= low) & (self._centers <= low + width)
+        self._prior[inside] = _PRIOR_WEIGHT_S / inside.sum()
 
 
 def _decades(energy: float) -> float:
