@@ -29,6 +29,9 @@ at 30, 60, 100 or 120 fps give the same curves. Then:
 - the **motion rhythm feature** is the keyframe impulse train convolved with a Gaussian of
   ``rhythm_sigma`` seconds, sampled at any rate: a function of time, like the music's.
 
+A reference pose (T-pose) held at the start or end of a file is cut first
+(:func:`trim_reference_pose`), so no candidate shows it.
+
 The analysis of each file, together with the motion itself prepared for the database (Y up, at the
 analysis rate), is cached on disk keyed by the file's SHA-256 and a hash of the settings: a rebuild
 for a new song does not parse or analyse the library again. Cache folder: ``$DANCEBOX_CACHE`` or
@@ -49,9 +52,10 @@ import numpy as np
 
 from appliance.errors import AnalysisError, BvhError
 from appliance.motion import Motion, load_bvh, skeleton_family, to_y_up
+from appliance.motion import quaternions as quat
 from appliance.motion.skeleton import split_side
 
-ANALYSIS_VERSION = 2  # bump when the computation changes, so old cache entries are not reused
+ANALYSIS_VERSION = 3  # bump when the computation changes, so old cache entries are not reused
 
 # Joint parts (after the side is split off) that carry no dance: fingers, toe digits, rig helpers,
 # face. Matched against the lower-case part name from `split_side`.
@@ -338,6 +342,52 @@ def analyse_motion(motion: Motion, settings: MotionSettings = MotionSettings()) 
         rhythm_sigma=settings.rhythm_sigma)
 
 
+# ------------------------------------------------------------------------- reference poses
+REFERENCE_POSE_DEGREES = 12.0
+
+
+def pose_angle_from_rest(motion: Motion, weights: np.ndarray | None = None) -> np.ndarray:
+    """Per frame, the joints' mean rotation away from the rest pose, degrees ``(F,)``.
+
+    Weighted like eq. 1 (:func:`joint_weights`), the root left out: turning or tilting the whole
+    body does not leave the rest pose, bending the limbs does.
+    """
+    weights = joint_weights(motion) if weights is None else np.asarray(weights, dtype=float)
+    weights = weights.copy()
+    weights[0] = 0.0
+    if weights.sum() <= 0:
+        return np.zeros(motion.num_frames)
+    angles = np.degrees(quat.qangle(motion.rotations))  # (F, J)
+    return angles @ (weights / weights.sum())
+
+
+def trim_reference_pose(motion: Motion, max_degrees: float = REFERENCE_POSE_DEGREES) -> tuple[Motion, int]:
+    """``motion`` without a leading or trailing reference pose (a T-pose held before the take).
+
+    Capture files often start with the rig's rest pose (the CMU salsa files hold it for a frame or
+    two, others for seconds) and then jump into the dance. A candidate starting there would show a
+    T-pose, or a one-frame jump, in the middle of a dance. Frames count as the reference pose when
+    the limbs are within ``max_degrees`` (mean, weighted) of the rest pose; only runs at the ends are
+    cut, and only when the rest of the clip keeps clearly away from the rest pose (a rig whose rest
+    pose resembles the dance is left alone).
+
+    Returns
+    -------
+    motion : Motion
+        The trimmed clip (``motion`` itself when nothing is cut).
+    lead : int
+        Frames cut at the start.
+    """
+    angle = pose_angle_from_rest(motion)
+    away = np.flatnonzero(angle >= max_degrees)
+    if len(away) < 2:
+        return motion, 0
+    first, last = int(away[0]), int(away[-1]) + 1
+    if (first == 0 and last == motion.num_frames) or np.median(angle[first:last]) < 1.5 * max_degrees:
+        return motion, 0
+    return motion.slice(first, last), first
+
+
 # --------------------------------------------------------------------------- files and cache
 @dataclass
 class AnalysedClip:
@@ -416,7 +466,8 @@ def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSetti
         if cached is not None:
             return cached
     source = load_bvh(path)
-    motion = to_y_up(source).resampled(settings.fps)
+    dance, _ = trim_reference_pose(source)  # at the file's rate, before resampling blurs the jump
+    motion = to_y_up(dance).resampled(settings.fps)
     # The cache and the database hold float32 rotations: analyse exactly those, so a cached and a
     # fresh analysis agree to the bit.
     motion.rotations = motion.rotations.astype(np.float32).astype(np.float64)
