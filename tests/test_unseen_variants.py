@@ -22,6 +22,7 @@ import variants as V
 from appliance.cli import main as dancebox
 from appliance.database import SongDatabase
 from appliance.motion import Motion, figure_height, find_joint, load_bvh
+from appliance.motion import quaternions as quat
 from offline_tools.build import BuildSettings, build_database
 from offline_tools.candidates import CandidateSettings
 from offline_tools.cli import main as dancebox_build
@@ -77,9 +78,10 @@ def _assert_standing(stance: dict[str, np.ndarray], what: str) -> None:
     """Upright most of the time (a dance may crouch or turn a cartwheel now and then), on the floor."""
     up = stance["hips_over_feet"]
     assert 0.3 < np.median(up) < 0.65, f"{what}: hips {np.median(up):.2f} heights above the feet (not standing)"
-    # Salsa dips take the hips down to a tenth of the height: only a figure on its side or upside
-    # down has them at or below the feet for long.
-    assert np.mean(up > 0.02) > 0.95, f"{what}: hips at or below the feet in {np.mean(up <= 0.02):.0%} of frames"
+    # Salsa dips take the hips down to a tenth of the height in the capture (and the engine's
+    # displacement mapping deepens them): only a figure on its side or upside down has the hips
+    # below the feet.
+    assert np.mean(up > -0.02) > 0.98, f"{what}: hips below the feet in {np.mean(up <= -0.02):.0%} of frames"
     assert np.median(stance["head_over_hips"]) > 0.2, f"{what}: the head is not above the hips"
     floor = stance["lowest_foot"]
     assert -0.05 < np.median(floor) < 0.15, f"{what}: the feet are {np.median(floor):.2f} heights off the floor"
@@ -149,6 +151,11 @@ def test_motion_variant_goes_through_the_whole_pipeline(name, workdir, shared_da
 
     db = run["db"]
     height = _check_database(db, variant.convention, variant.joints)
+    if name == "tpose_start":  # the held T-pose is cut before analysis: no candidate can show it
+        from offline_tools.motion_analysis import pose_angle_from_rest
+
+        pool = db.skeleton(np.asarray(db.pool_rotations, dtype=np.float64), np.asarray(db.pool_root))
+        assert pose_angle_from_rest(pool).min() > 6.0
     assert height == pytest.approx(variant.height, rel=0.02)  # units kept as in the files
     dance = run["dance"]
     assert dance.num_joints == variant.joints and dance.duration == pytest.approx(RENDER_SECONDS, abs=0.05)
@@ -173,8 +180,8 @@ def test_song_variant_goes_through_the_whole_pipeline(name, workdir, shared_data
         period = float(np.median(np.diff(beats)))
         ratio = period * song.bpm / 60.0
         assert min(abs(ratio - r) for r in (0.5, 1.0, 2.0)) < 0.05, f"beat period {period:.3f} s at {song.bpm} BPM"
-    if song.meter == 3 and name == "waltz_ogg":
-        assert db.header["song"].get("meter", 3) == 3 or set(np.asarray(db.beat_in_bar)) == {1, 2, 3}
+    if song.meter:  # bars of the right length: 3/4 for the waltz, 4/4 for the drum tracks
+        assert int(np.max(db.beat_in_bar)) == song.meter, f"{name}: bars of {np.max(db.beat_in_bar)} beats"
     report = run["report"]
     assert not _finite_numbers(report), report
     assert report["music_beats"] >= 4
@@ -215,3 +222,22 @@ def test_a_segment_without_rhythm_still_gets_candidates_spread_over_the_library(
     assert np.all(np.diff(np.sort(starts)) >= 15)  # min_separation apart
     ends = found.start[silent] + found.frames[silent]
     assert np.all(ends <= np.array([len(clips[c]) for c in found.clip[silent]]))
+
+
+def test_a_leading_reference_pose_is_cut_and_a_dance_left_alone(shared_data):
+    """The shared salsa files hold the rest pose for a frame or two, then jump into the take; a
+    generated one holds it for a second. Both are cut at the file's rate; CC_Base files (whose rest
+    pose no dancer takes) and a rig whose rest pose resembles the whole dance are left alone."""
+    from offline_tools.motion_analysis import pose_angle_from_rest, trim_reference_pose
+
+    salsa = load_bvh(shared_data / "mocap" / "cmu_60_61_salsa" / "60_02_scaled.bvh")
+    trimmed, lead = trim_reference_pose(salsa)
+    assert 1 <= lead <= 2 and trimmed.num_frames == salsa.num_frames - lead
+    assert pose_angle_from_rest(salsa)[:lead].max() < 10 < pose_angle_from_rest(trimmed).min()
+    held = V.with_leading_tpose(V.clip(salsa, 3.0, 8.0), seconds=1.0)
+    trimmed, lead = trim_reference_pose(held)
+    assert 60 <= lead <= 60 + 24 and trimmed.num_frames >= 8 * 60 - 2
+    cc = load_bvh(shared_data / "mocap" / "cmu_005_modern_dance" / "005_03.bvh")
+    assert trim_reference_pose(cc)[1] == 0
+    calm = replace(trimmed, rotations=quat.slerp(quat.identity(trimmed.rotations.shape[:2]), trimmed.rotations, 0.3))
+    assert trim_reference_pose(calm) == (calm, 0)  # rest pose not distinct from the dance
