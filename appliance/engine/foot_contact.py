@@ -15,7 +15,11 @@ and puts planted feet back where they landed:
   stay the animation's. A foot the captured dancer really slides (a swivel, a glide) drags the pin
   along once it is ``LEASH`` heights away, so a real slide survives with a short lag and the leg is
   never stretched far.
-* **Reach** with analytic two-joint IK (thigh-shin-foot, law of cosines), a world-space rotation at
+* **Shift the body** on the floor with its planted feet first (the weighted mean of what would put
+  each foot on its pin, followed with a 40 ms lag, at most 1 height/s, relaxing back onto the
+  engine's path over seconds and never further than half a height from it): a drift both feet
+  share (a blend turning the stance, displacement rescaling the root's path) costs no leg bending.
+* **Reach** what is left with analytic two-joint IK (thigh-shin-foot, law of cosines), a world-space rotation at
   the hip and one at the knee written back as local rotations; the foot keeps its world rotation, so
   the whole foot moves rigidly onto the pin. A straight leg bends the way the foot points.
 * **Ease**: the pin starts where the foot is (no step at contact start); at lift-off the remaining
@@ -42,9 +46,9 @@ from ..motion.skeleton import figure_height, find_joint
 ON_HEIGHT = 0.035    # figure heights above the floor: a foot this low may be planted
 OFF_HEIGHT = 0.055   # ... and is lifted again above this
 ON_VERTICAL = 0.5    # heights per second: a foot moving up or down faster is not landing
-LEASH = 0.05         # heights: farthest a pinned foot lags the animated one before the pin is dragged
+LEASH = 0.1          # heights: farthest a pinned foot lags the animated one before the pin is dragged
 ROOT_SPEED = 1.0     # heights per second: fastest the body is moved to follow its planted feet
-ROOT_TAU_S = 0.1     # seconds: the body's shift follows its feet with this lag
+ROOT_TAU_S = 0.04    # seconds: the body's shift follows its feet with this lag
 ROOT_RELAX_S = 4.0   # seconds: the body's shift relaxes back onto the engine's path this slowly
 MAX_ROOT_SHIFT = 0.5  # heights: farthest the body is taken from the engine's path
 EASE_S = 0.15        # seconds over which the correction fades out after lift-off
