@@ -162,6 +162,37 @@ def test_motion_variant_goes_through_the_whole_pipeline(name, workdir, shared_da
     _assert_standing(_stance(dance, height), f"rendered dance of {name}")
     assert not _finite_numbers(run["report"]), run["report"]
     assert run["report"]["joint_jump_ratio"] is not None
+    if name == "millimetres_cc":  # 1.7 m tall in mm: the box's display must frame it like cm or m
+        _assert_on_screen(dance, db, height, name)
+
+
+def _assert_on_screen(dance: Motion, db: SongDatabase, height: float, what: str) -> None:
+    """The daemon's offscreen display, fed scenes as the daemon builds them, shows the whole figure
+    at a sensible size (camera, limbs and floor scale with the figure height, whatever the units)."""
+    from display_helpers import figure_mask
+
+    from appliance.display import open_display
+    from appliance.display.scene import Scene
+
+    positions = dance.world_positions()
+    display = open_display("offscreen", 240, 180)
+    masks = []
+    try:  # frames at 15 fps, on the song clock: the camera follows a travelling dancer smoothly
+        step = max(1, int(round(dance.fps / 15)))
+        for f in range(0, dance.num_frames, step):
+            display.draw(Scene(positions=positions[f].astype(np.float32), parents=db.parents, figure_height=height,
+                               status=what, joint_names=db.joint_names, time=f / dance.fps))
+            if f and f % (45 * step) == 0:
+                masks.append(figure_mask(display.snapshot()))
+    finally:
+        display.close()
+    for k, mask in enumerate(masks):
+        rows, cols = np.nonzero(mask)
+        where = f"{what}, snapshot {k}"
+        assert len(rows) > 200, f"{where}: the figure is not on screen ({len(rows)} pixels)"
+        tall = (rows.max() - rows.min() + 1) / mask.shape[0]
+        assert 0.2 < tall < 0.98, f"{where}: the figure spans {tall:.0%} of the screen height"
+        assert rows.min() > 0 and 0 < cols.min() and cols.max() < mask.shape[1] - 1, f"{where}: the figure is cut off"
 
 
 @pytest.mark.parametrize("name", V.SONG_VARIANTS)
