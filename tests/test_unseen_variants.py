@@ -2,7 +2,9 @@
 
 Each variant goes through what a user runs: ``dancebox-build library`` (families right, no errors),
 a database build (right skeleton, Y up, standing), ``dancebox render`` (a dance that stays standing,
-on the floor) and ``dancebox-build eval`` (finite scores). Libraries are two 12 s cuts and songs
+on the floor; motion variants driven by a Wii Remote take simulated from the variant's own file,
+which must feel 1 g at rest) and ``dancebox-build eval`` (finite scores). One variant is also drawn
+by the box's offscreen display. Libraries are two 12 s cuts and songs
 14-20 s, with K kept small, so each variant costs a few seconds.
 """
 
@@ -100,9 +102,18 @@ def _finite_numbers(report: dict, path: str = "") -> list[str]:
 
 
 def run_pipeline(library: Path, song: Path, out: Path, *, skeleton: str | None = None,
-                 render_start: float = 0.0) -> dict:
-    """Library listing, build, render and eval of one variant; what each produced."""
+                 render_start: float = 0.0, take_from: Path | None = None) -> dict:
+    """Library listing, build, render and eval of one variant; what each produced.
+
+    ``take_from``: a BVH whose right hand becomes a simulated Wii Remote take driving the render.
+    """
     out.mkdir(parents=True, exist_ok=True)
+    sensor, take = [], None
+    if take_from is not None:
+        code, take = _cli_json(dancebox_build, ["sensor-take", "--bvh", str(take_from), "--joint", "right_hand",
+                                                "--as", "wiimote", "--out", str(out / "take.jsonl")])
+        assert code == 0, take
+        sensor = ["--sensor", f"replay://{out / 'take.jsonl'}"]
     _, listing = _cli_json(dancebox_build, ["library", str(library)])
     db_path = out / "song.dbx"
     result = build_database(song, [str(library)], db_path, SMALL, skeleton=skeleton)
@@ -110,13 +121,13 @@ def run_pipeline(library: Path, song: Path, out: Path, *, skeleton: str | None =
     dance_path = out / "dance.bvh"
     code, render = _cli_json(dancebox, ["render", "--db", str(db_path), "--out", str(dance_path),
                                         "--log", str(out / "log.jsonl"), "--seconds", str(RENDER_SECONDS),
-                                        "--start", str(render_start)])
+                                        "--start", str(render_start)] + sensor)
     assert code == 0, render
     code, report = _cli_json(dancebox_build, ["eval", "--db", str(db_path), "--dance", str(dance_path),
-                                              "--log", str(out / "log.jsonl"), "--start", str(render_start)])
+                                              "--log", str(out / "log.jsonl"), "--start", str(render_start)] + sensor)
     assert code == 0, report
     return {"listing": listing, "summary": result.summary, "db": db, "dance": load_bvh(dance_path),
-            "report": report}
+            "report": report, "take": take}
 
 
 def _check_database(db: SongDatabase, family_prefix: str, joints: int) -> float:
@@ -136,7 +147,11 @@ def _check_database(db: SongDatabase, family_prefix: str, joints: int) -> float:
 @pytest.mark.parametrize("name", V.MOTION_VARIANTS)
 def test_motion_variant_goes_through_the_whole_pipeline(name, workdir, shared_data, base_song):
     variant = V.write_motion_variant(name, shared_data, workdir / "motion")
-    run = run_pipeline(variant.folder, base_song, workdir / "out" / name, skeleton=variant.skeleton)
+    first = sorted(p for p in variant.folder.glob("*.bvh") if p.name != "broken.bvh")[-1]
+    run = run_pipeline(variant.folder, base_song, workdir / "out" / name, skeleton=variant.skeleton, take_from=first)
+    # The simulated remote feels 1 g of gravity at rest whatever the units, rate or up axis.
+    assert run["take"]["g_median"] == pytest.approx(1.0, abs=0.1), run["take"]
+    assert "response" in run["report"]
 
     listing = run["listing"]
     assert len(listing["files"]) == variant.files and len(listing["errors"]) == variant.broken, listing["errors"]
