@@ -39,6 +39,23 @@ class SegmentLine:
     root_start: np.ndarray
     root_end: np.ndarray
 
+    def __post_init__(self) -> None:
+        # Per frame the line is start * (cos(u h), sin(u h) axis): keep h, the axis and start's
+        # product matrix, so a frame spends three numpy calls on it, not a dozen.
+        step = np.asarray(self.step, dtype=np.float64)
+        half = 0.5 * np.sqrt(np.einsum("ij,ij->i", step, step))
+        object.__setattr__(self, "_half", half)
+        object.__setattr__(self, "_axis", step * (0.5 / np.maximum(half, 1e-300))[:, None])
+        object.__setattr__(self, "_left", (np.asarray(self.start, dtype=np.float64) @ _quat._PRODUCT).reshape(-1, 4, 4))
+
+    def along(self, u: float) -> np.ndarray:
+        """Rotations ``(J, 4)`` of the line at fraction ``u`` (one pose; see :meth:`at`)."""
+        h = u * self._half
+        e = np.empty((len(h), 4))
+        e[:, 0] = np.cos(h)
+        e[:, 1:] = self._axis * np.sin(h)[:, None]
+        return (self._left @ e[:, :, None])[:, :, 0]
+
     @classmethod
     def between(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
                 root_last: np.ndarray) -> "SegmentLine":
@@ -48,12 +65,46 @@ class SegmentLine:
         return cls(first, step, np.asarray(root_first, dtype=np.float64),
                    np.asarray(root_last, dtype=np.float64))
 
+    @classmethod
+    def of_candidate(cls, rotations: np.ndarray, roots: np.ndarray, start: int, frames: int,
+                     step: np.ndarray) -> "SegmentLine":
+        """The line of the candidate at pool frames ``start .. start + frames - 1``, with its
+        ``step (J, 3)`` from :func:`line_steps` (so a decision computes no logarithm)."""
+        last = start + max(frames, 1) - 1
+        return cls(np.asarray(rotations[start], dtype=np.float64), np.asarray(step, dtype=np.float64),
+                   np.asarray(roots[start], dtype=np.float64), np.asarray(roots[last], dtype=np.float64))
+
     def at(self, u: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Rotations ``(..., J, 4)`` and root ``(..., 3)`` of the line at fractions ``u (...)``."""
         u = np.asarray(u, dtype=np.float64)
         rotations = quat.qmul(self.start, quat.qexp(u[..., None, None] * self.step))
         root = self.root_start + u[..., None] * (self.root_end - self.root_start)
         return rotations, root
+
+
+def line_steps(rotations: np.ndarray, starts: np.ndarray, frames: np.ndarray,
+               chunk: int = 2048) -> np.ndarray:
+    """Geodesic steps ``log(q_s^-1 q_e)`` of every candidate's line, ``(C, J, 3)`` float32.
+
+    Computed once when the engine starts (in chunks, so memory stays small), so that preparing a
+    chosen segment inside a decision costs no quaternion logarithm.
+
+    Parameters
+    ----------
+    rotations : np.ndarray [shape=(P, J, 4)]
+        The pool's local rotations.
+    starts, frames : np.ndarray [shape=(C,)]
+        First pool frame and length of each candidate.
+    """
+    starts = np.asarray(starts, dtype=np.int64)
+    lasts = starts + np.maximum(np.asarray(frames, dtype=np.int64), 1) - 1
+    out = np.empty((len(starts), rotations.shape[1], 3), dtype=np.float32)
+    for lo in range(0, len(starts), chunk):
+        hi = min(lo + chunk, len(starts))
+        first = np.asarray(rotations[starts[lo:hi]], dtype=np.float64)
+        last = np.asarray(rotations[lasts[lo:hi]], dtype=np.float64)
+        out[lo:hi] = quat.qlog(quat.qmul(quat.qconj(first), last))
+    return out
 
 
 def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, line: SegmentLine,
@@ -100,21 +151,25 @@ def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: Segme
     than twice as fast as captured (only there, where a joint is far off its line). The root joint's rotation (the whole body's orientation)
     keeps factor 1: scaling it would scale spins and whirl every limb through space.
     """
-    along = _quat.qmul(line.start, _quat.qexp(u * line.step))
-    q = _quat.qmul(_quat.qconj(along), rotations)
+    along = line.along(u)
+    q = _quat.qmul(along * _quat._CONJ, rotations)
     v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
     vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
-    angle = 2.0 * np.arctan2(vnorm, np.abs(q[:, 0]))
-    x = np.clip((np.pi - angle) * (1.0 / (np.pi - _TAPER_FROM)), 0.0, 1.0)
+    half = np.arctan2(vnorm, np.abs(q[:, 0]))          # half the deviation's angle
+    x = np.minimum(np.maximum((np.pi - 2.0 * half) * (1.0 / (np.pi - _TAPER_FROM)), 0.0), 1.0)
     factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
     factor[0] = 1.0
-    scaled = v * (angle * factor / np.maximum(vnorm, 1e-300))[:, None]
+    # exp(factor * log q) written out: the scaled half angle's cosine and sine along q's axis.
+    half *= factor
+    scaled = np.empty_like(q)
+    scaled[:, 0] = np.cos(half)
+    scaled[:, 1:] = v * (np.sin(half) / np.maximum(vnorm, 1e-300))[:, None]
     root_along = line.root_start + u * (line.root_end - line.root_start)
-    return _quat.qmul(along, _quat.qexp(scaled)), root_along + d * (root - root_along)
+    return _quat.qmul(along, scaled), root_along + d * (root - root_along)
 
 
 def target_d(change: float, settings: EngineSettings) -> float:
     """Eq. 6's factor for a change of user intensity (read as ``|change| < threshold`` -> 1), clamped."""
     if abs(change) < settings.threshold:
         return 1.0
-    return float(np.clip(1.0 + settings.beta * change, settings.d_min, settings.d_max))
+    return min(max(1.0 + settings.beta * change, settings.d_min), settings.d_max)

@@ -37,7 +37,7 @@ from ..errors import DatabaseError
 from ..motion import quaternions as quat
 from . import _quat
 from .blending import Blend, RootAlignment
-from .displacement import SegmentLine, displace_pose, target_d
+from .displacement import SegmentLine, displace_pose, line_steps, target_d
 from .foot_contact import FootLock
 from .selection import Choice, Selector, Window
 from .settings import EngineSettings
@@ -48,6 +48,7 @@ DECISION_LOG_LENGTH = 4096
 _END, _INSIDE = 0, 1
 _REWIND_S = 0.5   # a clock going back further than this is a restart of the song
 _HOLD_S = 0.035   # a switch this soon after the last frame blends from that frame
+_NO_ALIGNMENT = RootAlignment.identity()   # immutable: one for every freshly prepared segment
 
 
 @dataclass
@@ -100,6 +101,7 @@ class _Playing:
     intensity: float
     align: RootAlignment
     blend: Blend | None = None
+    joining: tuple[np.ndarray, np.ndarray] | None = None   # the pose it replaces, until first shown
 
 
 class DanceEngine:
@@ -138,6 +140,7 @@ class DanceEngine:
         self.selector.set_speed_caps(self._d_cap)
         self.selector.set_unscaled_effort(unscaled_effort(db))
         self._effort_sum = self.selector.effort_sum
+        self._line_steps = line_steps(db.pool_rotations, db.cand_start, db.cand_frames)
         self._fixed_sum = self.selector.fixed_sum
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()
@@ -413,27 +416,31 @@ class DanceEngine:
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
-        last = start + frames - 1
-        line = SegmentLine.between(self._rotations[start], self._rotations[last],
-                                   self._roots[start], self._roots[last])
+        line = SegmentLine.of_candidate(self._rotations, self._roots, start, frames, self._line_steps[candidate])
         return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f), line,
-                        float(self.selector.intensity[candidate]), RootAlignment.identity())
+                        float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Make ``incoming`` the playing segment at ``t``: align its root, blend from the shown pose.
+        """Make ``incoming`` the playing segment at ``t``, to be joined on the pose now shown.
 
-        ``shown`` defaults to the outgoing segment's pose at ``t``; a restart passes the last pose
-        displayed, since the clock jumped.
+        ``shown`` defaults to the pose on screen (the outgoing segment's pose at ``t`` when the
+        last frame is older than a frame); a restart passes the last pose displayed, since the
+        clock jumped. The root alignment and the blend are fixed by the first frame that shows
+        ``incoming`` (:meth:`_join`), from the very pose that frame computes: a switch poses
+        nothing twice.
         """
         if shown is None and self._shown is not None and 0.0 <= t - self._last_t <= _HOLD_S:
             shown = self._shown  # what is on screen, a frame ago at most: no need to pose it again
-        shown_rot, shown_root = shown if shown is not None else self._pose(self._playing, t)
-        raw_rot, raw_root = self._raw_pose(incoming, t)
-        incoming.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
-        aligned_rot, aligned_root = incoming.align.apply(raw_rot, raw_root)
-        incoming.blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root,
-                                       aligned_rot, aligned_root)
+        incoming.joining = shown if shown is not None else self._pose(self._playing, t)
         self._playing = incoming
+
+    def _join(self, playing: _Playing, t: float, raw_rot: np.ndarray, raw_root: np.ndarray) -> None:
+        """Align ``playing``'s root on the pose it replaces and start the blend from that pose at ``t``."""
+        shown_rot, shown_root = playing.joining
+        playing.joining = None
+        playing.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
+        aligned_rot, aligned_root = playing.align.apply(raw_rot, raw_root)
+        playing.blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root, aligned_rot, aligned_root)
 
     def _segment_at(self, local: float) -> int:
         index = int(np.searchsorted(self._segments[:, 0], local, side="right")) - 1
@@ -458,6 +465,8 @@ class DanceEngine:
 
     def _pose(self, playing: _Playing, t: float) -> tuple[np.ndarray, np.ndarray]:
         rotations, root = self._raw_pose(playing, t)
+        if playing.joining is not None:
+            self._join(playing, t, rotations, root)
         rotations, root = playing.align.apply(rotations, root)
         if playing.blend is not None:
             rotations, root = playing.blend.apply(t, rotations, root)
@@ -635,7 +644,11 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float 
         hi = min(lo + chunk, len(rotations) - 1)
         a = np.asarray(rotations[lo:hi], dtype=np.float64)
         b = np.asarray(rotations[lo + 1:hi + 1], dtype=np.float64)
-        speed = np.minimum(quat.qangle(quat.qmul(quat.qconj(a), b)) * db.fps, max_joint_speed)
+        # The angle of a^-1 b for unit quaternions, 4 atan2(|a - b|, |a + b|) on the shorter arc:
+        # exact, and without the quaternion products.
+        b *= np.where(np.einsum("fjk,fjk->fj", a, b) < 0.0, -1.0, 1.0)[..., None]
+        angle = 4.0 * np.arctan2(np.linalg.norm(a - b, axis=2), np.linalg.norm(a + b, axis=2))
+        speed = np.minimum(angle * db.fps, max_joint_speed)
         root_speed[lo + 1:hi + 1] = speed[:, 0]
         keep = ~seam[lo + 1:hi + 1]
         normal += speed[keep].T @ speed[keep]

@@ -76,6 +76,8 @@ class Selector:
         self.db = db
         self.settings = settings
         self.rng = np.random.default_rng(seed)
+        self._noise = _TIE_NOISE * self.rng.random(1 << 14)
+        self._noise_at = 0
         self.intensity = rank_intensity(np.asarray(db.cand_intensity, dtype=np.float64))
         costs = np.asarray(db.trans_cost, dtype=np.float64)
         positive = costs[costs > 0]
@@ -83,6 +85,7 @@ class Selector:
         self._starts = np.asarray(db.cand_start, dtype=np.int64)
         self._frames = np.asarray(db.cand_frames, dtype=np.int64)
         self.recent: deque[tuple[int, int]] = deque(maxlen=max(settings.recent_count, 1))
+        self._recent_arrays: np.ndarray | None = None
         self.rhythm_misfit = np.zeros(db.num_candidates)
         self.violent = np.zeros(db.num_candidates, dtype=bool)
         self.d_cap = np.full(db.num_candidates, np.inf)
@@ -157,7 +160,7 @@ class Selector:
         """The motion intensity eq. 4 aims at (with the optional pull to the user's level)."""
         aim = current_intensity + self.settings.alpha * user_change
         aim += self.settings.anchor * (user_level - aim)
-        return float(np.clip(aim, 0.0, 1.0))
+        return min(max(float(aim), 0.0), 1.0)
 
     def eq4_cost(self, candidates: np.ndarray, target: float) -> np.ndarray:
         """``|I_mc^l - target|`` for candidates ``(n,)``, plus the weighted rhythm misfit."""
@@ -167,7 +170,7 @@ class Selector:
         """Weight Effort over a window (rad/s) ``(n,)`` on the motion's [0, 1] scale (see
         :func:`window_effort_range`)."""
         low, high = self._effort_range
-        return np.clip((effort - low) * (1.0 / (high - low)), 0.0, 1.0)
+        return np.minimum(np.maximum((effort - low) * (1.0 / (high - low)), 0.0), 1.0)
 
     def effort_at_rank(self, rank: float) -> float:
         """The window Weight Effort (rad/s) at ``rank`` in [0, 1]: the inverse of :meth:`motion_rank`."""
@@ -192,11 +195,13 @@ class Selector:
         s = self.settings
         effort, fixed = window.effort_of(candidates)
         scaled = np.maximum(effort - fixed, 1e-9)
-        d = np.full(len(candidates), window.d)
+        cap = np.minimum(self.d_cap[candidates], s.d_max)
         if s.d_trim > 0.0:
             wanted = (self.effort_at_rank(target) - fixed) / scaled
-            d = np.clip(wanted, d / (1.0 + s.d_trim), d * (1.0 + s.d_trim))
-        d = np.clip(d, s.d_min, np.minimum(s.d_max, self.d_cap[candidates]))
+            d = np.minimum(np.maximum(wanted, window.d / (1.0 + s.d_trim)), window.d * (1.0 + s.d_trim))
+            d = np.minimum(np.maximum(d, s.d_min), cap)
+        else:
+            d = np.minimum(max(window.d, s.d_min), cap)
         ranks = self.motion_rank(fixed + d * scaled)
         return np.abs(ranks - target) + self._static[candidates], ranks, d
 
@@ -279,15 +284,18 @@ class Selector:
     def remember(self, candidate: int) -> None:
         start = int(self._starts[candidate])
         self.recent.append((start, start + int(self._frames[candidate])))
+        self._recent_arrays = None
 
     def forget(self) -> None:
         self.recent.clear()
+        self._recent_arrays = None
 
     def update_settings(self, settings: EngineSettings) -> None:
         self.settings = settings
         self._refresh_static()
         if self.recent.maxlen != max(settings.recent_count, 1):
             self.recent = deque(self.recent, maxlen=max(settings.recent_count, 1))
+            self._recent_arrays = None
 
     # ----------------------------------------------------------------- helpers
     def _near(self, segment: int, target: float) -> np.ndarray:
@@ -314,12 +322,11 @@ class Selector:
     def _recent_cost(self, candidates: np.ndarray) -> np.ndarray:
         if not self.recent or self.settings.recent_count == 0 or self.settings.recent_penalty == 0.0:
             return np.zeros(len(candidates))
-        lo = self._starts[candidates]
-        hi = lo + self._frames[candidates]
-        used = np.zeros(len(candidates), dtype=bool)
-        for start, stop in self.recent:
-            used |= (lo < stop) & (hi > start)
-        return self.settings.recent_penalty * used
+        if self._recent_arrays is None:   # (2, R): first and past-last frame of each recent choice
+            self._recent_arrays = np.array(self.recent, dtype=np.int64).T.copy()
+        first, stop = self._recent_arrays
+        lo = self._starts[candidates][:, None]
+        return self.settings.recent_penalty * ((lo < stop) & (lo + self._frames[candidates][:, None] > first)).any(axis=1)
 
     def _rate_cost(self, candidates: np.ndarray, segment: int) -> np.ndarray:
         m0, m1 = self.db.segments[segment]
@@ -327,7 +334,14 @@ class Selector:
         return _RATE_PENALTY * np.abs(np.log(np.maximum(natural, 1e-3) / max(m1 - m0, 1e-3)))
 
     def _argmin(self, cost: np.ndarray) -> int:
-        return int(np.argmin(cost + _TIE_NOISE * self.rng.random(len(cost))))
+        """Index of the least cost; exact ties broken by a seeded, tiny noise (reproducible)."""
+        n = len(cost)
+        if n > len(self._noise):
+            return int(np.argmin(cost + _TIE_NOISE * self.rng.random(n)))
+        # A fixed table read from a moving start: one slice instead of a call to the generator.
+        start = self._noise_at % (len(self._noise) - n + 1)
+        self._noise_at += 7919
+        return int(np.argmin(cost + self._noise[start:start + n]))
 
 
 def rank_intensity(values: np.ndarray) -> np.ndarray:

@@ -39,32 +39,42 @@ def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: 
     (np.ndarray [shape=(A,)], np.ndarray [shape=(A,)])
         Music times and source frames of the anchors, both strictly increasing (A >= 2).
     """
+    m0, m1 = float(m0), float(m1)   # numpy scalars would make every step below ten times slower
     last = float(max(frames - 1, 1))
     span = max(m1 - m0, 1e-6)
     nominal = last / span                                    # frames per music second
     lo, hi = np.searchsorted(beats, [m0, m1], side="right")
-    inside = beats[lo:hi]
-    if len(inside) and inside[-1] >= m1:
-        inside = inside[:-1]
-    if len(keyframes) == 0 or len(inside) == 0 or settings.max_warp == 0.0:
+    inside = np.asarray(beats[lo:hi], dtype=np.float64).tolist()
+    if inside and inside[-1] >= m1:
+        inside.pop()
+    keys = np.asarray(keyframes, dtype=np.float64).tolist()
+    if not keys or not inside or settings.max_warp == 0.0:
         return np.array([m0, m1]), np.array([0.0, last])
-    key_times = m0 + np.asarray(keyframes, dtype=np.float64) / nominal
-    nearest = _nearest(key_times, inside)
     if typical_period is None:
         typical_period = float(np.median(np.diff(beats))) if len(beats) > 1 else 0.5
-    period = _beat_periods(inside, typical_period)
-    close = np.abs(key_times[nearest] - inside) <= settings.beat_snap_fraction * period
+    # Plain Python on short lists: this runs inside a decision, where numpy's per-call cost rules.
+    key_times = [m0 + k / nominal for k in keys]
+    snap = settings.beat_snap_fraction
     low, high = nominal * (1.0 - settings.max_warp), nominal * (1.0 + settings.max_warp)
     times, frames_out = [m0], [0.0]
-    for beat, key in zip(inside[close].tolist(), np.asarray(keyframes)[nearest[close]].tolist()):
-        dt, df = beat - times[-1], key - frames_out[-1]
-        if dt <= 0.0 or df <= 0.0 or not (low <= df / dt <= high):
-            continue
-        rest_dt, rest_df = m1 - beat, last - key
-        if rest_dt <= 0.0 or rest_df <= 0.0:
-            continue
-        times.append(beat)
-        frames_out.append(float(key))
+    count, last_key = len(inside), len(keys) - 1
+    for i, beat in enumerate(inside):
+        before = beat - inside[i - 1] if i > 0 else typical_period
+        after = inside[i + 1] - beat if i + 1 < count else typical_period
+        reach = snap * (before if before < after else after)
+        # The nearest keyframe first, then its other neighbour: the nearest may break the rate bound.
+        j = bisect.bisect_left(key_times, beat)
+        if j > last_key or (j > 0 and beat - key_times[j - 1] < key_times[j] - beat):
+            j -= 1
+        for k in (j, j + 1 if key_times[j] < beat else j - 1):
+            if k < 0 or k > last_key or abs(key_times[k] - beat) > reach:
+                continue
+            dt, df = beat - times[-1], keys[k] - frames_out[-1]
+            if dt <= 0.0 or df <= 0.0 or not (low <= df / dt <= high) or last - keys[k] <= 0.0:
+                continue
+            times.append(beat)
+            frames_out.append(keys[k])
+            break
     # The last piece must reach the end within the bound too: drop anchors until it does.
     while len(times) > 1 and not (low <= (last - frames_out[-1]) / (m1 - times[-1]) <= high):
         times.pop()
@@ -72,26 +82,6 @@ def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: 
     times.append(m1)
     frames_out.append(last)
     return np.array(times), np.array(frames_out)
-
-
-def _nearest(values: np.ndarray, targets: np.ndarray) -> np.ndarray:
-    """Index into ``values`` (sorted) of the element nearest each target."""
-    right = np.clip(np.searchsorted(values, targets), 1, len(values) - 1) if len(values) > 1 else \
-        np.zeros(len(targets), dtype=np.int64)
-    if len(values) == 1:
-        return right
-    left = right - 1
-    return np.where(np.abs(values[left] - targets) <= np.abs(values[right] - targets), left, right)
-
-
-def _beat_periods(inside: np.ndarray, typical: float) -> np.ndarray:
-    """Local beat period at each beat (the song's typical period when a neighbour is missing)."""
-    if len(inside) < 2:
-        return np.full(len(inside), typical)
-    gaps = np.diff(inside)
-    before = np.concatenate([[typical], gaps])
-    after = np.concatenate([gaps, [typical]])
-    return np.minimum(before, after)
 
 
 class Warp:
@@ -114,13 +104,13 @@ class Warp:
     def __init__(self, times: np.ndarray, frames: np.ndarray):
         self.times = np.asarray(times, dtype=np.float64)
         self.frames = np.asarray(frames, dtype=np.float64)
-        secant = np.diff(self.frames) / np.maximum(np.diff(self.times), 1e-12)
-        slopes = np.empty(len(self.times))
-        slopes[0], slopes[-1] = secant[0], secant[-1]
-        if len(secant) > 1:
-            a, b = secant[:-1], secant[1:]
-            slopes[1:-1] = np.where(a * b > 0, 2.0 * a * b / np.maximum(a + b, 1e-12), 0.0)
-        self._t, self._f, self._m = self.times.tolist(), self.frames.tolist(), slopes.tolist()
+        t, f = self.times.tolist(), self.frames.tolist()
+        secant = [(f[k + 1] - f[k]) / max(t[k + 1] - t[k], 1e-12) for k in range(len(t) - 1)]
+        slopes = [secant[0]]
+        for a, b in zip(secant[:-1], secant[1:]):
+            slopes.append(2.0 * a * b / (a + b) if a * b > 0.0 else 0.0)
+        slopes.append(secant[-1])
+        self._t, self._f, self._m = t, f, slopes
 
     def shifted(self, offset: float) -> "Warp":
         return Warp(self.times + offset, self.frames)

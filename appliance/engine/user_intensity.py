@@ -127,7 +127,7 @@ class UserIntensity:
         length = max(length, self.settings.window_min_s)
         times = self._times[:self._count]
         lo, hi = np.searchsorted(times, [t_end - length, t_end])
-        return float(self._energy[lo:hi].mean()) if hi > lo else None
+        return float(self._energy[lo:hi].sum()) / (hi - lo) if hi > lo else None
 
     def window_intensity(self, t_end: float, length: float) -> float:
         """Window energy mapped to [0, 1] (neutral without a sensor); updates the adaptive range."""
@@ -165,8 +165,8 @@ class UserIntensity:
     def _percentile_range(self) -> tuple[float, float]:
         cumulative = np.cumsum(self._hist + self._prior * math.exp(-self._learnt_s / _PRIOR_TAU_S))
         total = cumulative[-1]
-        low = float(np.interp(self.settings.range_low_pct / 100.0 * total, cumulative, self._centers))
-        high = float(np.interp(self.settings.range_high_pct / 100.0 * total, cumulative, self._centers))
+        wanted = (self.settings.range_low_pct / 100.0 * total, self.settings.range_high_pct / 100.0 * total)
+        low, high = np.interp(wanted, cumulative, self._centers).tolist()
         span = max(high - low, self.settings.range_min_decades, 1e-3)
         middle = 0.5 * (low + high)
         return middle - 0.5 * span, middle + 0.5 * span
