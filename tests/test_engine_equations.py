@@ -288,3 +288,90 @@ def test_forward_kinematics_matches_the_motion_core(salsa_bvh, modern_bvh):
         for f in range(motion.num_frames):
             got = fk.positions(motion.rotations[f], motion.root_translation[f])
             np.testing.assert_allclose(got, expected[f], atol=1e-6 * np.abs(expected).max())
+
+
+# ------------------------------------------------------------------------------ eq. 4 on the window seen
+def test_eq4_forecast_scores_the_window_as_played_and_trims_d_towards_the_target(synthetic_db):
+    from appliance.engine.selection import Window
+
+    settings = EngineSettings(d_trim=0.25, d_min=0.5, d_max=1.6)
+    selector = Selector(synthetic_db, settings, seed=0)
+    cands = np.arange(6)
+    effort = np.array([0.2, 0.5, 1.1, 1.35, 2.0, 3.0])
+    fixed = 0.25 * effort                                  # the root's share, which d leaves alone
+    window = Window(lambda c: (effort[c], fixed[c]), d=1.0)
+    target = float(selector.motion_rank(np.array([1.2]))[0])
+    cost, ranks, d = selector.forecast(cands, target, window)
+    # Displaced W = fixed + d * (W - fixed); d stays within eq. 6's d / 1.25 .. d * 1.25.
+    np.testing.assert_allclose(ranks, selector.motion_rank(fixed + d * (effort - fixed)))
+    assert np.all(d >= 1.0 / 1.25 - 1e-12) and np.all(d <= 1.25 + 1e-12)
+    assert abs(float(selector.effort_at_rank(ranks[2])) - 1.2) < 1e-9        # 1.1 trimmed up onto 1.2
+    assert abs(float(selector.effort_at_rank(ranks[3])) - 1.2) < 1e-9        # 1.35 trimmed down onto 1.2
+    assert int(np.argmin(cost - selector._static[cands])) in (2, 3)
+    # The motion's scale is linear in W (eq. 4's differences stay differences of W), 0 and 1 at
+    # a calm and an energetic window of the library.
+    low, high = selector.effort_at_rank(0.0), selector.effort_at_rank(1.0)
+    assert 0.0 <= low < high
+    np.testing.assert_allclose(selector.motion_rank(np.array([low, 0.5 * (low + high), high])), [0.0, 0.5, 1.0])
+
+
+def test_joint_weights_are_read_back_from_the_databases_weight_effort(synthetic_db):
+    from appliance.engine.engine import unscaled_effort
+
+    fixed, alpha = unscaled_effort(synthetic_db)
+    # The fixture's W is the plain sum of joint speeds: every alpha is 1, the root's term its speed.
+    np.testing.assert_allclose(alpha, 1.0, atol=0.15)
+    assert fixed.shape == (len(synthetic_db.pool_rotations),) and np.all(fixed >= 0.0)
+
+
+# ------------------------------------------------------------------------------ motion beats and the warp
+def test_stops_are_placed_between_frames_where_the_speed_is_least():
+    from appliance.engine.engine import _stop_times
+
+    f = np.arange(40, dtype=np.float64)
+    true_minimum = 17.3
+    smooth = (f - true_minimum) ** 2 + 1.0                  # smooth[f] is the step from f - 1 to f
+    found = _stop_times(smooth, np.array([17]))
+    assert found[0] == pytest.approx(true_minimum - 0.5, abs=1e-9)
+
+
+def test_warp_is_monotone_through_its_anchors_and_its_rate_never_jumps():
+    from appliance.engine.timewarp import Warp
+
+    times = np.array([0.0, 1.0, 1.5, 3.0, 4.0])
+    frames = np.array([0.0, 55.0, 90.0, 170.0, 240.0])
+    warp = Warp(times, frames)
+    np.testing.assert_allclose([warp(t) for t in times], frames)
+    t = np.linspace(0.0, 4.0, 4001)
+    f = np.array([warp(x) for x in t])
+    assert np.all(np.diff(f) > 0)
+    rate = np.diff(f) / np.diff(t)
+    assert np.abs(np.diff(rate)).max() < 0.5                # continuous: no step at the anchors
+    # A piecewise-linear map through the same anchors steps its rate by 15 frames/s at t = 1.
+    linear = np.diff(np.interp(t, times, frames)) / np.diff(t)
+    assert np.abs(np.diff(linear)).max() > 10.0
+
+
+def test_warp_snaps_keyframes_on_the_warp_built_so_far():
+    # Every keyframe lies 0.2 beat late and the lateness grows: judged on the straight line, the
+    # last ones would be too far; judged on the warp that already moved the first ones, all land.
+    settings = EngineSettings(max_warp=0.25, beat_snap_fraction=0.3)
+    fps, m0, m1 = 60.0, 0.0, 8.0
+    frames = int((m1 - m0) * fps) + 1
+    beats = np.arange(0.5, 8.0, 0.5)
+    keyframes = np.array([(b + 0.1 + 0.012 * i) * fps for i, b in enumerate(beats[:-1])])
+    times, src = build_warp(m0, m1, frames, keyframes, beats, settings)
+    assert len(times) - 2 >= len(keyframes) - 1
+
+
+# ------------------------------------------------------------------------------ the adaptive range's cold start
+def test_fresh_adaptive_range_starts_from_a_hand_held_prior():
+    from appliance.engine.user_intensity import PRIOR_CALM_G2, PRIOR_ENERGETIC_G2
+
+    ui = UserIntensity(EngineSettings())
+    assert ui.normalize(np.log10(PRIOR_CALM_G2)) == pytest.approx(0.0, abs=0.05)
+    assert ui.normalize(np.log10(PRIOR_ENERGETIC_G2)) == pytest.approx(1.0, abs=0.05)
+    # The first seconds of a calm take (a gently swayed remote) read calm, not energetic.
+    rng = np.random.default_rng(11)
+    ui.push(_take(rng, 3, 100, 0.15))
+    assert ui.window_intensity(3.0, 2.0) < 0.35

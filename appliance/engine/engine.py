@@ -138,7 +138,7 @@ class DanceEngine:
         self.selector.set_violent_frames(violent)
         self._d_cap = _speed_caps(db, fastest, limit, self.settings.max_warp)
         self.selector.set_speed_caps(self._d_cap)
-        self.selector.set_unscaled_effort(unscaled_effort(db))
+        self.selector.set_unscaled_effort(*unscaled_effort(db))
         self._effort_sum = self.selector.effort_sum
         self._line_steps = line_steps(db.pool_rotations, db.cand_start, db.cand_frames)
         self._fixed_sum = self.selector.fixed_sum
@@ -341,8 +341,10 @@ class DanceEngine:
                     (outgoing[1] + self._fixed_sum[last] - self._fixed_sum[first]) / seconds)
 
         choice = self.selector.at_boundary(playing.candidate, next_segment, target,
-                                           lambda: self._raw_pose(playing, end)[0],
-                                           lambda cands: starts[cands], Window(effort_of, d6))
+                                           # eq. 6 keeps a segment's ends: the junction pose is its last frame
+                                           lambda: np.asarray(self._rotations[playing.start + playing.frames - 1],
+                                                              dtype=np.float64),
+                                           lambda cands: starts[cands], Window(effort_of, d6, until - t))
         return choice, self._prepare(choice.candidate, next_segment, next_offset)
 
     def _choose_inside(self, playing: _Playing, t: float, until: float, target: float, d6: float) -> Choice:
@@ -366,7 +368,7 @@ class DanceEngine:
 
         shown = self._shown[0] if self._shown is not None else self._raw_pose(playing, t)[0]
         return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of,
-                                            Window(effort_of, d6))
+                                            Window(effort_of, d6, min(until, m1) - t))
 
     def _log(self, t: float, kind: int, choice: Choice, level: float, change: float, target: float) -> None:
         c = choice.candidate
@@ -619,8 +621,10 @@ def _stop_times(smooth: np.ndarray, minima: np.ndarray) -> np.ndarray:
     return np.maximum(minima + np.clip(shift, -0.5, 0.5) - 0.5, 0.0)
 
 
-def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float = 25.0) -> np.ndarray:
-    """The part of each pool frame's Weight Effort that displacement mapping leaves alone ``(P,)``.
+def unscaled_effort(db: SongDatabase, chunk: int = 4096,
+                    max_joint_speed: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+    """The part of each pool frame's Weight Effort that displacement mapping leaves alone ``(P,)``,
+    and eq. 1's joint weights alpha ``(J,)``.
 
     Eq. 6 scales every joint's deviation from its line except the root joint's (the body's
     orientation), so a displaced frame's W is about ``root + d * (W - root)`` with ``root`` the root
@@ -634,7 +638,7 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float 
     effort = np.asarray(db.pool_weight_effort, dtype=np.float64)
     joints = rotations.shape[1] if rotations.ndim == 3 else 0
     if len(rotations) < 3 or joints == 0:
-        return np.zeros(len(rotations))
+        return np.zeros(len(rotations)), np.full(joints, 1.0 / max(joints, 1))
     starts = np.asarray(db.cand_start, dtype=np.int64)
     seam = np.zeros(len(rotations), dtype=bool)
     seam[np.clip(starts, 0, len(rotations) - 1)] = True
@@ -655,7 +659,8 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float 
         rhs += speed[keep].T @ effort[lo + 1:hi + 1][keep]
     root_speed[0] = root_speed[1]
     alpha = np.linalg.lstsq(normal + 1e-9 * np.eye(joints), rhs, rcond=None)[0]
-    return max(float(alpha[0]), 0.0) * root_speed
+    alpha = np.maximum(alpha, 0.0)
+    return float(alpha[0]) * root_speed, alpha
 
 
 def _speed_caps(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:

@@ -31,6 +31,8 @@ from .settings import EngineSettings
 _FALLBACK_FLAG_COST = 0.3   # a transition kept only because nothing was under the threshold
 _RATE_PENALTY = 4.0         # per unit of |log rate| when a candidate plays in a foreign segment
 _TIE_NOISE = 1e-6
+_FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a free choice is tried)
+_BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
 
 
 @dataclass(frozen=True)
@@ -56,10 +58,13 @@ class Window:
         window, before displacement mapping, and the part of it that displacement leaves alone.
     d : float
         Eq. 6's factor for the user's change (the selector caps and trims it per candidate).
+    seconds : float
+        Length of the window: a switch's blend adds its posture offset, turned once, over it.
     """
 
     effort_of: Callable[[np.ndarray], np.ndarray]
     d: float = 1.0
+    seconds: float = 1.0
 
 
 class Selector:
@@ -89,14 +94,20 @@ class Selector:
         self.rhythm_misfit = np.zeros(db.num_candidates)
         self.violent = np.zeros(db.num_candidates, dtype=bool)
         self.d_cap = np.full(db.num_candidates, np.inf)
+        self._window: Window | None = None
         self.effort_sum = np.concatenate([[0.0], np.cumsum(np.asarray(db.pool_weight_effort, dtype=np.float64))])
         self.fixed_sum = np.zeros(len(self.effort_sum))
+        self.joint_weights = np.full(len(db.parents), 1.0 / max(len(db.parents), 1))
         self._effort_range = window_effort_range(self.effort_sum, self._starts, self._frames, db.fps,
                                                  _bar_seconds(db))
         self._refresh_static()
         # Each segment's candidates sorted by intensity: a free choice looks only at those near
         # the target (a window of 4 shortlists), so its cost does not grow with the library.
         offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
+        self._offsets = offsets
+        all_effort = np.asarray(db.cand_intensity, dtype=np.float64)
+        order = np.argsort(all_effort, kind="stable")
+        self._all_sorted = (order, all_effort[order])
         self._sorted = []
         for s in range(db.num_segments):
             cands = np.arange(offsets[s], offsets[s + 1])
@@ -111,9 +122,12 @@ class Selector:
         self.violent = held > 0
         self._refresh_static()
 
-    def set_unscaled_effort(self, fixed: np.ndarray) -> None:
-        """Per pool frame ``(P,)``: the part of W that displacement mapping does not scale."""
+    def set_unscaled_effort(self, fixed: np.ndarray, joint_weights: np.ndarray | None = None) -> None:
+        """Per pool frame ``(P,)``: the part of W that displacement mapping does not scale; and
+        eq. 1's joint weights ``(J,)``, which price a blend's posture offset in W."""
         self.fixed_sum = np.concatenate([[0.0], np.cumsum(np.asarray(fixed, dtype=np.float64))])
+        if joint_weights is not None:
+            self.joint_weights = np.asarray(joint_weights, dtype=np.float64)
 
     def set_speed_caps(self, caps: np.ndarray) -> None:
         """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""
@@ -167,10 +181,11 @@ class Selector:
         return np.abs(self.intensity[candidates] - target) + self._static[candidates]
 
     def motion_rank(self, effort: np.ndarray) -> np.ndarray:
-        """Weight Effort over a window (rad/s) ``(n,)`` on the motion's [0, 1] scale (see
-        :func:`window_effort_range`)."""
+        """Weight Effort over a window (rad/s) ``(n,)`` on the motion's scale (see
+        :func:`window_effort_range`): 0 calm, 1 energetic, beyond for the library's wildest or
+        stillest 5 % (not clipped, so eq. 4 sees an overshoot as a miss)."""
         low, high = self._effort_range
-        return np.minimum(np.maximum((effort - low) * (1.0 / (high - low)), 0.0), 1.0)
+        return (effort - low) * (1.0 / (high - low))
 
     def effort_at_rank(self, rank: float) -> float:
         """The window Weight Effort (rad/s) at ``rank`` in [0, 1]: the inverse of :meth:`motion_rank`."""
@@ -188,6 +203,7 @@ class Selector:
         deviations, hence their angular speeds, by about d, all but the root's: a displaced window
         has W = fixed + d * (W - fixed). What eq. 4 scores is then what ``eval`` measures.
         """
+        self._window = window
         if window is None:
             ranks = self.intensity[candidates]
             d = np.minimum(1.0, self.d_cap[candidates])
@@ -226,7 +242,14 @@ class Selector:
             total = (eq4 + self.settings.transition_weight / self._trans_scale * costs
                      + _FALLBACK_FLAG_COST * flags + self._recent_cost(targets))
             best = self._argmin(total)
-            return Choice(int(targets[best]), float(total[best]), "transition", float(ranks[best]), float(d[best]))
+            choice = Choice(int(targets[best]), float(total[best]), "transition", float(ranks[best]), float(d[best]))
+            if window is None or abs(ranks[best] - target) <= _FITS or shown is None:
+                return choice
+            # No allowed candidate fits the user: a free choice with a blend, if it fits better
+            # by more than what leaving the database's connectivity costs.
+            free = self.free(next_segment, target, shown() if callable(shown) else shown, frame_of,
+                             how="fallback", window=window)
+            return free if free.cost + _FALLBACK_FLAG_COST < choice.cost else choice
         return self.free(next_segment, target, shown() if callable(shown) else shown, frame_of, how="fallback",
                          window=window)
 
@@ -236,14 +259,26 @@ class Selector:
         near = self._near(segment, target)
         pool = np.concatenate([[current], near[near != current]])
         eq4, ranks, d = self.forecast(pool, target, window)
+        extra = np.zeros(len(pool))
+        if window is not None and np.abs(ranks - target).min() > _FITS:
+            # Nothing of this segment fits the user: borrow from the whole library, at the cost
+            # of playing a foreign candidate at the rate this segment's length imposes.
+            borrowed = self._near_all(target)
+            borrowed = borrowed[(borrowed < self._offsets[segment]) | (borrowed >= self._offsets[segment + 1])]
+            if len(borrowed):
+                more = self.forecast(borrowed, target, window)
+                pool = np.concatenate([pool, borrowed])
+                eq4, ranks, d = (np.concatenate([a, b]) for a, b in zip((eq4, ranks, d), more))
+                extra = np.concatenate([extra, self._rate_cost(borrowed, segment)])
         keep = Choice(current, float(eq4[0]), "keep", float(ranks[0]), float(d[0]))
         if len(pool) == 1:
             return keep
         # Posture only adds cost: when even the cheapest by eq. 4 cannot beat carrying on, stop here.
-        cost = eq4[1:] + self._recent_cost(pool[1:])
+        cost = eq4[1:] + self._recent_cost(pool[1:]) + extra[1:]
         if cost.min() + self.settings.switch_hysteresis >= keep.cost:
             return keep
-        best = self._shortlist(pool[1:], cost, ranks[1:], d[1:], shown, frame_of, "switch")
+        best = self._shortlist(pool[1:], cost, ranks[1:], d[1:], shown, frame_of, "switch",
+                               target if window is not None else None)
         return best if best.cost + self.settings.switch_hysteresis < keep.cost else keep
 
     def free(self, segment: int, target: float, shown: np.ndarray, frame_of, how: str,
@@ -256,18 +291,41 @@ class Selector:
             pool = np.arange(self.db.num_candidates)
             rate_cost = self._rate_cost(pool, segment)
         eq4, ranks, d = self.forecast(pool, target, window)
-        return self._shortlist(pool, eq4 + self._recent_cost(pool) + rate_cost, ranks, d, shown, frame_of, how)
+        return self._shortlist(pool, eq4 + self._recent_cost(pool) + rate_cost, ranks, d, shown, frame_of, how,
+                               target if window is not None else None)
 
     def _shortlist(self, pool: np.ndarray, cost: np.ndarray, ranks: np.ndarray, d: np.ndarray,
-                   shown: np.ndarray, frame_of, how: str) -> Choice:
-        """The best of the ``shortlist`` cheapest once the posture distance to ``shown`` is added."""
-        keep = min(self.settings.shortlist, len(pool))
+                   shown: np.ndarray, frame_of, how: str, target: float | None = None) -> Choice:
+        """The best of the ``shortlist`` cheapest once the posture distance to ``shown`` is added.
+
+        With a forecast window, the blend from ``shown`` is priced in eq. 4 too: it turns each
+        joint through its posture offset once, and the window's Weight Effort shows about half of
+        that turn (it adds to the motion's own angular velocity as a vector, not in line with it).
+        """
+        # Frames just danced are never picked again while anything else is left: their posture is
+        # the nearest by construction, so soft costs alone would let one clip loop.
+        fresh = self._recent_cost(pool) == 0.0
+        pool_size = int(fresh.sum())
+        if 0 < pool_size < len(pool):
+            cost = np.where(fresh, cost, np.inf)
+        else:
+            pool_size = len(pool)
+        keep = min(self.settings.shortlist, pool_size)
         short = np.argpartition(cost, keep - 1)[:keep] if keep < len(pool) else np.arange(len(pool))
-        posture = posture_distance(shown, np.asarray(self.db.pool_rotations[frame_of(pool[short])]))
-        total = cost[short] + self.settings.pose_weight * posture
+        angles = posture_angles(shown, np.asarray(self.db.pool_rotations[frame_of(pool[short])]))
+        total = cost[short] + self.settings.pose_weight * angles.mean(axis=1)
+        ranks = ranks[short]
+        window = self._window
+        if window is not None and target is not None:
+            low, high = self._effort_range
+            blend = _BLEND_SHOWS * (angles @ self.joint_weights[1:]) * (min(self.settings.blend_s, window.seconds)
+                                                         / max(self.settings.blend_s, 1e-6) / window.seconds)
+            moved = ranks + blend * (1.0 / (high - low))
+            total += np.abs(moved - target) - np.abs(ranks - target)
+            ranks = moved
         pick = self._argmin(total)
         best = int(short[pick])
-        return Choice(int(pool[best]), float(total[pick]), how, float(ranks[best]), float(d[best]))
+        return Choice(int(pool[best]), float(total[pick]), how, float(ranks[pick]), float(d[best]))
 
     def first(self, segment: int, level: float) -> Choice:
         """The opening candidate: the one nearest the user's level (neutral without a sensor)."""
@@ -298,6 +356,16 @@ class Selector:
             self._recent_arrays = None
 
     # ----------------------------------------------------------------- helpers
+    def _near_all(self, target: float) -> np.ndarray:
+        """The library's candidates nearest ``target`` in mean intensity, whatever their segment."""
+        cands, values = self._all_sorted
+        width = 4 * self.settings.shortlist
+        if len(cands) <= 2 * width:
+            return cands
+        middle = int(np.searchsorted(values, self.effort_at_rank(target)))
+        lo = min(max(middle - width, 0), len(cands) - 2 * width)
+        return cands[lo:lo + 2 * width]
+
     def _near(self, segment: int, target: float) -> np.ndarray:
         """The segment's candidates nearest ``target`` in intensity (4 shortlists of them)."""
         cands, values = self._sorted[segment]
@@ -357,6 +425,13 @@ def rank_intensity(values: np.ndarray) -> np.ndarray:
     mean_rank = first + (counts - 1) / 2.0
     ranks[order] = np.repeat(mean_rank, counts)
     return ranks / (len(values) - 1)
+
+
+def posture_angles(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Rotation angle (radians) of each joint but the root between ``shown (J, 4)`` and each of
+    ``poses (n, J, 4)``: ``(n, J - 1)``."""
+    dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
+    return 2.0 * np.arccos(np.minimum(dots, 1.0))
 
 
 def posture_distance(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:

@@ -105,7 +105,7 @@ class EngineSettings:
     anchor: float = 0.2
     beta: float = 2.0
     threshold: float = 0.08
-    d_min: float = 0.5
+    d_min: float = 0.8
     d_max: float = 1.6
     d_trim: float = 0.3
     d_ramp_s: float = 0.25

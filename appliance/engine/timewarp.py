@@ -53,7 +53,6 @@ def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: 
     if typical_period is None:
         typical_period = float(np.median(np.diff(beats))) if len(beats) > 1 else 0.5
     # Plain Python on short lists: this runs inside a decision, where numpy's per-call cost rules.
-    key_times = [m0 + k / nominal for k in keys]
     snap = settings.beat_snap_fraction
     low, high = nominal * (1.0 - settings.max_warp), nominal * (1.0 + settings.max_warp)
     times, frames_out = [m0], [0.0]
@@ -61,17 +60,25 @@ def build_warp(m0: float, m1: float, frames: int, keyframes: np.ndarray, beats: 
     for i, beat in enumerate(inside):
         before = beat - inside[i - 1] if i > 0 else typical_period
         after = inside[i + 1] - beat if i + 1 < count else typical_period
-        reach = snap * (before if before < after else after)
+        # Where the beat falls in the candidate when the rest plays at the rate that ends on time:
+        # "near" is judged on the warp as built so far, so earlier anchors' drift is not held
+        # against the later ones.
+        rate = (last - frames_out[-1]) / max(m1 - times[-1], 1e-9)
+        expected = frames_out[-1] + (beat - times[-1]) * rate
+        reach = snap * (before if before < after else after) * rate
         # The nearest keyframe first, then its other neighbour: the nearest may break the rate bound.
-        j = bisect.bisect_left(key_times, beat)
-        if j > last_key or (j > 0 and beat - key_times[j - 1] < key_times[j] - beat):
+        j = bisect.bisect_left(keys, expected)
+        if j > last_key or (j > 0 and expected - keys[j - 1] < keys[j] - expected):
             j -= 1
-        for k in (j, j + 1 if key_times[j] < beat else j - 1):
-            if k < 0 or k > last_key or abs(key_times[k] - beat) > reach:
+        for k in (j, j + 1 if keys[j] < expected else j - 1):
+            if k < 0 or k > last_key or abs(keys[k] - expected) > reach:
                 continue
             dt, df = beat - times[-1], keys[k] - frames_out[-1]
-            if dt <= 0.0 or df <= 0.0 or not (low <= df / dt <= high) or last - keys[k] <= 0.0:
+            if dt <= 0.0 or df <= 0.0 or not (low <= df / dt <= high):
                 continue
+            rest_dt, rest_df = m1 - beat, last - keys[k]
+            if rest_df <= 0.0 or not (low <= rest_df / rest_dt <= high):
+                continue   # the end could no longer be reached within the bound
             times.append(beat)
             frames_out.append(keys[k])
             break
