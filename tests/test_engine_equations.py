@@ -294,7 +294,7 @@ def test_forward_kinematics_matches_the_motion_core(salsa_bvh, modern_bvh):
 def test_eq4_forecast_scores_the_window_as_played_and_trims_d_towards_the_target(synthetic_db):
     from appliance.engine.selection import Window
 
-    settings = EngineSettings(d_trim=0.25, d_min=0.5, d_max=1.6)
+    settings = EngineSettings(d_trim=0.25, d_min=0.5, d_max=1.6, d_ramp_s=0.0)
     selector = Selector(synthetic_db, settings, seed=0)
     cands = np.arange(6)
     effort = np.array([0.2, 0.5, 1.1, 1.35, 2.0, 3.0])
@@ -375,3 +375,16 @@ def test_fresh_adaptive_range_starts_from_a_hand_held_prior():
     rng = np.random.default_rng(11)
     ui.push(_take(rng, 3, 100, 0.15))
     assert ui.window_intensity(3.0, 2.0) < 0.35
+
+
+def test_eq4_forecast_counts_the_ramp_of_d_over_the_window(synthetic_db):
+    from appliance.engine.selection import Window
+
+    selector = Selector(synthetic_db, EngineSettings(d_trim=0.0, d_ramp_s=0.5, d_min=0.5, d_max=2.0), seed=0)
+    effort, fixed = np.array([1.0]), np.array([0.0])
+    # d asked to go from 1 to 1.5 over a 1 s window with a 0.5 s time constant: on average the
+    # window shows 1 + 0.5 * (1 - 0.5 * (1 - e^-2)).
+    _, ranks, d = selector.forecast(np.array([0]), 0.5, Window(lambda c: (effort, fixed), d=1.5, seconds=1.0, d_now=1.0))
+    shown = 1.0 + 0.5 * (1.0 - 0.5 * (1.0 - np.exp(-2.0)))
+    assert d[0] == pytest.approx(1.5)
+    assert selector.effort_at_rank(float(ranks[0])) == pytest.approx(shown)

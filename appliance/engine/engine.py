@@ -344,7 +344,7 @@ class DanceEngine:
                                            # eq. 6 keeps a segment's ends: the junction pose is its last frame
                                            lambda: np.asarray(self._rotations[playing.start + playing.frames - 1],
                                                               dtype=np.float64),
-                                           lambda cands: starts[cands], Window(effort_of, d6, until - t))
+                                           lambda cands: starts[cands], Window(effort_of, d6, until - t, self._d))
         return choice, self._prepare(choice.candidate, next_segment, next_offset)
 
     def _choose_inside(self, playing: _Playing, t: float, until: float, target: float, d6: float) -> Choice:
@@ -368,7 +368,7 @@ class DanceEngine:
 
         shown = self._shown[0] if self._shown is not None else self._raw_pose(playing, t)[0]
         return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of,
-                                            Window(effort_of, d6, min(until, m1) - t))
+                                            Window(effort_of, d6, min(until, m1) - t, self._d))
 
     def _log(self, t: float, kind: int, choice: Choice, level: float, change: float, target: float) -> None:
         c = choice.candidate

@@ -19,6 +19,7 @@ that is shown: the engine never freezes.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -60,11 +61,14 @@ class Window:
         Eq. 6's factor for the user's change (the selector caps and trims it per candidate).
     seconds : float
         Length of the window: a switch's blend adds its posture offset, turned once, over it.
+    d_now : float
+        The displacement factor on screen now, which d ramps away from.
     """
 
     effort_of: Callable[[np.ndarray], np.ndarray]
     d: float = 1.0
     seconds: float = 1.0
+    d_now: float = 1.0
 
 
 class Selector:
@@ -212,13 +216,19 @@ class Selector:
         effort, fixed = window.effort_of(candidates)
         scaled = np.maximum(effort - fixed, 1e-9)
         cap = np.minimum(self.d_cap[candidates], s.d_max)
+        # d ramps to its new value (time constant d_ramp_s): over the window the motion shows
+        # d_now * lag + d * (1 - lag) on average.
+        lag = 0.0
+        if s.d_ramp_s > 0.0 and window.seconds > 0.0:
+            ratio = s.d_ramp_s / window.seconds
+            lag = ratio * (1.0 - math.exp(-1.0 / ratio))
         if s.d_trim > 0.0:
-            wanted = (self.effort_at_rank(target) - fixed) / scaled
+            wanted = ((self.effort_at_rank(target) - fixed) / scaled - lag * window.d_now) / (1.0 - lag)
             d = np.minimum(np.maximum(wanted, window.d / (1.0 + s.d_trim)), window.d * (1.0 + s.d_trim))
             d = np.minimum(np.maximum(d, s.d_min), cap)
         else:
             d = np.minimum(max(window.d, s.d_min), cap)
-        ranks = self.motion_rank(fixed + d * scaled)
+        ranks = self.motion_rank(fixed + (lag * window.d_now + (1.0 - lag) * d) * scaled)
         return np.abs(ranks - target) + self._static[candidates], ranks, d
 
     def _refresh_static(self) -> None:
