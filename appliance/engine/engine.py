@@ -18,8 +18,15 @@ A decision record (``engine.decisions``, ``on_decision``, ``dancebox render --lo
 (song seconds), ``kind`` (start, segment, bar or beat), ``how`` (start, transition, fallback,
 switch, keep), ``music_segment``, ``candidate``, ``clip``, ``clip_index``, ``start_frame`` (first
 pool frame), ``frames``, ``scale``, ``I_usr`` and ``dI_usr`` (eq. 2 on [0, 1] and its change),
-``I_motion`` (the candidate's intensity rank), ``target`` (what eq. 4 aimed at), ``d`` (eq. 6's
-target factor) and ``cost``.
+``I_motion`` (the forecast intensity of the motion over the window until the next decision, on
+the motion's linear scale, see :mod:`.selection`), ``target`` (what eq. 4 aimed at), ``d`` (the
+displacement factor d ramps to: eq. 6's, capped and trimmed) and ``cost``.
+
+Eq. 4 scores what will be seen: each candidate's Weight Effort over the next window, read from
+the database's per-frame W through the frames the warp will play, displaced by its d (all but the
+root joint's share, which eq. 6 leaves alone; the joint weights are read back from the database by
+least squares at start) and, for a switch, with the blend's posture offset. So the motion's change
+per decision is what ``eval`` measures one window later.
 """
 
 from __future__ import annotations

@@ -6,15 +6,24 @@ of motion intensity best follows the user's change of intensity::
     l* = argmin_l | (I_mc^l(N+1) - I_m(N)) - alpha * (I_usr(N) - I_usr(N-1)) |
 
 written here as ``|I_mc^l - target|`` with ``target = I_m(N) + alpha * dI_usr``, optionally pulled by
-``anchor`` towards the user's absolute level. Intensities are on [0, 1]: the user's from the
-adaptive range, the motion's as the rank of ``cand_intensity`` among all the database's candidates
-(so both are spread evenly over [0, 1] and alpha = 1 means "as much more as the user").
+``anchor`` towards the user's absolute level (``I_m(N)`` is the target of the last decision, so a
+change the allowed candidates could not follow is not forgotten). Intensities are on [0, 1]: the
+user's from the adaptive range; the motion's is linear in Weight Effort between a calm and an
+energetic window of the library (:func:`window_effort_range`), and ``I_mc^l`` is the *forecast*
+over the window until the next decision, as it will be played (:meth:`Selector.forecast`): the
+candidate's frames through the time warp, displaced by its d, plus a switch's blend. A candidate's
+mean over its whole segment says little about the next bar, and the next bar is what is seen.
+Without a window (``forecast(..., None)``) it is the paper's eq. 4 on the ranks of
+``cand_intensity``.
 
 Around eq. 4 the cost also holds the database's junction cost (smoothness), a penalty for frames
 used in the last few choices (the dance never loops one clip), and a seeded, tiny random term for
 reproducible tie-breaking. When nothing is allowed (no transitions, a segment without candidates)
 the choice is free among a shortlist of the best by eq. 4, ranked by posture distance to the pose
-that is shown: the engine never freezes.
+that is shown: the engine never freezes. The same free choice is tried when no allowed candidate
+fits the user (misses the target by more than a quarter of the scale), and inside a segment whose
+own candidates cannot reach the target, the library's nearest are borrowed at a cost for the rate
+their length forces on it.
 """
 
 from __future__ import annotations
