@@ -388,3 +388,21 @@ def test_eq4_forecast_counts_the_ramp_of_d_over_the_window(synthetic_db):
     shown = 1.0 + 0.5 * (1.0 - 0.5 * (1.0 - np.exp(-2.0)))
     assert d[0] == pytest.approx(1.5)
     assert selector.effort_at_rank(float(ranks[0])) == pytest.approx(shown)
+
+
+def test_anchored_beats_counts_what_build_warp_anchors_for_every_candidate():
+    from appliance.engine.timewarp import anchored_beats
+
+    rng = np.random.default_rng(21)
+    settings = EngineSettings()
+    beats = np.cumsum(rng.uniform(0.4, 0.6, 40))
+    keyframes = np.sort(rng.uniform(0, 3000, 400))      # motion beats of a whole pool, fractional
+    m0, m1 = float(beats[3]) - 0.1, float(beats[30]) + 0.2
+    starts = rng.integers(0, 2000, 50)
+    frames = rng.integers(int((m1 - m0) * 60 * 0.92), int((m1 - m0) * 60 * 1.08), 50)
+    counts = anchored_beats(m0, m1, starts, frames, keyframes, beats, settings)
+    for start, length, count in zip(starts, frames, counts):
+        lo, hi = np.searchsorted(keyframes, [start, start + length])
+        times, _ = build_warp(m0, m1, int(length), keyframes[lo:hi] - start, beats, settings)
+        assert count == len(times) - 2
+    assert counts.max() > 5

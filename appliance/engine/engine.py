@@ -183,7 +183,7 @@ class DanceEngine:
         self.settings = new
         self.selector.update_settings(new)
         self.user.update_settings(new)
-        if (new.warp_keys, new.beat_snap_fraction) != (old.warp_keys, old.beat_snap_fraction):
+        if (new.warp_keys, new.beat_snap_fraction, new.max_warp) != (old.warp_keys, old.beat_snap_fraction, old.max_warp):
             self._use_motion_beats()
         if reschedule:
             self._schedule = self._build_schedule()
@@ -233,7 +233,7 @@ class DanceEngine:
     def _use_motion_beats(self) -> None:
         self._keyframes = (self._kinematic if self.settings.warp_keys == "kinematic"
                            else np.sort(np.asarray(self.db.pool_keyframes, dtype=np.float64)))
-        self.selector.set_motion_beats(self._keyframes, self.settings.beat_snap_fraction)
+        self.selector.set_motion_beats(self._keyframes)
 
     # ================================================================ timeline
     def _build_schedule(self) -> np.ndarray:

@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 
 from ..database import SongDatabase
 from .settings import EngineSettings
+from .timewarp import anchored_beats
 
 _FALLBACK_FLAG_COST = 0.3   # a transition kept only because nothing was under the threshold
 _RATE_PENALTY = 4.0         # per unit of |log rate| when a candidate plays in a foreign segment
@@ -146,40 +147,28 @@ class Selector:
         """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""
         self.d_cap = np.asarray(caps, dtype=np.float64)
 
-    def set_motion_beats(self, beats: np.ndarray, snap_fraction: float = 0.45) -> None:
-        """Rate each candidate by how many of its segment's beats the time warp can hit.
+    def set_motion_beats(self, beats: np.ndarray, snap_fraction: float | None = None) -> None:
+        """Rate each candidate by how many of its segment's beats its time warp will anchor.
 
-        A music beat is "reachable" when one of the candidate's motion beats (sorted pool frames),
-        mapped onto the segment at the candidate's rate, lies within ``snap_fraction`` of a beat
-        period of it: the warp then moves it onto the beat. The misfit is the share of the
-        segment's beats left unreached (0 = every beat gets a motion beat). Vectorized over all
-        candidates at once, when the engine starts.
+        ``beats`` are the pool's motion beats (sorted, fractional pool frames). The misfit is the
+        share of the segment's beats that :func:`~appliance.engine.timewarp.build_warp` leaves
+        without a motion beat on them (0 = every beat gets one), from the very walk the warp makes
+        (rate bound and all), for every candidate at once when the engine starts.
         """
         db = self.db
+        settings = self.settings if snap_fraction is None else replace(self.settings, beat_snap_fraction=snap_fraction)
         music = np.asarray(db.beats, dtype=np.float64)
         segments = np.asarray(db.segments, dtype=np.float64)
-        owner = np.repeat(np.arange(len(segments)), np.diff(np.asarray(db.segment_cand_offsets)))
-        per_segment = np.searchsorted(music, segments[:, 1]) - np.searchsorted(music, segments[:, 0], side="right")
-        lo = np.searchsorted(beats, self._starts)
-        hi = np.searchsorted(beats, self._starts + self._frames)
-        counts = hi - lo
-        if len(music) < 2 or counts.sum() == 0:
-            self.rhythm_misfit = np.ones(db.num_candidates) * (len(music) > 0)
-            self._refresh_static()
-            return
-        cand = np.repeat(np.arange(len(counts)), counts)
-        first = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-        frame = beats[np.arange(len(cand)) + first]
-        m0, m1 = segments[owner[cand], 0], segments[owner[cand], 1]
-        when = m0 + (frame - self._starts[cand]) / np.maximum(self._frames[cand] - 1, 1) * (m1 - m0)
-        right = np.clip(np.searchsorted(music, when), 1, len(music) - 1)
-        nearest = np.where(np.abs(music[right - 1] - when) <= np.abs(music[right] - when), right - 1, right)
-        period = np.median(np.diff(music))
-        close = (np.abs(music[nearest] - when) <= snap_fraction * period) & (music[nearest] > m0) & (music[nearest] < m1)
-        pairs = np.unique(cand[close].astype(np.int64) * (len(music) + 1) + nearest[close])
-        hits = np.bincount(pairs // (len(music) + 1), minlength=db.num_candidates)
-        wanted = np.maximum(per_segment[owner], 1)
-        self.rhythm_misfit = 1.0 - np.minimum(hits / wanted, 1.0)
+        offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
+        misfit = np.ones(db.num_candidates) * (len(music) > 0)
+        if len(music) >= 2 and len(beats):
+            period = float(np.median(np.diff(music)))
+            for s, (m0, m1) in enumerate(segments):
+                cands = slice(offsets[s], offsets[s + 1])
+                wanted = int(np.searchsorted(music, m1) - np.searchsorted(music, m0, side="right"))
+                hits = anchored_beats(m0, m1, self._starts[cands], self._frames[cands], beats, music, settings, period)
+                misfit[cands] = 1.0 - np.minimum(hits / max(wanted, 1), 1.0)
+        self.rhythm_misfit = misfit
         self._refresh_static()
 
     # ----------------------------------------------------------------- eq. 4
@@ -293,10 +282,11 @@ class Selector:
         if len(pool) == 1:
             return keep
         # Posture only adds cost: when even the cheapest by eq. 4 cannot beat carrying on, stop here.
-        cost = eq4[1:] + self._recent_cost(pool[1:]) + extra[1:]
+        recent = self._recent_cost(pool[1:])
+        cost = eq4[1:] + recent + extra[1:]
         if cost.min() + self.settings.switch_hysteresis >= keep.cost:
             return keep
-        best = self._shortlist(pool[1:], cost, ranks[1:], d[1:], shown, frame_of, "switch",
+        best = self._shortlist(pool[1:], cost, recent, ranks[1:], d[1:], shown, frame_of, "switch",
                                target if window is not None else None)
         return best if best.cost + self.settings.switch_hysteresis < keep.cost else keep
 
@@ -310,11 +300,12 @@ class Selector:
             pool = np.arange(self.db.num_candidates)
             rate_cost = self._rate_cost(pool, segment)
         eq4, ranks, d = self.forecast(pool, target, window)
-        return self._shortlist(pool, eq4 + self._recent_cost(pool) + rate_cost, ranks, d, shown, frame_of, how,
+        recent = self._recent_cost(pool)
+        return self._shortlist(pool, eq4 + recent + rate_cost, recent, ranks, d, shown, frame_of, how,
                                target if window is not None else None)
 
-    def _shortlist(self, pool: np.ndarray, cost: np.ndarray, ranks: np.ndarray, d: np.ndarray,
-                   shown: np.ndarray, frame_of, how: str, target: float | None = None) -> Choice:
+    def _shortlist(self, pool: np.ndarray, cost: np.ndarray, recent: np.ndarray, ranks: np.ndarray,
+                   d: np.ndarray, shown: np.ndarray, frame_of, how: str, target: float | None = None) -> Choice:
         """The best of the ``shortlist`` cheapest once the posture distance to ``shown`` is added.
 
         With a forecast window, the blend from ``shown`` is priced in eq. 4 too: it turns each
@@ -323,7 +314,7 @@ class Selector:
         """
         # Frames just danced are never picked again while anything else is left: their posture is
         # the nearest by construction, so soft costs alone would let one clip loop.
-        fresh = self._recent_cost(pool) == 0.0
+        fresh = recent == 0.0
         pool_size = int(fresh.sum())
         if 0 < pool_size < len(pool):
             cost = np.where(fresh, cost, np.inf)

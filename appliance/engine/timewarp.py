@@ -135,3 +135,62 @@ class Warp:
         s2, s3 = s * s, s * s * s
         return ((2 * s3 - 3 * s2 + 1) * self._f[k] + (s3 - 2 * s2 + s) * h * self._m[k]
                 + (3 * s2 - 2 * s3) * self._f[k + 1] + (s3 - s2) * h * self._m[k + 1])
+
+
+def anchored_beats(m0: float, m1: float, starts: np.ndarray, frames: np.ndarray, keyframes: np.ndarray,
+                   beats: np.ndarray, settings: EngineSettings, typical_period: float | None = None) -> np.ndarray:
+    """How many beats :func:`build_warp` anchors for each of many candidates of one segment ``(n,)``.
+
+    The same greedy walk over the segment's beats, run for all the candidates at once (one numpy
+    step per beat instead of a Python loop per candidate), so the engine can rate every candidate
+    of a database by what its warp will really put on the beats when it starts.
+
+    Parameters
+    ----------
+    m0, m1 : float
+        The music segment.
+    starts, frames : np.ndarray [shape=(n,)]
+        The candidates' first pool frame and length.
+    keyframes : np.ndarray [shape=(K,)]
+        Motion beats of the whole pool (fractional pool frames), sorted.
+    beats : np.ndarray [shape=(B,)]
+        Beat times of the song, sorted.
+    """
+    m0, m1 = float(m0), float(m1)
+    starts = np.asarray(starts, dtype=np.float64)
+    last = np.maximum(np.asarray(frames, dtype=np.float64) - 1.0, 1.0)
+    lo, hi = np.searchsorted(beats, [m0, m1], side="right")
+    inside = np.asarray(beats[lo:hi], dtype=np.float64).tolist()
+    if inside and inside[-1] >= m1:
+        inside.pop()
+    count = np.zeros(len(starts), dtype=np.int64)
+    keys = np.asarray(keyframes, dtype=np.float64)
+    if len(keys) == 0 or not inside or settings.max_warp == 0.0 or len(starts) == 0:
+        return count
+    if typical_period is None:
+        typical_period = float(np.median(np.diff(beats))) if len(beats) > 1 else 0.5
+    nominal = last / max(m1 - m0, 1e-6)
+    low, high = nominal * (1.0 - settings.max_warp), nominal * (1.0 + settings.max_warp)
+    times, done = np.full(len(starts), m0), np.zeros(len(starts))
+    for i, beat in enumerate(inside):
+        before = beat - inside[i - 1] if i > 0 else typical_period
+        after = inside[i + 1] - beat if i + 1 < len(inside) else typical_period
+        rate = (last - done) / np.maximum(m1 - times, 1e-9)
+        expected = done + (beat - times) * rate
+        reach = settings.beat_snap_fraction * min(before, after) * rate
+        j = np.searchsorted(keys, starts + expected)
+        left = keys[np.maximum(j - 1, 0)] - starts
+        right = keys[np.minimum(j, len(keys) - 1)] - starts
+        left_first = np.abs(expected - left) <= np.abs(right - expected)
+        taken = np.zeros(len(starts), dtype=bool)
+        for key in (np.where(left_first, left, right), np.where(left_first, right, left)):
+            dt, df = beat - times, key - done
+            rest_dt, rest_df = m1 - beat, last - key
+            ok = (~taken & (key >= 0.0) & (np.abs(key - expected) <= reach) & (dt > 0.0) & (df > 0.0)
+                  & (df >= low * dt) & (df <= high * dt) & (rest_df > 0.0)
+                  & (rest_df >= low * rest_dt) & (rest_df <= high * rest_dt))
+            times = np.where(ok, beat, times)
+            done = np.where(ok, key, done)
+            taken |= ok
+        count += taken
+    return count
