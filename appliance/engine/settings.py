@@ -37,7 +37,9 @@ class EngineSettings:
     threshold : float
         Eq. 6: smallest change of user intensity (on the [0, 1] scale) that rescales motion.
     d_min, d_max : float
-        Clamp on the displacement factor d.
+        Clamp on the displacement factor d. d_min is 0.8, not lower: eq. 6 keeps the segment's
+        straight line, which turns at a steady rate, and with d well below 1 that steady turn
+        fills in the moments the body stops, so the stops the warp put on the beats blur.
     d_trim : float
         Beyond eq. 6: d may be trimmed by up to this fraction (``d / (1 + d_trim)`` ..
         ``d * (1 + d_trim)``) so that the chosen candidate's Weight Effort over the next window
@@ -59,9 +61,9 @@ class EngineSettings:
     transition_weight : float
         Weight of the database's junction cost when choosing among allowed transitions.
     rhythm_weight : float
-        Weight of a candidate's rhythm misfit (the share of its segment's beats that none of its
-        motion beats is near enough to be warped onto, 0..1) next to eq. 4: the time warp can only
-        align what is there.
+        Weight of a candidate's rhythm misfit (the share of its segment's beats its time warp
+        leaves without a motion beat, 0..1, from the warp's own walk) next to eq. 4: the time
+        warp can only align what is there.
     violent_penalty : float
         Cost added to a candidate holding one of the library's 0.1 % most violent frames (by the
         fastest joint's step): capture glitches and marker swaps are not danced.
