@@ -406,3 +406,15 @@ def test_anchored_beats_counts_what_build_warp_anchors_for_every_candidate():
         times, _ = build_warp(m0, m1, int(length), keyframes[lo:hi] - start, beats, settings)
         assert count == len(times) - 2
     assert counts.max() > 5
+
+
+def test_only_clear_dips_of_the_speed_count_as_stops():
+    from appliance.engine.engine import _clear_stops
+
+    t = np.linspace(0.0, 4.0, 401)
+    speed = 1.0 + np.cos(2 * np.pi * t)              # clear stops (speed 0) at t = 0.5, 1.5, 2.5, 3.5
+    speed -= 0.05 * np.exp(-((t - 1.0) / 0.02) ** 2)  # a notch in a peak: a shallow dip at t = 1
+    minima = np.flatnonzero((speed[1:-1] < speed[:-2]) & (speed[1:-1] <= speed[2:])) + 1
+    kept = _clear_stops(speed, minima)
+    assert len(minima) > len(kept)
+    np.testing.assert_allclose(t[kept], [0.5, 1.5, 2.5, 3.5], atol=0.011)

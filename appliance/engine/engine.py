@@ -598,7 +598,7 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
             kept.append(int(m))
         elif smooth[m] < smooth[kept[-1]]:
             kept[-1] = int(m)
-    beats = _stop_times(smooth, np.array(kept, dtype=np.int64))
+    beats = _stop_times(smooth, _clear_stops(smooth, np.array(kept, dtype=np.int64)))
     # Steps across the boundary of two clips stored side by side are not motion: leave them out.
     starts = np.asarray(db.cand_start, dtype=np.int64)
     inside = np.zeros(len(rotations) + 1, dtype=np.int64)
@@ -610,6 +610,26 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     # The warp may play a piece up to max_warp faster: leave that much room under the limit.
     violent = covered & (fastest * (1.0 + max_warp) > limit)
     return beats, violent, fastest, float(limit)
+
+
+_STOP_DEPTH = 0.08   # a stop dips at least this share below the lower of its neighbouring peaks
+
+
+def _clear_stops(smooth: np.ndarray, minima: np.ndarray, depth: float = _STOP_DEPTH) -> np.ndarray:
+    """The minima ``(K,)`` where the body clearly stops: the speed dips at least ``depth`` of the
+    lower of the two peaks around it.
+
+    A shallow dip (a hand slowing while the body goes on) is no beat to a viewer, and once the
+    motion is re-timed and smoothed again it may not be a minimum at all; anchoring the warp on
+    it spends the rate bound on nothing and pulls the clear stops nearby off their beats.
+    """
+    if len(minima) < 3:
+        return minima
+    bounds = np.concatenate([[0], minima, [len(smooth) - 1]])
+    peaks = np.maximum.reduceat(smooth, bounds[:-1])[: len(bounds) - 1]   # max from each bound to the next
+    left, right = peaks[:-1], peaks[1:]
+    lower = np.minimum(left, right)
+    return minima[(lower - smooth[minima]) >= depth * np.maximum(lower, 1e-12)]
 
 
 def _stop_times(smooth: np.ndarray, minima: np.ndarray) -> np.ndarray:
