@@ -48,6 +48,13 @@ OFF_HEIGHT = 0.055   # ... and is lifted again above this
 ON_VERTICAL = 0.5    # heights per second: a foot moving up or down faster is not landing
 LEASH = 0.1          # heights: farthest a pinned foot lags the animated one before the pin is dragged
 ROOT_SPEED = 1.0     # heights per second: fastest the body is moved to follow its planted feet
+# The lock's own motion is budgeted against the library's: per frame, the body's shift moves at
+# most ROOT_SHARE and a leg's correction (knee, ankle) at most LEG_SHARE of the library's 99.9th
+# percentile leg-joint step, so whatever the lock does it never makes a jump the capture does not.
+ROOT_SHARE = 0.12
+LEG_SHARE = 0.18
+STEP_PERCENTILE = 99.9
+DEFAULT_STEP_SPEED = 2.0  # heights per second: the library step's stand-in when there is no library
 ROOT_TAU_S = 0.04    # seconds: the body's shift follows its feet with this lag
 ROOT_RELAX_S = 4.0   # seconds: the body's shift relaxes back onto the engine's path this slowly
 MAX_ROOT_SHIFT = 0.5  # heights: farthest the body is taken from the engine's path
@@ -79,6 +86,7 @@ class _Contact:
     shift: tuple = (0.0, 0.0)    # leg correction (x, z) shown last frame
     release_t: float = -math.inf
     release: tuple = (0.0, 0.0)  # correction at lift-off
+    ease_s: float = EASE_S       # how long it fades: longer for a large one, within the step budget
     last_y: float | None = None
     weight: float = 0.0          # share in the body's shift: ramps in after landing, out after lift-off
     wanted_root: tuple = (0.0, 0.0)  # body shift (x, z) at which this foot would sit on its pin
@@ -148,11 +156,15 @@ class FootLock:
         Figure height, the unit of every threshold.
     floor : float
         Height (Y) of the floor under the contact joints, in the skeleton's units.
+    step_speed : float, optional
+        The library's 99.9th percentile leg-joint speed (skeleton units per second), the budget
+        the lock's own per-frame changes are shares of; ``DEFAULT_STEP_SPEED`` heights/s if not given.
     """
 
-    def __init__(self, skeleton: Motion, height: float, floor: float):
+    def __init__(self, skeleton: Motion, height: float, floor: float, step_speed: float | None = None):
         self.height = float(height)
         self.floor = float(floor)
+        self.step_speed = float(step_speed) if step_speed else DEFAULT_STEP_SPEED * self.height
         self.legs = find_legs(skeleton)
         parents = np.asarray(skeleton.parents)
         needed = sorted({j for leg in self.legs for j in _ancestors(parents, leg.contact)})
@@ -172,20 +184,37 @@ class FootLock:
         """A foot lock for ``db``'s skeleton, the floor taken from its own frames.
 
         The floor is the ``FLOOR_PERCENTILE``-th percentile of the contact joints' heights over
-        (a sample of) the pool, the figure height the database's own.
+        (a sample of) the pool, the figure height the database's own, and the step budget the
+        ``STEP_PERCENTILE``-th percentile speed of the leg joints from one pool frame to the next
+        (the few pairs that straddle two clips do not move a percentile this high).
         """
         skeleton = db.skeleton()
         height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0) or figure_height(skeleton)
         lock = cls(skeleton, height, 0.0)
         if lock.legs:
-            step = max(1, len(db.pool_rotations) // sample_frames)
+            count = len(db.pool_rotations)
+            step = max(1, count // sample_frames)
             heights = lock.contact_heights(np.asarray(db.pool_rotations[::step], dtype=np.float64),
                                            np.asarray(db.pool_root[::step], dtype=np.float64))
             lock.floor = float(np.percentile(heights, FLOOR_PERCENTILE))
+            first = np.arange(0, count - 1, step)
+            if len(first):
+                pairs = np.stack([first, first + 1], axis=1).ravel()
+                now = lock.chain_positions(np.asarray(db.pool_rotations[pairs], dtype=np.float64),
+                                           np.asarray(db.pool_root[pairs], dtype=np.float64))
+                steps = np.linalg.norm(now[1::2] - now[0::2], axis=2)
+                speed = float(np.percentile(steps, STEP_PERCENTILE)) * float(db.fps)
+                if speed > 0.0:
+                    lock.step_speed = speed
         return lock
 
     def contact_heights(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
         """Heights (Y) ``(F, L)`` of the legs' contact joints in frames ``(F, J, 4)``, roots ``(F, 3)``."""
+        world_p = self.chain_positions(rotations, roots)
+        return world_p[:, [self._slot[leg.contact] for leg in self.legs], 1]
+
+    def chain_positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
+        """World positions ``(F, K, 3)`` of the leg chains' joints (root to contact joints)."""
         sub = rotations[:, self._joints]
         world_q = np.empty_like(sub)
         world_p = np.empty(sub.shape[:2] + (3,))
@@ -195,7 +224,7 @@ class FootLock:
             else:
                 world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
                 world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], np.asarray(self._offsets[k]))
-        return world_p[:, [self._slot[leg.contact] for leg in self.legs], 1]
+        return world_p
 
     def reset(self) -> None:
         """Forget every contact (the clock jumped): the next frame is taken as it comes."""
@@ -236,6 +265,7 @@ class FootLock:
         for leg, state, p, w in zip(self.legs, self._state, contacts, wanted):
             if state.planted:  # what the body's shift did not bring to the pin, the leg reaches
                 w = self._leash(state, p, (w[0] - moved[0], w[1] - moved[1]), moved)
+            w = self._slew(state.shift, w, dt)
             state.shift = w
             if abs(w[0]) + abs(w[1]) < 1e-9 * self.height:
                 continue
@@ -269,12 +299,26 @@ class FootLock:
         dx = (tx / total * keep - rx) * follow
         dz = (tz / total * keep - rz) * follow
         step = math.hypot(dx, dz)
-        limit = ROOT_SPEED * self.height * dt
+        limit = min(ROOT_SPEED * self.height, ROOT_SHARE * self.step_speed) * dt
         if step > limit:
             dx, dz = dx * limit / step, dz * limit / step
         rx, rz = rx + dx, rz + dz
         far, most = math.hypot(rx, rz), MAX_ROOT_SHIFT * self.height
         self._root_shift = (rx * most / far, rz * most / far) if far > most else (rx, rz)
+
+    def _slew(self, last: tuple, wanted: tuple, dt: float | None) -> tuple:
+        """``wanted`` leg correction moved from ``last`` by at most ``LEG_SHARE`` of the step budget.
+
+        Landing, leash, lift-off and fade all go through here, so none of them can jump; a foot
+        that cannot follow its pin this frame catches up on the next ones.
+        """
+        if dt is None:
+            return wanted
+        dx, dz = wanted[0] - last[0], wanted[1] - last[1]
+        step, limit = math.hypot(dx, dz), LEG_SHARE * self.step_speed * dt
+        if step <= limit:
+            return wanted
+        return (last[0] + dx * limit / step, last[1] + dz * limit / step)
 
     def _leash(self, state: "_Contact", p: list, shift: tuple, moved: tuple) -> tuple:
         """Cap a planted foot's IK correction at ``LEASH``: beyond, the pin is dragged along."""
@@ -297,6 +341,10 @@ class FootLock:
         if state.planted and y > OFF_HEIGHT * h:
             state.planted = False
             state.release_t, state.release = t, state.shift
+            # A smoothstep's steepest slope is 1.5 times its mean: sized so the fade never outruns
+            # the leg's share of the step budget.
+            size = math.hypot(state.shift[0], state.shift[1])
+            state.ease_s = max(EASE_S, 1.5 * size / (LEG_SHARE * self.step_speed))
         elif not state.planted and y < ON_HEIGHT * h and vertical < ON_VERTICAL:
             # Landing, maybe while an earlier correction still fades: pin where the foot is shown.
             fading = self._fading(state, t)
@@ -308,7 +356,7 @@ class FootLock:
 
     @staticmethod
     def _fading(state: _Contact, t: float) -> tuple:
-        x = (t - state.release_t) / EASE_S
+        x = (t - state.release_t) / state.ease_s
         if x >= 1.0:
             return (0.0, 0.0)
         w = 1.0 - x * x * (3.0 - 2.0 * x)
