@@ -261,3 +261,66 @@ def test_engine_dance_skates_no_more_than_the_library(salsa_db):
     assert pinned["foot_skating_ratio"] < 0.8 * free["foot_skating_ratio"]
     assert pinned["joint_jump_max"] <= max(free["joint_jump_max"], pinned["library_joint_step_p999"])
     assert pinned["beat_alignment"] >= free["beat_alignment"] - 0.05
+
+
+class _Recording:
+    """Wraps the engine's foot lock and keeps every pose it is given and gives back."""
+
+    def __init__(self, lock: FootLock):
+        self.lock, self.given, self.shown = lock, [], []
+
+    def apply(self, t, rotations, root):
+        out = self.lock.apply(t, rotations, root)
+        self.given.append((np.array(rotations, dtype=np.float64), np.array(root, dtype=np.float64)))
+        self.shown.append((np.array(out[0], dtype=np.float64), np.array(out[1], dtype=np.float64)))
+        return out
+
+
+@pytest.fixture(scope="module")
+def one_clip_db(tmp_path_factory, shared_data) -> SongDatabase:
+    """The robustness suite's case: one Daz clip (no toe joint), a 48 kHz FLAC song, the real builder."""
+    import variants as V
+    from offline_tools.build import BuildSettings, build_database
+    from offline_tools.candidates import CandidateSettings
+
+    root = tmp_path_factory.mktemp("one_clip")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("DANCEBOX_CACHE", str(root / "cache"))
+    library = root / "daz"
+    library.mkdir()
+    motion = V.source_clips(shared_data, "daz")[0]
+    V.save_bvh(motion, library / f"{motion.name}.bvh")
+    song = V.write_song_variant("stereo_48k_flac", shared_data, root / "songs").path
+    settings = BuildSettings(candidates=replace(CandidateSettings(), max_per_segment=60))
+    build_database(song, [str(library)], root / "song.dbx", settings)
+    mp.undo()
+    return SongDatabase.load(root / "song.dbx")
+
+
+@pytest.mark.parametrize("which", ["one_clip_db", "salsa_db"])
+def test_the_lock_never_adds_a_joint_jump(which, request):
+    """On real capture, per frame, what the lock changes moves every joint by a small share of the
+    library's own 99.9th percentile step, and the dance has no more frames over it than unlocked."""
+    from offline_tools.evaluate import evaluate, library_motion_stats
+
+    db = request.getfixturevalue(which)
+    seconds = 10.0
+    engine = DanceEngine(db, EngineSettings(foot_lock=True), seed=0)
+    recording = engine.foot_lock = _Recording(engine.foot_lock)
+    for k in range(int(seconds * FPS)):
+        engine.frame(k / FPS)
+
+    def positions(poses):
+        rotations, roots = (np.stack(x) for x in zip(*poses))
+        return db.skeleton(rotations, roots).world_positions()
+
+    given, shown = positions(recording.given), positions(recording.shown)
+    p999 = library_motion_stats(db, FPS)["step_p999"]
+    lock_step = np.linalg.norm(np.diff(shown - given, axis=0), axis=2)
+    assert lock_step.max() < 0.4 * p999, f"the lock moves a joint {lock_step.max() / p999:.2f} x the library's p99.9 in a frame"
+    assert np.abs(shown - given).max() > 0.01 * recording.lock.height   # it did correct something
+    dance = lambda poses: replace(db.skeleton(*(np.stack(x) for x in zip(*poses))), frame_time=1.0 / FPS)  # noqa: E731
+    free, pinned = (evaluate(db, dance(p), baseline="none") for p in (recording.given, recording.shown))
+    assert pinned["frames_over_library_p999"] <= free["frames_over_library_p999"]
+    assert pinned["joint_jump_max"] <= max(free["joint_jump_max"], p999)
+    assert pinned["foot_skating_ratio"] <= 1.0
