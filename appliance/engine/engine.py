@@ -366,7 +366,8 @@ class DanceEngine:
             return starts[cands] + (at * (frames[cands] - 1)).astype(np.int64)
 
         def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            first, last = frame_of(cands), frame_of(cands, later)
+            base, span = starts[cands], frames[cands] - 1
+            first, last = base + (fraction * span).astype(np.int64), base + (later * span).astype(np.int64)
             total = self._effort_sum[last] - self._effort_sum[first]
             fixed = self._fixed_sum[last] - self._fixed_sum[first]
             mine = cands == playing.candidate   # carrying on plays the warped frames

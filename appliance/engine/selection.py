@@ -112,6 +112,7 @@ class Selector:
         self.effort_sum = np.concatenate([[0.0], np.cumsum(np.asarray(db.pool_weight_effort, dtype=np.float64))])
         self.fixed_sum = np.zeros(len(self.effort_sum))
         self.joint_weights = np.full(len(db.parents), 1.0 / max(len(db.parents), 1))
+        self._posture_w: np.ndarray | None = None
         self._effort_range = window_effort_range(self.effort_sum, self._starts, self._frames, db.fps,
                                                  _bar_seconds(db))
         self._refresh_static()
@@ -142,6 +143,7 @@ class Selector:
         self.fixed_sum = np.concatenate([[0.0], np.cumsum(np.asarray(fixed, dtype=np.float64))])
         if joint_weights is not None:
             self.joint_weights = np.asarray(joint_weights, dtype=np.float64)
+            self._posture_w = None
 
     def set_speed_caps(self, caps: np.ndarray) -> None:
         """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""
@@ -322,20 +324,28 @@ class Selector:
             pool_size = len(pool)
         keep = min(self.settings.shortlist, pool_size)
         short = np.argpartition(cost, keep - 1)[:keep] if keep < len(pool) else np.arange(len(pool))
-        angles = posture_angles(shown, np.asarray(self.db.pool_rotations[frame_of(pool[short])]))
-        total = cost[short] + self.settings.pose_weight * angles.mean(axis=1)
+        angles = posture_angles(shown, self.db.pool_rotations[frame_of(pool[short])])
+        # One product gives both the mean posture angle and the blend's eq. 1 weighted turn.
+        pose, turn = (angles @ self._posture_weights()).T
+        total = cost[short] + self.settings.pose_weight * pose
         ranks = ranks[short]
         window = self._window
         if window is not None and target is not None:
             low, high = self._effort_range
-            blend = _BLEND_SHOWS * (angles @ self.joint_weights[1:]) * (min(self.settings.blend_s, window.seconds)
-                                                         / max(self.settings.blend_s, 1e-6) / window.seconds)
-            moved = ranks + blend * (1.0 / (high - low))
+            blend_s = max(self.settings.blend_s, 1e-6)
+            moved = ranks + turn * (_BLEND_SHOWS * min(blend_s, window.seconds) / blend_s / window.seconds / (high - low))
             total += np.abs(moved - target) - np.abs(ranks - target)
             ranks = moved
         pick = self._argmin(total)
         best = int(short[pick])
         return Choice(int(pool[best]), float(total[pick]), how, float(ranks[pick]), float(d[best]))
+
+    def _posture_weights(self) -> np.ndarray:
+        """``(J - 1, 2)``: a mean over the joints but the root, and their eq. 1 weights."""
+        if self._posture_w is None:
+            joints = len(self.joint_weights) - 1
+            self._posture_w = np.stack([np.full(joints, 1.0 / max(joints, 1)), self.joint_weights[1:]], axis=1)
+        return self._posture_w
 
     def first(self, segment: int, level: float) -> Choice:
         """The opening candidate: the one nearest the user's level (neutral without a sensor)."""
@@ -441,7 +451,7 @@ def posture_angles(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Rotation angle (radians) of each joint but the root between ``shown (J, 4)`` and each of
     ``poses (n, J, 4)``: ``(n, J - 1)``."""
     dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
-    return 2.0 * np.arccos(np.minimum(dots, 1.0))
+    return 2.0 * np.arccos(np.minimum(dots, 1.0, out=dots), out=dots)
 
 
 def posture_distance(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -450,7 +460,7 @@ def posture_distance(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
     The root joint is left out: its heading is re-aligned at a switch anyway.
     """
     dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
-    return 2.0 * np.arccos(np.minimum(dots, 1.0)).mean(axis=1)
+    return 2.0 * np.arccos(np.minimum(dots, 1.0, out=dots), out=dots).mean(axis=1)
 
 
 def window_effort_range(effort_sum: np.ndarray, starts: np.ndarray, frames: np.ndarray, fps: float,
