@@ -334,7 +334,9 @@ class Selector:
             low, high = self._effort_range
             blend_s = max(self.settings.blend_s, 1e-6)
             moved = ranks + turn * (_BLEND_SHOWS * min(blend_s, window.seconds) / blend_s / window.seconds / (high - low))
-            total += np.abs(moved - target) - np.abs(ranks - target)
+            # A blend's turn is no dance: it may spoil a fit, never make one (else the wildest
+            # posture jump would look like the way to an energetic target).
+            total += np.maximum(np.abs(moved - target) - np.abs(ranks - target), 0.0)
             ranks = moved
         pick = self._argmin(total)
         best = int(short[pick])
