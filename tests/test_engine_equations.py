@@ -419,18 +419,3 @@ def test_only_clear_dips_of_the_speed_count_as_stops():
     assert len(minima) > len(kept)
     np.testing.assert_allclose(t[kept], [0.5, 1.5, 2.5, 3.5], atol=0.011)
 
-
-def test_blend_guard_lengthens_only_blends_that_would_outrun_the_library():
-    from appliance.engine.engine import BlendGuard
-
-    parents = np.array([-1, 0, 1, 2])
-    offsets = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
-    guard = BlendGuard(parents, ForwardKinematics(parents, offsets), speed_limit=10.0)
-    small = Blend(0.0, 0.3, np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0, 0, 0], [0, 0, 0]]), np.zeros(3))
-    assert guard.duration(small, 0.3) == 0.3
-    # 2 rad at joint 1 swings the tip, 2 m below it: at a smoothstep's 1.5x peak rate that
-    # needs 1.5 * 2 * 2 / 10 = 0.6 s to stay under 10 m/s.
-    big = Blend(0.0, 0.3, np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0, 0, 0], [0, 0, 0]]), np.zeros(3))
-    assert guard.duration(big, 0.3) == pytest.approx(0.6)
-    # The incoming motion's own speed leaves the blend less room.
-    assert guard.duration(big, 0.3, own_speed=5.0) == pytest.approx(1.2)

@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -144,8 +144,6 @@ class DanceEngine:
         self._use_motion_beats()
         self.selector.set_violent_frames(violent)
         self._d_cap = _speed_caps(db, fastest, limit, self.settings.max_warp)
-        self._blend_guard = BlendGuard(db.parents, self.kinematics, limit * db.fps)
-        self._fastest = fastest
         self.selector.set_speed_caps(self._d_cap)
         self.selector.set_unscaled_effort(*unscaled_effort(db))
         self._effort_sum = self.selector.effort_sum
@@ -452,14 +450,7 @@ class DanceEngine:
         playing.joining = None
         playing.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
         aligned_rot, aligned_root = playing.align.apply(raw_rot, raw_root)
-        blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root, aligned_rot, aligned_root)
-        # The incoming motion's own fastest joint over the next second (warped, displaced)
-        # leaves the blend what is left of the library's limit.
-        f0 = playing.start + int(playing.warp(t))
-        ahead = self._fastest[f0:f0 + int(self.db.fps * (1.0 + self.settings.max_warp)) + 2]
-        own = float(ahead.max()) * self.db.fps * (1.0 + self.settings.max_warp) * max(self._d, 1.0) if len(ahead) else 0.0
-        seconds = self._blend_guard.duration(blend, self.settings.blend_s, own)
-        playing.blend = blend if seconds == blend.duration else replace(blend, duration=seconds)
+        playing.blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root, aligned_rot, aligned_root)
 
     def _segment_at(self, local: float) -> int:
         index = int(np.searchsorted(self._segments[:, 0], local, side="right")) - 1
@@ -557,53 +548,6 @@ class ForwardKinematics:
         out = np.empty((len(rotations), 3))
         out[self.order] = world[:, :3, 3]
         return out
-
-
-class BlendGuard:
-    """Lengthens a blend whose posture offset would move a joint faster than the library does.
-
-    A blend turns every joint through its offset in ``blend_s`` (a smoothstep: peak rate 1.5 times
-    the mean), and a joint's turn carries everything below it: at the peak a point moves at about
-    ``1.5 / T * sum over its ancestors a of angle_a * |p - p_a|`` (rest pose). The blend gets the
-    length that keeps this, on top of the incoming motion's own fastest joint, under the library's
-    99.9th percentile joint speed (and never gives it less than a fifth of that).
-
-    Parameters
-    ----------
-    parents : np.ndarray [shape=(J,)]
-    kinematics : ForwardKinematics
-    speed_limit : float
-        The library's 99.9th percentile per-frame joint step, per second.
-    """
-
-    LEAST_SHARE = 0.2
-
-    def __init__(self, parents: np.ndarray, kinematics: "ForwardKinematics", speed_limit: float):
-        joints = len(parents)
-        rest = kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (joints, 1)), np.zeros(3))
-        pairs_a, pairs_j = [], []
-        for j in range(joints):
-            a = int(parents[j])
-            while a >= 0:
-                pairs_a.append(a)
-                pairs_j.append(j)
-                a = int(parents[a])
-        self._a = np.array(pairs_a, dtype=np.int64)
-        self._j = np.array(pairs_j, dtype=np.int64)
-        self._reach = np.linalg.norm(rest[self._j] - rest[self._a], axis=1) if len(self._a) else np.zeros(0)
-        self._joints = joints
-        self._limit = float(speed_limit) if np.isfinite(speed_limit) and speed_limit > 0 else np.inf
-
-    def duration(self, blend: Blend, seconds: float, own_speed: float = 0.0) -> float:
-        """The blend's length: ``seconds``, or longer when its offset needs it on top of
-        ``own_speed`` (the incoming motion's fastest joint, per second)."""
-        if not np.isfinite(self._limit) or len(self._a) == 0:
-            return seconds
-        budget = max(self._limit - own_speed, self.LEAST_SHARE * self._limit)
-        angles = np.sqrt(np.einsum("ij,ij->i", blend.offset, blend.offset))
-        carried = np.bincount(self._j, angles[self._a] * self._reach, minlength=self._joints).max()
-        speed = 1.5 * (carried + float(np.linalg.norm(blend.root_offset)))
-        return max(seconds, speed / budget)
 
 
 def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
