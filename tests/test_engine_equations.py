@@ -10,7 +10,7 @@ from appliance.engine import EngineSettings, ForwardKinematics, UserIntensity
 from appliance.engine import _quat
 from appliance.engine.blending import Blend, RootAlignment
 from appliance.engine.displacement import SegmentLine, displace, target_d
-from appliance.engine.selection import Selector, rank_intensity
+from appliance.engine.selection import Selector, posture_angles, rank_intensity
 from appliance.engine.timewarp import build_warp
 from appliance.errors import ConfigError
 from appliance.motion import load_bvh
@@ -419,3 +419,23 @@ def test_only_clear_dips_of_the_speed_count_as_stops():
     assert len(minima) > len(kept)
     np.testing.assert_allclose(t[kept], [0.5, 1.5, 2.5, 3.5], atol=0.011)
 
+
+
+def test_a_switch_whose_blend_would_swing_a_limb_faster_than_the_library_is_a_last_resort(synthetic_db):
+    selector = Selector(synthetic_db, EngineSettings(pose_weight=0.0, blend_s=0.3), seed=0)
+    joints = len(synthetic_db.parents)
+    rest = ForwardKinematics(synthetic_db.parents, synthetic_db.offsets).positions(
+        np.tile([1.0, 0.0, 0.0, 0.0], (joints, 1)), np.zeros(3))
+    selector.set_swing(synthetic_db.parents, rest, speed_limit=1.0)
+    pool = np.asarray(synthetic_db.segment_candidates(0))[:8]
+    frames = np.asarray(synthetic_db.cand_start)[pool]
+    poses = np.asarray(synthetic_db.pool_rotations[frames], dtype=np.float64)
+    shown = poses[0]
+    swing = (posture_angles(shown, poses) @ selector._swing).max(axis=1) * 1.5 / 0.3
+    assert swing[0] == pytest.approx(0.0, abs=1e-6) and swing.max() > 0.0
+    selector._speed_limit = 0.5 * swing.max()   # a library slower than half of these swings
+    # The gentle ones are dearer by eq. 4, yet every popping one ends up dearer still.
+    cost = np.where(swing > selector._speed_limit, 0.0, 0.5)
+    choice = selector._shortlist(pool, cost, np.zeros(len(pool)), np.zeros(len(pool)), np.ones(len(pool)),
+                                 shown, lambda c: np.asarray(synthetic_db.cand_start)[c], "switch")
+    assert swing[list(pool).index(choice.candidate)] <= selector._speed_limit

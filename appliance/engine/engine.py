@@ -144,6 +144,8 @@ class DanceEngine:
         self._use_motion_beats()
         self.selector.set_violent_frames(violent)
         self._d_cap = _speed_caps(db, fastest, limit, self.settings.max_warp)
+        rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))
+        self.selector.set_swing(db.parents, rest, limit * db.fps)
         self.selector.set_speed_caps(self._d_cap)
         self.selector.set_unscaled_effort(*unscaled_effort(db))
         self._effort_sum = self.selector.effort_sum

@@ -43,6 +43,7 @@ _FALLBACK_FLAG_COST = 0.3   # a transition kept only because nothing was under t
 _RATE_PENALTY = 4.0         # per unit of |log rate| when a candidate plays in a foreign segment
 _TIE_NOISE = 1e-6
 _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a free choice is tried)
+_POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
 _BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
 
 
@@ -113,6 +114,8 @@ class Selector:
         self.fixed_sum = np.zeros(len(self.effort_sum))
         self.joint_weights = np.full(len(db.parents), 1.0 / max(len(db.parents), 1))
         self._posture_w: np.ndarray | None = None
+        self._swing: np.ndarray | None = None
+        self._speed_limit = np.inf
         self._effort_range = window_effort_range(self.effort_sum, self._starts, self._frames, db.fps,
                                                  _bar_seconds(db))
         self._refresh_static()
@@ -328,6 +331,11 @@ class Selector:
         # One product gives both the mean posture angle and the blend's eq. 1 weighted turn.
         pose, turn = (angles @ self._posture_weights()).T
         total = cost[short] + self.settings.pose_weight * pose
+        if self._swing is not None:
+            # A blend this short that swings a limb faster than the library ever moves is a pop:
+            # such candidates are taken only when nothing else is left.
+            swing = (angles @ self._swing).max(axis=1) * (1.5 / max(self.settings.blend_s, 1e-6))
+            total = total + _POP_COST * (swing > self._speed_limit)
         ranks = ranks[short]
         window = self._window
         if window is not None and target is not None:
@@ -341,6 +349,24 @@ class Selector:
         pick = self._argmin(total)
         best = int(short[pick])
         return Choice(int(pool[best]), float(total[pick]), how, float(ranks[pick]), float(d[best]))
+
+    def set_swing(self, parents: np.ndarray, rest: np.ndarray, speed_limit: float) -> None:
+        """How far each joint's turn carries each point below it, for the pop test of a blend.
+
+        ``rest (J, 3)`` are the rest positions; a turn of joint a by theta moves a point p below it
+        by about theta * |p - p_a|, and a point moves with the sum over its ancestors. The blend's
+        peak speed is 1.5 / blend_s times that (smoothstep). Kept as a ``(J - 1, J)`` matrix (the
+        root is re-aligned anyway). ``speed_limit``: the library's 99.9th percentile joint speed,
+        per second.
+        """
+        carry = np.zeros((len(parents), len(parents)))
+        for j in range(len(parents)):
+            a = int(parents[j])
+            while a >= 0:
+                carry[a, j] = float(np.linalg.norm(rest[j] - rest[a]))
+                a = int(parents[a])
+        self._swing = carry[1:]
+        self._speed_limit = float(speed_limit)
 
     def _posture_weights(self) -> np.ndarray:
         """``(J - 1, 2)``: a mean over the joints but the root, and their eq. 1 weights."""
