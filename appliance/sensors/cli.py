@@ -47,8 +47,8 @@ def _open_with_patience(source, deadline: float | None) -> None:
             if deadline is not None and time.monotonic() > deadline:
                 raise
             if first:
-                print(f"waiting for {source.describe()}: {str(exc).splitlines()[0]}",
-                      file=sys.stderr)
+                # The whole message: for a Wii Remote it says how to pair one.
+                print(f"waiting for {source.describe()} (Ctrl-C to stop): {exc}", file=sys.stderr)
                 first = False
             time.sleep(0.5)
 
