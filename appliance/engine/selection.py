@@ -406,17 +406,14 @@ class Selector:
     # ----------------------------------------------------------------- helpers
     def _near_all(self, target: float) -> np.ndarray:
         """The library's candidates nearest ``target`` in mean intensity, whatever their segment."""
-        cands, values = self._all_sorted
-        width = 4 * self.settings.shortlist
-        if len(cands) <= 2 * width:
-            return cands
-        middle = int(np.searchsorted(values, self.effort_at_rank(target)))
-        lo = min(max(middle - width, 0), len(cands) - 2 * width)
-        return cands[lo:lo + 2 * width]
+        return self._nearest(*self._all_sorted, target)
 
     def _near(self, segment: int, target: float) -> np.ndarray:
         """The segment's candidates nearest ``target`` in intensity (4 shortlists of them)."""
-        cands, values = self._sorted[segment]
+        return self._nearest(*self._sorted[segment], target)
+
+    def _nearest(self, cands: np.ndarray, values: np.ndarray, target: float) -> np.ndarray:
+        """The window of ``cands`` (sorted by ``values``) centred on ``target``'s intensity."""
         width = 4 * self.settings.shortlist
         if len(cands) <= 2 * width:
             return cands
