@@ -9,6 +9,13 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
+# librosa's numba functions cache their machine code beside the package, and numba's cache is not
+# safe against two processes compiling at once: pytest-xdist workers racing on a fresh venv left an
+# index pointing at the wrong code, and every later process segfaulted in beat tracking. Each worker
+# gets its own cache (set before anything imports librosa; reused by the next run's same worker).
+os.environ.setdefault(
+    "NUMBA_CACHE_DIR", str(REPO / ".cache" / "numba" / os.environ.get("PYTEST_XDIST_WORKER", "main")))
+
 
 def data_dir() -> Path:
     """The shared data folder: ``$DANCEBOX_DATA`` or ``../shared/data`` beside the repo."""
