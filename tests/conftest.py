@@ -9,12 +9,17 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
-# librosa's numba functions cache their machine code beside the package, and numba's cache is not
-# safe against two processes compiling at once: pytest-xdist workers racing on a fresh venv left an
-# index pointing at the wrong code, and every later process segfaulted in beat tracking. Each worker
-# gets its own cache (set before anything imports librosa; reused by the next run's same worker).
-os.environ.setdefault(
-    "NUMBA_CACHE_DIR", str(REPO / ".cache" / "numba" / os.environ.get("PYTEST_XDIST_WORKER", "main")))
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Give each xdist worker its own numba cache, before anything imports librosa.
+
+    librosa's numba functions cache their machine code beside the package, and numba's cache is not
+    safe against two processes compiling at once: workers racing on a fresh venv left an index
+    pointing at the wrong code, after which every process segfaulted in beat tracking. The next
+    run's same-named worker reuses its cache; subprocesses a test starts inherit it.
+    """
+    worker = getattr(config, "workerinput", {}).get("workerid", "main")
+    os.environ["NUMBA_CACHE_DIR"] = str(REPO / ".cache" / "numba" / worker)
 
 
 def data_dir() -> Path:
