@@ -185,3 +185,10 @@ def test_binary_garbage_is_a_bvh_error(tmp_path):
     path.write_bytes(np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8).tobytes())
     with pytest.raises(BvhError):
         load_bvh(path)
+
+
+def test_batched_kinematics_agree_with_the_matrix_path(salsa_bvh, modern_bvh):
+    for path in (salsa_bvh, modern_bvh):
+        motion = load_bvh(path).slice(0, 200)
+        np.testing.assert_allclose(motion.world_positions(), motion.world_transforms()[1],
+                                   atol=1e-9 * figure_height(motion))

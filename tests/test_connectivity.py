@@ -6,7 +6,7 @@ import numpy as np
 
 from appliance.motion import load_bvh, to_y_up
 from appliance.motion import quaternions as quat
-from offline_tools.build import forward_kinematics
+from appliance.motion.motion import forward_kinematics
 from offline_tools.connectivity import ConnectivitySettings, connect, junction_features, pairwise_costs
 
 

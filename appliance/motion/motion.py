@@ -14,6 +14,35 @@ import numpy as np
 from . import quaternions as quat
 
 
+def forward_kinematics(rotations: np.ndarray, root: np.ndarray, offsets: np.ndarray,
+                       parents: np.ndarray) -> np.ndarray:
+    """World joint positions ``(n, J, 3)`` of frames given as local rotations ``(n, J, 4)``, root ``(n, 3)``.
+
+    Quaternion components as separate arrays: numpy's small batched matrix products and
+    ``np.cross`` cost several times more for thousands of frames (a whole clip, the junction frames of a build).
+    """
+    n, joints = rotations.shape[:2]
+    rot = np.asarray(rotations, dtype=np.float64)
+    world_q: list[tuple[np.ndarray, ...]] = [()] * joints
+    world_pos = np.empty((n, joints, 3))
+    for j, p in enumerate(parents):
+        local = tuple(rot[:, j, k] for k in range(4))
+        if p < 0:
+            world_q[j], world_pos[:, j] = local, root
+            continue
+        pw, px, py, pz = world_q[p]
+        lw, lx, ly, lz = local
+        world_q[j] = (pw * lw - px * lx - py * ly - pz * lz, pw * lx + px * lw + py * lz - pz * ly,
+                      pw * ly - px * lz + py * lw + pz * lx, pw * lz + px * ly - py * lx + pz * lw)
+        ox, oy, oz = (float(v) for v in offsets[j])
+        # v' = v + 2w (u x v) + 2 u x (u x v), u = (px, py, pz): the parent's rotation of the offset
+        cx, cy, cz = py * oz - pz * oy, pz * ox - px * oz, px * oy - py * ox
+        world_pos[:, j, 0] = world_pos[:, p, 0] + ox + 2 * (pw * cx + py * cz - pz * cy)
+        world_pos[:, j, 1] = world_pos[:, p, 1] + oy + 2 * (pw * cy + pz * cx - px * cz)
+        world_pos[:, j, 2] = world_pos[:, p, 2] + oz + 2 * (pw * cz + px * cy - py * cx)
+    return world_pos
+
+
 @dataclass
 class Motion:
     """A skeleton and its animation.
@@ -121,6 +150,8 @@ class Motion:
         -------
         np.ndarray [shape=(F, J, 3)] or [shape=(F, J + E, 3)] with End Sites appended.
         """
+        if self.translations is None and (not include_end_sites or len(self.end_site_parents) == 0):
+            return forward_kinematics(self.rotations, self.root_translation, self.offsets, self.parents)
         world_rot, world_pos = self.world_transforms()
         if not include_end_sites or len(self.end_site_parents) == 0:
             return world_pos
