@@ -13,18 +13,25 @@ Measured (mean F over the 30 GTZAN clips: all / tuning half / held-back half):
 
     librosa beat_track, defaults                          0.812 / 0.764 / 0.860
     ours, DP on whole-frame periods, tightness 100        0.826 / 0.805 / 0.848
-    ours, DP at 4x frame rate, tightness 800 (current)    0.839 / 0.816 / 0.861
+    ours, DP at 4x frame rate, tightness 800              0.839 / 0.816 / 0.861
       same, tightness 400 / 1200 / 1600                   0.826 / 0.829 / 0.831
       same at 2x frame rate, tightness 400                0.833 / 0.808 / 0.859
+    + metrical level from the kick/snare backbeat (now)   0.882 / 0.861 / 0.902
     ours with the annotated metrical level (oracle)       0.895 / 0.894 / 0.895
+
+The backbeat rule (beat_tracking.choose_metrical_level) fixed 4 of the 8 clips at the wrong level
+(country 176 and 68, metal 220, reggae 174 BPM) and broke none. It is not sensitive to its settings:
+every adoption threshold 0.1-0.5 with margins 0-0.3 gave 0.858-0.882 and raised both halves, and kick
+bands from 20-120 Hz to 40-160 Hz gave the same 0.882 (up to 180 Hz 0.870, 20-100 Hz 0.859); a kick
+band up to 300 Hz lets the bass line in and loses the effect (0.839).
 
 Tried and dropped (none improved both halves): tempo from ACF x DFT salience (Peeters), alone
 0.772, or only to pick the tempo family 0.820; SuperFlux envelope (lag 2, 3-band max filter)
-0.797; PLP pulse as the DP's envelope 0.583; time-varying tempo from the tempogram 0.825.
-The remaining loss is the metrical level: 8 clips are annotated at 2x, 1/2x or 4/3x our tempo, in
-both directions at overlapping tempi (annotated 176 where we say 88, 68 where we say 136, while
-clips at 91-95 and 134-139 are right), and no per-clip cue measured here (between-beat strength,
-low-band or high-band periodicity, DFT harmonics) separates them.
+0.797; PLP pulse as the DP's envelope 0.583; time-varying tempo from the tempogram 0.825; a second
+DP pass at the tempo regressed from the first pass's beats (no change).
+What is left: the 4/3 and 5/2 errors (pop.00068, metal.00026, whose tempo changes from 262 to 215
+BPM mid-clip), live tempo drift (jazz.00069 at the right tempo, F 0.67), and two classical clips
+without drums at the wrong level.
 """
 
 from __future__ import annotations
@@ -65,7 +72,7 @@ def ours(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
     hop = beat_tracking.HOP_LENGTH
     envelope = beat_tracking.onset_envelope(y, SR)
-    tempo, frames = beat_tracking.track_beats(envelope, SR)
+    tempo, frames = beat_tracking.track_beats(envelope, SR, drum_bands=beat_tracking.drum_band_onsets(y, SR))
     cqt = librosa.amplitude_to_db(np.abs(librosa.cqt(y, sr=SR, hop_length=hop, fmin=32.7, n_bins=84)), ref=np.max)
     chroma = librosa.feature.chroma_cqt(C=librosa.db_to_amplitude(cqt), sr=SR, hop_length=hop)
     bass = beat_tracking.low_band_onsets(y, SR)

@@ -9,11 +9,19 @@ The tracker is librosa's dynamic-programming beat tracker (Ellis 2007) fed with 
   interpolation. librosa's own estimate snaps to whole lags, which at 43 frames/s is 3-5 % apart above
   120 BPM; a beat grid that far off drifts off the beat within a few bars;
 * beats: librosa's DP (`librosa.beat.beat_track`) with that tempo, on the envelope interpolated to
-  4x the frame rate (librosa rounds the period to whole frames, which would undo the sub-frame tempo).
+  4x the frame rate (librosa rounds the period to whole frames, which would undo the sub-frame tempo);
+* metrical level: the autocorrelation and the prior cannot tell a fast song's beat from its half
+  time, or a slow song's beat from its eighth notes. Drums can: in most popular music the kick and
+  the snare take turns beat by beat (kick on 1 and 3, snare on the backbeat 2 and 4), so the level
+  whose beats alternate between a low-band and a high-band accent is the one people tap. The half and
+  double tempo are tracked too, and one of them replaces the first choice only when it shows that
+  alternation clearly and the first choice does not (`choose_metrical_level`). Music with no drums
+  shows none at any level and keeps the first choice.
 
-Measured on the 30 annotated GTZAN clips (bench/bench_beats.py): see the report there. The other
-choices tried (superflux-style median aggregation, multi-band flux, HPSS percussive flux, a comb
-filter over tempo harmonics, a learned octave rule) did not beat this on the held-back half.
+Measured on the 30 annotated GTZAN clips (bench/bench_beats.py): mean F 0.882 against librosa's
+0.812 (the backbeat level choice alone: 0.839 -> 0.882). The other choices tried (superflux-style
+median aggregation, multi-band flux, HPSS percussive flux, a comb filter over tempo harmonics, a
+learned octave rule) did not beat this on the held-back half.
 
 Downbeats: the meter (3 or 4) and the bar phase come from per-beat cues that rise at bar starts
 (bass onsets and harmonic change); see `estimate_bars`.
@@ -36,6 +44,18 @@ DP_UPSAMPLE = 4
 # Penalty on log(interval / period)^2. On the coarse grid the 1-frame quantisation itself held the
 # beats to the period; on the 4x grid a 1-frame step is only 1 %, so the penalty must do that work.
 TIGHTNESS = 800.0
+# Kick drum fundamentals sit at 40-120 Hz; stopping at 150 Hz keeps most bass-guitar notes out (with
+# the band taken up to 300 Hz the bass line blurs the kick pattern and the cue stops working).
+KICK_BAND_HZ = (30.0, 150.0)
+# The snare's crack (and claps) without its body, which overlaps toms and voice.
+SNARE_BAND_HZ = (2000.0, 8000.0)
+# Alternation a level must show to replace the first choice (product of two z-score contrasts: about
+# 1 for a plain rock beat, within +-0.1 for music without drums), and its lead over the first choice.
+BACKBEAT_MIN = 0.2
+BACKBEAT_MARGIN = 0.15
+# Levels the drums may move the beat to. Below 60 BPM listeners tap the faster pulse; above 240 BPM
+# (four taps a second) the slower one, whatever the drums do.
+LEVEL_RANGE_BPM = (60.0, 240.0)
 
 
 @dataclass(frozen=True)
@@ -86,6 +106,83 @@ def low_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> 
     return librosa.onset.onset_strength(y=y, sr=sr, hop_length=hop_length, n_mels=16, fmax=300.0).astype(np.float64)
 
 
+def drum_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> tuple[np.ndarray, np.ndarray]:
+    """Onset strength of the kick band and of the snare band, each shape (T,), from one STFT."""
+    import librosa
+
+    power = np.abs(librosa.stft(y, n_fft=2048, hop_length=hop_length)) ** 2
+    bands = []
+    for (fmin, fmax), n_mels in ((KICK_BAND_HZ, 8), (SNARE_BAND_HZ, 32)):
+        mel = librosa.feature.melspectrogram(S=power, sr=sr, n_mels=n_mels, fmin=fmin, fmax=min(fmax, sr / 2))
+        bands.append(librosa.onset.onset_strength(S=librosa.power_to_db(mel), sr=sr).astype(np.float64))
+    return bands[0], bands[1]
+
+
+def backbeat_alternation(beat_frames: np.ndarray, kick: np.ndarray, snare: np.ndarray) -> float:
+    """How much the beats alternate between kick and snare accents: > 0 when they do.
+
+    Parameters
+    ----------
+    beat_frames : np.ndarray [shape=(B,), dtype=int]
+    kick, snare : np.ndarray [shape=(T,)]
+        Band onset strengths (`drum_band_onsets`).
+
+    Returns
+    -------
+    float
+        minus the product of the even-minus-odd beat contrasts of the two bands (each z-scored over
+        the beats): positive when the kick is strong on one set of beats and the snare on the other,
+        near 0 when either band is the same on every beat, negative when both peak together. 0.0 for
+        fewer than 8 beats.
+    """
+    if len(beat_frames) < 8:
+        return 0.0
+    contrasts = []
+    for band in (kick, snare):
+        frames = np.clip(beat_frames, 0, len(band) - 1)
+        # the band's flux peaks within a frame of the beat the DP put on the full-band onset
+        per_beat = np.maximum(np.maximum(band[np.maximum(frames - 1, 0)], band[frames]), band[np.minimum(frames + 1, len(band) - 1)])
+        z = _zscore(per_beat)
+        contrasts.append(z[0::2].mean() - z[1::2].mean())
+    return float(-contrasts[0] * contrasts[1])
+
+
+def choose_metrical_level(
+    envelope: np.ndarray, kick: np.ndarray, snare: np.ndarray, frame_rate: float, tempo: float
+) -> tuple[float, np.ndarray]:
+    """Tempo and beat frames at the level the drums' backbeat points to.
+
+    Tracks `tempo` and its half and double (those within LEVEL_RANGE_BPM), and keeps `tempo` unless
+    another level's `backbeat_alternation` is above BACKBEAT_MIN and BACKBEAT_MARGIN above tempo's.
+
+    Parameters
+    ----------
+    envelope, kick, snare : np.ndarray [shape=(T,)]
+        Full-band onset envelope and the two drum bands.
+    frame_rate : float
+        Envelope frames per second.
+    tempo : float
+        First-choice tempo in BPM.
+
+    Returns
+    -------
+    tempo : float
+    beat_frames : np.ndarray [shape=(B,), dtype=int]
+    """
+    frames = dp_beats(envelope, frame_rate, tempo)
+    first = backbeat_alternation(frames, kick, snare)
+    best = (first, tempo, frames)
+    low, high = LEVEL_RANGE_BPM
+    for candidate in (tempo / 2, tempo * 2):
+        if not low <= candidate <= high:
+            continue
+        candidate_frames = dp_beats(envelope, frame_rate, candidate)
+        score = backbeat_alternation(candidate_frames, kick, snare)
+        if score > BACKBEAT_MIN and score > first + BACKBEAT_MARGIN and score > best[0]:
+            best = (score, candidate, candidate_frames)
+    return best[1], best[2]
+
+
 def estimate_tempo(envelope: np.ndarray, frame_rate: float) -> float:
     """Global tempo in BPM from the prior-weighted autocorrelation of `envelope` (shape (T,)).
 
@@ -97,13 +194,20 @@ def estimate_tempo(envelope: np.ndarray, frame_rate: float) -> float:
     max_lag = min(len(centred) - 1, int(frame_rate * 60.0 / MIN_BPM) + 2)
     if max_lag < 3 or not np.any(centred):
         return 0.0
-    ac = librosa.autocorrelate(centred, max_size=max_lag + 1)
+    ac = librosa.autocorrelate(centred, max_size=max_lag + 2)
+    # A period between two whole lags splits its peak over both, so a beat at 21.5 frames can score
+    # below its own 1.5-beat multiple at 32.3 frames. Levels are compared on the peak's mass (a
+    # 3-lag sum) and the lag is then refined on the raw autocorrelation.
+    mass = np.convolve(np.maximum(ac, 0), np.ones(3), mode="same")
     lags = np.arange(len(ac), dtype=np.float64)
     bpm = 60.0 * frame_rate / np.maximum(lags, 1e-9)
     prior = np.exp(-0.5 * (np.log2(bpm / TEMPO_PRIOR_BPM) / TEMPO_PRIOR_OCTAVES) ** 2)
-    score = np.where((bpm >= MIN_BPM) & (bpm <= MAX_BPM), np.maximum(ac, 0) * prior, 0.0)
+    score = np.where((bpm >= MIN_BPM) & (bpm <= MAX_BPM), mass * prior, 0.0)
     best = int(np.argmax(score))
     if score[best] <= 0 or best < 1 or best >= len(ac) - 1:
+        return 0.0
+    best = best - 1 + int(np.argmax(ac[best - 1 : best + 2]))
+    if best < 1 or best >= len(ac) - 1 or ac[best] <= 0:
         return 0.0
     return float(60.0 * frame_rate / (best + _parabolic_offset(ac[best - 1 : best + 2])))
 
@@ -117,12 +221,24 @@ def _parabolic_offset(three: np.ndarray) -> float:
     return float(np.clip(0.5 * (a - c) / denominator, -0.5, 0.5))
 
 
-def track_beats(envelope: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> tuple[float, np.ndarray]:
-    """Tempo (BPM) and beat frames (shape (B,), int) from an onset envelope."""
+def track_beats(
+    envelope: np.ndarray,
+    sr: int,
+    *,
+    hop_length: int = HOP_LENGTH,
+    drum_bands: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[float, np.ndarray]:
+    """Tempo (BPM) and beat frames (shape (B,), int) from an onset envelope (shape (T,)).
+
+    With `drum_bands` (kick and snare onsets from `drum_band_onsets`, each shape (T,)), the
+    metrical level is chosen by `choose_metrical_level`; without, the prior's choice stands.
+    """
     frame_rate = sr / hop_length
     tempo = estimate_tempo(envelope, frame_rate)
     if tempo <= 0:
         return 0.0, np.zeros(0, dtype=int)
+    if drum_bands is not None:
+        return choose_metrical_level(envelope, *drum_bands, frame_rate, tempo)
     return tempo, dp_beats(envelope, frame_rate, tempo)
 
 

@@ -212,7 +212,8 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     envelope = beat_tracking.onset_envelope(y, sr, hop_length=hop)
     clock.done("onsets")
 
-    tempo, beat_frames = beat_tracking.track_beats(envelope, sr, hop_length=hop)
+    drum_bands = beat_tracking.drum_band_onsets(y, sr, hop_length=hop)
+    tempo, beat_frames = beat_tracking.track_beats(envelope, sr, hop_length=hop, drum_bands=drum_bands)
     clock.done("beats")
 
     cqt_db, chroma = _constant_q(y, sr, hop)

@@ -39,6 +39,57 @@ def drum_loop(bpm: float, seconds: float, rng: np.random.Generator) -> np.ndarra
     return y
 
 
+def backbeat(bpm: float, seconds: float, rng: np.random.Generator, hats: float = 0.0) -> np.ndarray:
+    """Kick and snare taking turns on the beats, optional hi-hats (loudness `hats`) on the off-beats."""
+    beat = 60.0 / bpm
+    y = np.zeros(int(seconds * SR))
+    for i, t in enumerate(np.arange(0.1, seconds - 0.2, beat)):
+        add(y, kick(0.9) if i % 2 == 0 else burst(rng, 0.12, 0.03, 0.5), t)
+        if hats:
+            add(y, burst(rng, 0.04, 0.006, hats), t + beat / 2)
+    return y
+
+
+def tempo_of(y: np.ndarray, *, drums: bool = True) -> float:
+    envelope = beat_tracking.onset_envelope(y, SR)
+    bands = beat_tracking.drum_band_onsets(y, SR) if drums else None
+    return beat_tracking.track_beats(envelope, SR, drum_bands=bands)[0]
+
+
+def test_fast_backbeat_is_tracked_at_full_tempo_not_half_time():
+    # At 176 BPM the prior alone leans to 88 (each kick-snare pair as one beat); the alternation of
+    # kick and snare from beat to beat is what says the beat is 176.
+    y = backbeat(176.0, 20.0, np.random.default_rng(1))
+    assert tempo_of(y, drums=False) == pytest.approx(88.0, rel=0.02)
+    assert tempo_of(y) == pytest.approx(176.0, rel=0.02)
+
+
+def test_slow_backbeat_under_eighth_note_hi_hats_is_not_doubled():
+    y = backbeat(68.0, 30.0, np.random.default_rng(2), hats=0.4)
+    assert tempo_of(y, drums=False) == pytest.approx(136.0, rel=0.02)
+    assert tempo_of(y) == pytest.approx(68.0, rel=0.02)
+
+
+def test_tempo_between_whole_lags_is_not_taken_for_its_one_and_a_half_multiple():
+    # 120 BPM is 21.5 frames: its autocorrelation peak splits over lags 21 and 22 and, compared
+    # lag by lag, loses to the 1.5-beat lag (80 BPM) that lands on a whole frame.
+    y = backbeat(120.0, 30.0, np.random.default_rng(1), hats=0.25)
+    assert tempo_of(y, drums=False) == pytest.approx(120.0, rel=0.02)
+
+
+def test_backbeat_alternation_sign():
+    frames = np.arange(10, 410, 20)
+    kick, snare = np.zeros(420), np.zeros(420)
+    kick[frames[0::2]] = 1.0
+    snare[frames[1::2]] = 1.0
+    assert beat_tracking.backbeat_alternation(frames, kick, snare) > 0.9
+    # both drums on the same beats (half the beats are off-beats): they move together, not in turn
+    assert beat_tracking.backbeat_alternation(frames, kick, kick) < -0.9
+    # a band that is the same on every beat carries no evidence either way
+    assert beat_tracking.backbeat_alternation(frames, kick, np.ones(420)) == pytest.approx(0.0, abs=1e-9)
+    assert beat_tracking.backbeat_alternation(frames[:5], kick, snare) == 0.0
+
+
 def test_off_beat_hi_hats_do_not_double_the_tempo():
     y = drum_loop(90.0, 30.0, np.random.default_rng(3))
     envelope = beat_tracking.onset_envelope(y, SR)
