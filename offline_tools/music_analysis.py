@@ -201,6 +201,9 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     """
     import librosa
 
+    from .numba_guard import compile_kernels
+
+    compile_kernels()  # before any librosa kernel runs: parallel first compilations corrupt numba's cache
     path = os.fspath(path)
     clock = _StageClock(progress, n_stages=6)
     audio = load_audio(path, sr=sr)
