@@ -45,6 +45,7 @@ _TIE_NOISE = 1e-6
 _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a free choice is tried)
 _POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
 _BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
+_NEAR_WIDTH = 256           # a free choice looks at the 2 x this candidates nearest the target
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,7 @@ class Selector:
                                                  _bar_seconds(db))
         self._refresh_static()
         # Each segment's candidates sorted by intensity: a free choice looks only at those near
-        # the target (a window of 4 shortlists), so its cost does not grow with the library.
+        # the target (2 x _NEAR_WIDTH of them), so its cost does not grow with the library.
         offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
         self._offsets = offsets
         all_effort = np.asarray(db.cand_intensity, dtype=np.float64)
@@ -409,12 +410,12 @@ class Selector:
         return self._nearest(*self._all_sorted, target)
 
     def _near(self, segment: int, target: float) -> np.ndarray:
-        """The segment's candidates nearest ``target`` in intensity (4 shortlists of them)."""
+        """The segment's candidates nearest ``target`` in intensity (2 x _NEAR_WIDTH of them)."""
         return self._nearest(*self._sorted[segment], target)
 
     def _nearest(self, cands: np.ndarray, values: np.ndarray, target: float) -> np.ndarray:
         """The window of ``cands`` (sorted by ``values``) centred on ``target``'s intensity."""
-        width = 4 * self.settings.shortlist
+        width = _NEAR_WIDTH
         if len(cands) <= 2 * width:
             return cands
         middle = int(np.searchsorted(values, self.effort_at_rank(target)))

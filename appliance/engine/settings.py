@@ -73,6 +73,10 @@ class EngineSettings:
         How many past choices count as "recent".
     shortlist : int
         Candidates (best by eq. 4) whose posture is compared when choosing freely (fallback, switch).
+        The best fits by eq. 4 are often a posture away that a short blend cannot cover without a
+        pop; with 16, most bar switches on the salsa library found nothing and a user's change
+        waited for the segment's end (intensity-change correlation 0.64 / 0.48 on two songs; 0.80 /
+        0.87 with 64 taken from the 512 nearest the target).
     gravity : str
         ``"track"``: subtract a slowly tracked gravity vector (default: turning the remote is not
         "moving"); ``"magnitude"``: ``(|a| - 1 g)`` high-passed; ``"keep"``: the paper's raw
@@ -121,7 +125,7 @@ class EngineSettings:
     violent_penalty: float = 1.0
     recent_penalty: float = 0.6
     recent_count: int = 6
-    shortlist: int = 16
+    shortlist: int = 64
     gravity: str = "track"
     gravity_tau_s: float = 0.8
     window_min_s: float = 1.0
