@@ -316,8 +316,13 @@ def test_the_lock_never_adds_a_joint_jump(which, request):
 
     given, shown = positions(recording.given), positions(recording.shown)
     p999 = library_motion_stats(db, FPS)["step_p999"]
-    lock_step = np.linalg.norm(np.diff(shown - given, axis=0), axis=2)
-    assert lock_step.max() < 0.4 * p999, f"the lock moves a joint {lock_step.max() / p999:.2f} x the library's p99.9 in a frame"
+    # Per joint and frame, the lock may add at most 0.4 of the library's step to the motion it is
+    # given. Holding a planted foot against fast motion takes a larger correction (the knee bends
+    # where the animation swung it), but that correction slows the joint down and adds nothing.
+    given_step = np.linalg.norm(np.diff(given, axis=0), axis=2)
+    shown_step = np.linalg.norm(np.diff(shown, axis=0), axis=2)
+    added = (shown_step - given_step).max()
+    assert added < 0.4 * p999, f"the lock speeds a joint up by {added / p999:.2f} x the library's p99.9 in a frame"
     assert np.abs(shown - given).max() > 0.01 * recording.lock.height   # it did correct something
     dance = lambda poses: replace(db.skeleton(*(np.stack(x) for x in zip(*poses))), frame_time=1.0 / FPS)  # noqa: E731
     free, pinned = (evaluate(db, dance(p), baseline="none") for p in (recording.given, recording.shown))

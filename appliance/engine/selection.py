@@ -45,7 +45,7 @@ _TIE_NOISE = 1e-6
 _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a free choice is tried)
 _POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
 _BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
-_NEAR_WIDTH = 256           # a free choice looks at the 2 x this candidates nearest the target
+_NEAR_WIDTH = 128           # a free choice looks at the 2 x this candidates nearest the target
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,10 @@ class EngineSettings:
     margin_s : float
         Selection of the next segment starts this long before the current one ends (paper: 0.5 s).
     blend_s : float
-        Length of the blend window between two motion segments, seconds.
+        Length of the blend window between two motion segments, seconds. 0.4: with 0.3 a switch
+        to a farther posture (now that 64 are compared) turned fingers faster than the library's
+        99.9th percentile on the demo; with 0.45 the foot lock's leg correction over a blend
+        outran its own step budget on a one-clip library.
     switch_at : str
         ``"segment"`` (the paper: decisions at music segment ends only), ``"bar"`` or ``"beat"``
         (also decide at bar / beat boundaries inside long segments).
@@ -76,7 +79,7 @@ class EngineSettings:
         The best fits by eq. 4 are often a posture away that a short blend cannot cover without a
         pop; with 16, most bar switches on the salsa library found nothing and a user's change
         waited for the segment's end (intensity-change correlation 0.64 / 0.48 on two songs; 0.80 /
-        0.87 with 64 taken from the 512 nearest the target).
+        0.86 with 64, taken from the 256 nearest the target, and 0.4 s blends).
     gravity : str
         ``"track"``: subtract a slowly tracked gravity vector (default: turning the remote is not
         "moving"); ``"magnitude"``: ``(|a| - 1 g)`` high-passed; ``"keep"``: the paper's raw
@@ -116,7 +119,7 @@ class EngineSettings:
     d_trim: float = 0.3
     d_ramp_s: float = 0.25
     margin_s: float = 0.5
-    blend_s: float = 0.3
+    blend_s: float = 0.4
     switch_at: str = "bar"
     switch_hysteresis: float = 0.08
     pose_weight: float = 0.5
