@@ -23,7 +23,9 @@ The backbeat rule (beat_tracking.choose_metrical_level) fixed 4 of the 8 clips a
 (country 176 and 68, metal 220, reggae 174 BPM) and broke none. It is not sensitive to its settings:
 every adoption threshold 0.1-0.5 with margins 0-0.3 gave 0.858-0.882 and raised both halves, and kick
 bands from 20-120 Hz to 40-160 Hz gave the same 0.882 (up to 180 Hz 0.870, 20-100 Hz 0.859); a kick
-band up to 300 Hz lets the bass line in and loses the effect (0.839).
+band up to 300 Hz lets the bass line in and loses the effect (0.839). Snare bands of 0.8-3, 1-4,
+1.5-5, 2-5 and 2-8 kHz all give 0.882; 1-4 kHz is used because a band reaching the hi-hats (above
+~5 kHz) doubles four-on-the-floor dance music (tests/test_beat_tracking.py).
 
 Tried and dropped (none improved both halves): tempo from ACF x DFT salience (Peeters), alone
 0.772, or only to pick the tempo family 0.820; SuperFlux envelope (lag 2, 3-band max filter)

@@ -13,7 +13,7 @@ The tracker is librosa's dynamic-programming beat tracker (Ellis 2007) fed with 
 * metrical level: the autocorrelation and the prior cannot tell a fast song's beat from its half
   time, or a slow song's beat from its eighth notes. Drums can: in most popular music the kick and
   the snare take turns beat by beat (kick on 1 and 3, snare on the backbeat 2 and 4), so the level
-  whose beats alternate between a low-band and a high-band accent is the one people tap. The half and
+  whose beats alternate between a kick-band and a snare-band accent is the one people tap. The half and
   double tempo are tracked too, and one of them replaces the first choice only when it shows that
   alternation clearly and the first choice does not (`choose_metrical_level`). Music with no drums
   shows none at any level and keeps the first choice.
@@ -47,8 +47,11 @@ TIGHTNESS = 800.0
 # Kick drum fundamentals sit at 40-120 Hz; stopping at 150 Hz keeps most bass-guitar notes out (with
 # the band taken up to 300 Hz the bass line blurs the kick pattern and the cue stops working).
 KICK_BAND_HZ = (30.0, 150.0)
-# The snare's crack (and claps) without its body, which overlaps toms and voice.
-SNARE_BAND_HZ = (2000.0, 8000.0)
+# The snare's crack (and claps), below the hi-hats: dance music's off-beat hats above ~5 kHz would
+# otherwise alternate with a four-on-the-floor kick just like a backbeat, and double its tempo
+# (a kick-and-hat house loop at 100-118 BPM read as 200-236 with a 2-8 kHz band; GTZAN F is the same
+# 0.882 with either band).
+SNARE_BAND_HZ = (1000.0, 4000.0)
 # Alternation a level must show to replace the first choice (product of two z-score contrasts: about
 # 1 for a plain rock beat, within +-0.1 for music without drums), and its lead over the first choice.
 BACKBEAT_MIN = 0.2
@@ -112,7 +115,7 @@ def drum_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) ->
 
     power = np.abs(librosa.stft(y, n_fft=2048, hop_length=hop_length)) ** 2
     bands = []
-    for (fmin, fmax), n_mels in ((KICK_BAND_HZ, 8), (SNARE_BAND_HZ, 32)):
+    for (fmin, fmax), n_mels in ((KICK_BAND_HZ, 8), (SNARE_BAND_HZ, 24)):
         mel = librosa.feature.melspectrogram(S=power, sr=sr, n_mels=n_mels, fmin=fmin, fmax=min(fmax, sr / 2))
         bands.append(librosa.onset.onset_strength(S=librosa.power_to_db(mel), sr=sr).astype(np.float64))
     return bands[0], bands[1]

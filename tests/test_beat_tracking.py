@@ -70,6 +70,28 @@ def test_slow_backbeat_under_eighth_note_hi_hats_is_not_doubled():
     assert tempo_of(y) == pytest.approx(68.0, rel=0.02)
 
 
+def hi_hat(rng: np.random.Generator, loud: float) -> np.ndarray:
+    """Open hi-hat: noise above 6 kHz with a 50 ms decay (a hat has next to nothing at 1-4 kHz)."""
+    n = int(0.12 * SR)
+    spectrum = np.fft.rfft(rng.standard_normal(n))
+    spectrum[np.fft.rfftfreq(n, 1.0 / SR) < 6000.0] = 0.0
+    noise = np.fft.irfft(spectrum, n)
+    return loud * noise / noise.std() * np.exp(-np.arange(n) / (0.05 * SR))
+
+
+@pytest.mark.parametrize("bpm", [100.0, 118.0])
+def test_four_on_the_floor_with_off_beat_hats_is_not_doubled(bpm):
+    # House: a kick on every beat and an open hat on every off-beat alternate at twice the tempo,
+    # like a kick and a snare would; the hats are not snares, so the beat stays the kick's.
+    rng = np.random.default_rng(0)
+    beat = 60.0 / bpm
+    y = np.zeros(int(30.0 * SR))
+    for t in np.arange(0.1, 29.7, beat):
+        add(y, kick(0.9), t)
+        add(y, hi_hat(rng, 0.6), t + beat / 2)
+    assert tempo_of(y) == pytest.approx(bpm, rel=0.02)
+
+
 def test_tempo_between_whole_lags_is_not_taken_for_its_one_and_a_half_multiple():
     # 120 BPM is 21.5 frames: its autocorrelation peak splits over lags 21 and 22 and, compared
     # lag by lag, loses to the 1.5-beat lag (80 BPM) that lands on a whole frame.
