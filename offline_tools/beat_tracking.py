@@ -59,6 +59,7 @@ BACKBEAT_MARGIN = 0.15
 # Levels the drums may move the beat to. Below 60 BPM listeners tap the faster pulse; above 240 BPM
 # (four taps a second) the slower one, whatever the drums do.
 LEVEL_RANGE_BPM = (60.0, 240.0)
+ALTERNATION_WINDOW = 16  # beats (four bars of 4/4) over which the drums' alternation is measured
 
 
 @dataclass(frozen=True)
@@ -134,20 +135,27 @@ def backbeat_alternation(beat_frames: np.ndarray, kick: np.ndarray, snare: np.nd
     -------
     float
         minus the product of the even-minus-odd beat contrasts of the two bands (each z-scored over
-        the beats): positive when the kick is strong on one set of beats and the snare on the other,
-        near 0 when either band is the same on every beat, negative when both peak together. 0.0 for
-        fewer than 8 beats.
+        the beats), averaged over windows of ALTERNATION_WINDOW beats: positive when the kick is
+        strong on one set of beats and the snare on the other, near 0 when either band is the same on
+        every beat, negative when both peak together. 0.0 for fewer than 8 beats.
     """
     if len(beat_frames) < 8:
         return 0.0
-    contrasts = []
+    z = []
     for band in (kick, snare):
         frames = np.clip(beat_frames, 0, len(band) - 1)
         # the band's flux peaks within a frame of the beat the DP put on the full-band onset
         per_beat = np.maximum(np.maximum(band[np.maximum(frames - 1, 0)], band[frames]), band[np.minimum(frames + 1, len(band) - 1)])
-        z = _zscore(per_beat)
-        contrasts.append(z[0::2].mean() - z[1::2].mean())
-    return float(-contrasts[0] * contrasts[1])
+        z.append(_zscore(per_beat))
+    # Over a whole song the DP may slip or add a beat (a break, a fill), which swaps which beats are
+    # even; the product of the two contrasts does not care which, so it is taken per window of
+    # ALTERNATION_WINDOW beats (half overlapping) and averaged, and a swap costs one window.
+    width = min(ALTERNATION_WINDOW, len(beat_frames) - len(beat_frames) % 2)
+    products = []
+    for start in range(0, len(beat_frames) - width + 1, width // 2):
+        kick_z, snare_z = z[0][start:start + width], z[1][start:start + width]
+        products.append(-(kick_z[0::2].mean() - kick_z[1::2].mean()) * (snare_z[0::2].mean() - snare_z[1::2].mean()))
+    return float(np.mean(products))
 
 
 def choose_metrical_level(

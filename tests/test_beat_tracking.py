@@ -64,6 +64,17 @@ def test_fast_backbeat_is_tracked_at_full_tempo_not_half_time():
     assert tempo_of(y) == pytest.approx(176.0, rel=0.02)
 
 
+def test_backbeat_is_found_across_a_bar_that_swaps_kick_and_snare():
+    # Halfway through, a fill leaves out one beat's kick, so the kick moves from the even to the odd
+    # beats: measured over the whole song the two halves cancel, measured per four bars they agree.
+    rng = np.random.default_rng(4)
+    beat = 60.0 / 176.0
+    y = np.zeros(int(40.0 * SR))
+    for i, t in enumerate(np.arange(0.1, 39.7, beat)):
+        add(y, kick(0.9) if (i + (i >= 58)) % 2 == 0 else burst(rng, 0.12, 0.03, 0.5), t)
+    assert tempo_of(y) == pytest.approx(176.0, rel=0.02)
+
+
 def test_slow_backbeat_under_eighth_note_hi_hats_is_not_doubled():
     y = backbeat(68.0, 30.0, np.random.default_rng(2), hats=0.4)
     assert tempo_of(y, drums=False) == pytest.approx(136.0, rel=0.02)
