@@ -53,7 +53,8 @@ KICK_BAND_HZ = (30.0, 150.0)
 # 0.882 with either band).
 SNARE_BAND_HZ = (1000.0, 4000.0)
 # Alternation a level must show to replace the first choice (product of two z-score contrasts: about
-# 1 for a plain rock beat, within +-0.1 for music without drums), and its lead over the first choice.
+# 1 for a plain rock beat, mostly within +-0.2 and as often negative for music without drums), and
+# its lead over the first choice.
 BACKBEAT_MIN = 0.2
 BACKBEAT_MARGIN = 0.15
 # Levels the drums may move the beat to. Below 60 BPM listeners tap the faster pulse; above 240 BPM
