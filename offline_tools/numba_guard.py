@@ -29,9 +29,16 @@ _state = {"ready": False, "busy": False}
 
 
 def lock_path() -> Path:
-    """The lock file, in the user's cache folder (one lock whatever ``NUMBA_CACHE_DIR`` says)."""
+    """The lock file, in the user's cache folder (one lock whatever ``NUMBA_CACHE_DIR`` says).
+
+    Where that folder cannot be made (a read-only or missing home), a per-user file in the system's
+    temporary folder serves instead.
+    """
     base = Path(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")) / "dancebox"
-    base.mkdir(parents=True, exist_ok=True)
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return Path(tempfile.gettempdir()) / f"dancebox-numba-compile-{os.getuid()}.lock"
     return base / "numba-compile.lock"
 
 
@@ -41,17 +48,26 @@ def compile_kernels() -> None:
         return
     _state["busy"] = True
     try:
-        with open(lock_path(), "a") as lock:
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                print(f"waiting for another dancebox process to finish compiling librosa's numba kernels "
-                      f"(lock {lock_path()})", file=sys.stderr, flush=True)
-                fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                _analyse_drum_loop()
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
+        path = lock_path()
+        try:
+            lock = open(path, "a")
+        except OSError as error:
+            # No lock to be had: compile unguarded rather than refuse to analyse the song.
+            print(f"cannot open the numba compile lock {path} ({error.strerror}); compiling without it",
+                  file=sys.stderr, flush=True)
+            _analyse_drum_loop()
+        else:
+            with lock:
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    print(f"waiting for another dancebox process to finish compiling librosa's numba kernels "
+                          f"(lock {path})", file=sys.stderr, flush=True)
+                    fcntl.flock(lock, fcntl.LOCK_EX)
+                try:
+                    _analyse_drum_loop()
+                finally:
+                    fcntl.flock(lock, fcntl.LOCK_UN)
         _state["ready"] = True
     finally:
         _state["busy"] = False

@@ -6,7 +6,9 @@ import fcntl
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 from offline_tools import numba_guard
 
@@ -34,3 +36,11 @@ def test_lock_lives_in_the_user_cache_folder(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert numba_guard.lock_path() == tmp_path / "dancebox" / "numba-compile.lock"
     assert (tmp_path / "dancebox").is_dir()
+
+
+def test_an_unwritable_cache_folder_falls_back_to_the_temporary_folder(tmp_path, monkeypatch):
+    blocked = tmp_path / "not-a-folder"
+    blocked.write_text("a file where the cache folder should be")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocked))
+    path = numba_guard.lock_path()
+    assert path.parent == Path(tempfile.gettempdir()) and str(os.getuid()) in path.name
