@@ -22,6 +22,7 @@ import numpy as np
 
 from appliance.motion import Motion, load_bvh, save_bvh
 from appliance.motion import quaternions as quat
+from appliance.motion.skeleton import children_of, end_sites_by_joint
 
 MIXAMO_PREFIX = "mixamorig:"
 
@@ -233,13 +234,8 @@ def save_bvh_positions_everywhere(motion: Motion, path: str | os.PathLike, preci
     """Write BVH as Mixamo and Blender do: 6 channels on every joint, each joint's position channels
     restating its OFFSET, and the root's OFFSET holding its first-frame position while its channels
     hold the whole position (the "replace" reading; the "add" reading would float the dancer)."""
-    children: dict[int, list[int]] = {j: [] for j in range(motion.num_joints)}
-    for j, p in enumerate(motion.parents):
-        if p >= 0:
-            children[int(p)].append(j)
-    ends: dict[int, list[np.ndarray]] = {}
-    for parent, offset in zip(motion.end_site_parents, motion.end_site_offsets):
-        ends.setdefault(int(parent), []).append(offset)
+    children = children_of(motion.parents)
+    ends = end_sites_by_joint(motion)
     fmt = f"{{:.{precision}f}}"
     lines, columns = ["HIERARCHY"], []
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..motion.skeleton import split_side
+from ..motion.skeleton import children_of, split_side
 
 # Radii as fractions of figure height. Limbs scale with bone length (between the bounds) so
 # finger and toe bones come out thin and arms thinner than thighs.
@@ -134,10 +134,7 @@ def layout_figure(
     """
     parents = np.asarray(parents, dtype=np.int64)
     count = parents.shape[0]
-    children = [[] for _ in range(count)]
-    for joint in range(count):
-        if parents[joint] >= 0:
-            children[parents[joint]].append(joint)
+    children = children_of(parents)
     sizes = _subtree_sizes(parents)
     spine = _spine_chain(parents, children, sizes)
     drawn = _drawn_joints(parents, children, joint_names)

@@ -25,6 +25,7 @@ import numpy as np
 from ..errors import BvhError
 from . import quaternions as quat
 from .motion import Motion
+from .skeleton import children_of, end_sites_by_joint
 
 _CHANNELS = {
     "xposition": ("pos", 0), "yposition": ("pos", 1), "zposition": ("pos", 2),
@@ -403,13 +404,8 @@ def save_bvh(motion: Motion, path: str | os.PathLike, *, precision: int = 6) -> 
     Euler angles are written in each joint's original channel order, unwrapped over time.
     """
     positioned = {0} | (set(range(1, motion.num_joints)) if motion.translations is not None else set())
-    children: dict[int, list[int]] = {j: [] for j in range(motion.num_joints)}
-    for j, p in enumerate(motion.parents):
-        if p >= 0:
-            children[int(p)].append(j)
-    ends: dict[int, list[np.ndarray]] = {}
-    for parent, offset in zip(motion.end_site_parents, motion.end_site_offsets):
-        ends.setdefault(int(parent), []).append(offset)
+    children = children_of(motion.parents)
+    ends = end_sites_by_joint(motion)
     fmt = f"{{:.{precision}f}}"
     out: list[str] = ["HIERARCHY"]
     columns: list[np.ndarray] = []

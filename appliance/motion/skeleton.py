@@ -48,6 +48,23 @@ def split_side(name: str) -> tuple[str | None, str]:
     return None, lower
 
 
+def children_of(parents: np.ndarray) -> list[list[int]]:
+    """Each joint's children, in joint order, from ``parents (J,)`` (-1 for the root): ``(J,)`` lists."""
+    children: list[list[int]] = [[] for _ in range(len(parents))]
+    for joint, parent in enumerate(parents):
+        if parent >= 0:
+            children[int(parent)].append(joint)
+    return children
+
+
+def end_sites_by_joint(motion: Motion) -> dict[int, list[np.ndarray]]:
+    """The End Site offsets ``(3,)`` under each joint that has any, keyed by joint index."""
+    ends: dict[int, list[np.ndarray]] = {}
+    for parent, offset in zip(motion.end_site_parents, motion.end_site_offsets):
+        ends.setdefault(int(parent), []).append(offset)
+    return ends
+
+
 def find_joint(motion: Motion, role: str) -> int:
     """Index of the joint that plays ``role`` (one of :data:`ROLES`).
 
