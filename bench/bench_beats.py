@@ -73,11 +73,12 @@ def ours(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     import librosa
 
     hop = beat_tracking.HOP_LENGTH
-    envelope = beat_tracking.onset_envelope(y, SR)
-    tempo, frames = beat_tracking.track_beats(envelope, SR, drum_bands=beat_tracking.drum_band_onsets(y, SR))
+    power = beat_tracking.power_spectrogram(y)
+    envelope = beat_tracking.onset_envelope(y, SR, power=power)
+    tempo, frames = beat_tracking.track_beats(envelope, SR, drum_bands=beat_tracking.drum_band_onsets(y, SR, power=power))
     cqt = librosa.amplitude_to_db(np.abs(librosa.cqt(y, sr=SR, hop_length=hop, fmin=32.7, n_bins=84)), ref=np.max)
     chroma = librosa.feature.chroma_cqt(C=librosa.db_to_amplitude(cqt), sr=SR, hop_length=hop)
-    bass = beat_tracking.low_band_onsets(y, SR)
+    bass = beat_tracking.low_band_onsets(y, SR, power=power)
     loudness = librosa.amplitude_to_db(librosa.feature.rms(y=y, hop_length=hop)[0])
     _, beat_in_bar = beat_tracking.estimate_bars(frames, bass, chroma, loudness)
     return frames * hop / SR, beat_in_bar, tempo

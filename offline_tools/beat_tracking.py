@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 HOP_LENGTH = 512
+N_FFT = 2048  # librosa onset strength's frame: 93 ms at 22050 Hz
 TEMPO_PRIOR_BPM = 120.0
 TEMPO_PRIOR_OCTAVES = 1.0
 MIN_BPM, MAX_BPM = 50.0, 320.0  # below 50 BPM a dancer feels the half bar, not the beat
@@ -93,34 +94,56 @@ class BeatGrid:
         return self.beats[self.beat_in_bar == 1]
 
 
-def onset_envelope(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> np.ndarray:
-    """Onset strength: mean positive log-mel flux, shape (T,), frame t at t*hop_length/sr s."""
+def power_spectrogram(y: np.ndarray, *, hop_length: int = HOP_LENGTH) -> np.ndarray:
+    """|STFT|^2 as librosa's onset strength takes it (2048-sample centred Hann frames), shape (1025, T).
+
+    The onset envelopes below each take it as ``power``, so a song's analysis runs one STFT for all.
+    """
     import librosa
 
-    return librosa.onset.onset_strength(y=y, sr=sr, hop_length=hop_length).astype(np.float64)
+    return np.abs(librosa.stft(y, n_fft=N_FFT, hop_length=hop_length)) ** 2
 
 
-def low_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> np.ndarray:
+def _mel_onsets(y: np.ndarray, sr: int, hop_length: int, power: np.ndarray | None, *,
+                n_mels: int = 128, fmin: float = 0.0, fmax: float | None = None) -> np.ndarray:
+    """librosa's onset strength (positive log-mel flux, mean over bands) of one band, shape (T,)."""
+    import librosa
+
+    if power is None:
+        power = power_spectrogram(y, hop_length=hop_length)
+    mel = librosa.feature.melspectrogram(S=power, sr=sr, n_mels=n_mels, fmin=fmin,
+                                         fmax=None if fmax is None else min(fmax, sr / 2))
+    return librosa.onset.onset_strength(S=librosa.power_to_db(mel), sr=sr, n_fft=N_FFT,
+                                        hop_length=hop_length).astype(np.float64)
+
+
+def onset_envelope(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
+                   power: np.ndarray | None = None) -> np.ndarray:
+    """Onset strength: mean positive log-mel flux, shape (T,), frame t at t*hop_length/sr s.
+
+    ``power``: the song's `power_spectrogram`, when the caller has it already.
+    """
+    return _mel_onsets(y, sr, hop_length, power)
+
+
+def low_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
+                    power: np.ndarray | None = None) -> np.ndarray:
     """Onset strength below 300 Hz (kick drum, bass notes), shape (T,).
 
     From a short-time spectrum (93 ms window), not the CQT: the CQT's low bins integrate half a
     second, which smears a kick over the neighbouring beats and shifts the bar phase.
     """
-    import librosa
-
-    return librosa.onset.onset_strength(y=y, sr=sr, hop_length=hop_length, n_mels=16, fmax=300.0).astype(np.float64)
+    return _mel_onsets(y, sr, hop_length, power, n_mels=16, fmax=300.0)
 
 
-def drum_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH) -> tuple[np.ndarray, np.ndarray]:
-    """Onset strength of the kick band and of the snare band, each shape (T,), from one STFT."""
-    import librosa
-
-    power = np.abs(librosa.stft(y, n_fft=2048, hop_length=hop_length)) ** 2
-    bands = []
-    for (fmin, fmax), n_mels in ((KICK_BAND_HZ, 8), (SNARE_BAND_HZ, 24)):
-        mel = librosa.feature.melspectrogram(S=power, sr=sr, n_mels=n_mels, fmin=fmin, fmax=min(fmax, sr / 2))
-        bands.append(librosa.onset.onset_strength(S=librosa.power_to_db(mel), sr=sr).astype(np.float64))
-    return bands[0], bands[1]
+def drum_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
+                     power: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Onset strength of the kick band and of the snare band, each shape (T,)."""
+    if power is None:
+        power = power_spectrogram(y, hop_length=hop_length)
+    (kick_low, kick_high), (snare_low, snare_high) = KICK_BAND_HZ, SNARE_BAND_HZ
+    return (_mel_onsets(y, sr, hop_length, power, n_mels=8, fmin=kick_low, fmax=kick_high),
+            _mel_onsets(y, sr, hop_length, power, n_mels=24, fmin=snare_low, fmax=snare_high))
 
 
 def backbeat_alternation(beat_frames: np.ndarray, kick: np.ndarray, snare: np.ndarray) -> float:

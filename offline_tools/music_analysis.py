@@ -212,10 +212,13 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     clock.done("decode")
 
     hop = beat_tracking.HOP_LENGTH
-    envelope = beat_tracking.onset_envelope(y, sr, hop_length=hop)
+    power = beat_tracking.power_spectrogram(y, hop_length=hop)  # one STFT for every onset band
+    envelope = beat_tracking.onset_envelope(y, sr, hop_length=hop, power=power)
+    drum_bands = beat_tracking.drum_band_onsets(y, sr, hop_length=hop, power=power)
+    bass = beat_tracking.low_band_onsets(y, sr, hop_length=hop, power=power)
+    del power  # ~50 MB for a five-minute song; the CQT comes next
     clock.done("onsets")
 
-    drum_bands = beat_tracking.drum_band_onsets(y, sr, hop_length=hop)
     tempo, beat_frames = beat_tracking.track_beats(envelope, sr, hop_length=hop, drum_bands=drum_bands)
     clock.done("beats")
 
@@ -223,7 +226,6 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     clock.done("cqt")
 
     beat_frames, n_frames = _usable_beats(path, beat_frames, tempo, min(len(envelope), cqt_db.shape[1]))
-    bass = beat_tracking.low_band_onsets(y, sr, hop_length=hop)
     rms = librosa.feature.rms(y=y, hop_length=hop)[0]
     meter, beat_in_bar = beat_tracking.estimate_bars(beat_frames, bass, chroma, librosa.amplitude_to_db(rms))
     beats = beat_frames * hop / sr
