@@ -16,10 +16,12 @@ takes to load it. ``make setup`` runs this module once so a new box starts with 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -48,29 +50,38 @@ def compile_kernels() -> None:
         return
     _state["busy"] = True
     try:
-        path = lock_path()
-        try:
-            lock = open(path, "a")
-        except OSError as error:
-            # No lock to be had: compile unguarded rather than refuse to analyse the song.
-            print(f"cannot open the numba compile lock {path} ({error.strerror}); compiling without it",
-                  file=sys.stderr, flush=True)
+        with _compile_lock():
             _analyse_drum_loop()
-        else:
-            with lock:
-                try:
-                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    print(f"waiting for another dancebox process to finish compiling librosa's numba kernels "
-                          f"(lock {path})", file=sys.stderr, flush=True)
-                    fcntl.flock(lock, fcntl.LOCK_EX)
-                try:
-                    _analyse_drum_loop()
-                finally:
-                    fcntl.flock(lock, fcntl.LOCK_UN)
         _state["ready"] = True
     finally:
         _state["busy"] = False
+
+
+@contextlib.contextmanager
+def _compile_lock() -> Iterator[None]:
+    """Hold the exclusive compile lock, saying so when another process has it first.
+
+    Without a lock file to be had it compiles unguarded rather than refuse to analyse the song.
+    """
+    path = lock_path()
+    try:
+        lock = open(path, "a")
+    except OSError as error:
+        print(f"cannot open the numba compile lock {path} ({error.strerror}); compiling without it",
+              file=sys.stderr, flush=True)
+        yield
+        return
+    with lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another dancebox process to finish compiling librosa's numba kernels "
+                  f"(lock {path})", file=sys.stderr, flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _analyse_drum_loop() -> None:
