@@ -62,16 +62,13 @@ class Number(Value):
         self.kind = "an integer" if integer else "a number"
 
     def parse(self, raw: Any) -> int | float:
-        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
-            raise ValueError(f"expected {self.describe()}, got {raw!r}")
+        raw = _finite_number(raw, self.describe())
         if self.integer and not isinstance(raw, int):
             if not float(raw).is_integer():
                 raise ValueError(f"expected {self.describe()}, got {raw!r}")
             raw = int(raw)
         if not self.integer:
             raw = float(raw)
-            if not math.isfinite(raw):
-                raise ValueError(f"expected a finite number, got {raw!r}")
         if self.minimum is not None and raw < self.minimum:
             raise ValueError(f"{raw!r} is below the minimum {self.minimum}")
         if self.maximum is not None and raw > self.maximum:
@@ -82,6 +79,29 @@ class Number(Value):
         lo = "" if self.minimum is None else str(self.minimum)
         hi = "" if self.maximum is None else str(self.maximum)
         return self.kind + (f" in [{lo}, {hi}]" if lo or hi else "")
+
+
+MAX_DIGITS = 30  # no setting needs a longer number; a 400-digit one would overflow a float
+
+
+def _finite_number(raw: Any, expected: str) -> int | float:
+    """`raw` if it is a finite int or float a float can hold; ValueError(why) otherwise."""
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+        raise ValueError(f"expected {expected}, got {_short(raw)}")
+    if isinstance(raw, int) and abs(raw) >= 10 ** MAX_DIGITS:
+        raise ValueError(f"expected {expected}, got a {len(str(abs(raw)))}-digit number")
+    if isinstance(raw, float) and not math.isfinite(raw):
+        raise ValueError(f"expected a finite number, got {raw!r}")
+    return raw
+
+
+def _short(raw: Any) -> str:
+    """repr of an untrusted value, cut short (a config line may hold anything)."""
+    try:
+        text = repr(raw)
+    except (ValueError, RecursionError):  # a huge int or deep nesting: repr itself fails
+        text = f"a {type(raw).__name__}"
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def Integer(minimum: int | None = None, maximum: int | None = None) -> Number:
@@ -102,7 +122,7 @@ class String(Value):
 
     def parse(self, raw: Any) -> str:
         if not isinstance(raw, str):
-            raise ValueError(f"expected {self.describe()}, got {raw!r}")
+            raise ValueError(f"expected {self.describe()}, got {_short(raw)}")
         if self.choices is not None and raw not in self.choices:
             near = difflib.get_close_matches(raw, self.choices, n=1)
             hint = f" (did you mean {near[0]!r}?)" if near else ""
@@ -122,6 +142,10 @@ class Path(String):
 
     def parse(self, raw: Any) -> str:
         text = super().parse(raw)
+        if "\0" in text:  # the OS refuses such a path later, with a ValueError nobody expects
+            raise ValueError(f"a path cannot contain a NUL character, got {_short(text)}")
+        if len(text) > 4096:
+            raise ValueError(f"a path of {len(text)} characters is longer than the system allows (4096)")
         return os.path.expanduser(text) if text else text
 
 
@@ -153,8 +177,12 @@ class EngineValue(Value):
         self.kind = f"engine setting {name}"
 
     def parse(self, raw: Any) -> Any:
+        if isinstance(raw, (int, float)) and not isinstance(raw, bool):
+            _finite_number(raw, "a number")  # inf or a 400-digit int never reach the engine's int()
         try:
             EngineSettings().updated(**{self.name: raw})
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ValueError(f"{type(exc).__name__}: {exc}") from None
         except ConfigError as exc:
             # Only this key's own bounds; clashes with other keys are checked once all are read.
             mine = [p.removeprefix(f"{self.name}: ") for p in exc.problems if p.startswith(f"{self.name}: ")]
@@ -269,7 +297,7 @@ class Config:
             try:
                 section, name = _split_key(key)
                 values[section][name] = SCHEMA[section][name].value.parse(raw)
-            except (KeyError, ValueError) as exc:
+            except (KeyError, ValueError, TypeError, OverflowError, RecursionError) as exc:
                 problems.append(f"{key}: {exc.args[0] if exc.args else exc}")
         problems += _cross_check(values)
         if problems:
@@ -307,6 +335,8 @@ def _cross_check(values: dict[str, dict[str, Any]]) -> list[str]:
         EngineSettings.from_mapping(engine)
     except ConfigError as exc:
         return [f"engine: {p}" for p in exc.problems]
+    except (TypeError, ValueError, OverflowError) as exc:  # values each passed alone: say what broke
+        return [f"engine: {type(exc).__name__}: {exc}"]
     return []
 
 
@@ -367,6 +397,10 @@ def parse_config(text: str, path: str | None = None) -> Config:
         document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", path) from None
+    except RecursionError:
+        raise ConfigError("not a config: arrays or tables nested too deeply for TOML to read", path) from None
+    except ValueError as exc:  # e.g. an integer of thousands of digits (Python's int limit)
+        raise ConfigError(f"not a config: {str(exc)[:160]}", path) from None
     lines = locate_keys(text)
     config = defaults()
     config.path = path
@@ -393,8 +427,8 @@ def parse_config(text: str, path: str | None = None) -> Config:
             try:
                 config.values[section][name] = SCHEMA[section][name].value.parse(raw)
                 config.given.add(key)
-            except ValueError as exc:
-                problem(key, str(exc))
+            except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+                problem(key, str(exc) or type(exc).__name__)
     for message in _cross_check(config.values):
         first = message.removeprefix("engine: ").split(" ", 1)[0]
         problem(f"engine.{first}" if first in SCHEMA["engine"] else "engine", message.removeprefix("engine: "))
@@ -436,5 +470,5 @@ def parse_setting(key: str, text: str) -> Any:
     else the text itself as a string (``hid://057e:0306`` needs no quotes)."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (tomllib.TOMLDecodeError, RecursionError, ValueError):
         return text

@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import mmap
 import os
 import struct
@@ -288,12 +289,17 @@ class SongDatabase:
 
 
 def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDatabase:
-    """Open a ``.dbx`` read-only and memory-mapped; see :meth:`SongDatabase.load`."""
+    """Open a ``.dbx`` read-only and memory-mapped; see :meth:`SongDatabase.load`.
+
+    Nothing from the file is used before it is checked: the header against the schema (format,
+    types, an allow-list of dtypes, shapes, offsets inside the file), then the checksum, then the
+    writer's consistency check on the contents. Anything wrong is a DatabaseError naming what.
+    """
     path = str(path)
     try:
         handle = open(path, "rb")
-    except OSError as exc:
-        raise DatabaseError(f"{path}: cannot open the song database: {exc.strerror or exc}") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+        raise DatabaseError(f"{path}: cannot open the song database: {getattr(exc, 'strerror', None) or exc}") from None
     with handle:
         size = os.fstat(handle.fileno()).st_size
         if size < _PREAMBLE.size + _TRAILER_SIZE:
@@ -311,16 +317,14 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
     if body_end > size - _TRAILER_SIZE:
         raise DatabaseError(f"{path}: truncated: the header alone needs {body_end} bytes, the file has {size}")
     try:
-        header = json.loads(bytes(view[_PREAMBLE.size:body_end]))
+        header = _parse_header(bytes(view[_PREAMBLE.size:body_end]), path)
         arrays_end = _expected_size(header, body_end, path)
-    except (ValueError, DatabaseError) as exc:
+    except DatabaseError:
         # A damaged header is most often a damaged file: say so plainly when the checksum agrees.
         if verify and not _trailer_matches(view, size):
             raise DatabaseError(f"{path}: checksum mismatch: the file was altered or damaged; "
                                 "rebuild or deploy it again") from None
-        if isinstance(exc, DatabaseError):
-            raise
-        raise DatabaseError(f"{path}: the header is not valid JSON ({exc}): the file is damaged") from None
+        raise
     if size != arrays_end + _TRAILER_SIZE:
         kind = "truncated" if size < arrays_end + _TRAILER_SIZE else "longer than its header says"
         raise DatabaseError(f"{path}: {kind}: expected {arrays_end + _TRAILER_SIZE} bytes, found {size} "
@@ -336,11 +340,115 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
                                 f"{actual.hex()[:12]}...): the file was altered or damaged; rebuild or deploy it again")
     arrays = {}
     for name, entry in header["arrays"].items():
-        dtype = np.dtype(entry["dtype"])
         shape = tuple(entry["shape"])
-        count = int(np.prod(shape)) if shape else 1
-        arrays[name] = np.frombuffer(view, dtype=dtype, count=count, offset=body_end + entry["offset"]).reshape(shape)
+        count = math.prod(shape)
+        arrays[name] = np.frombuffer(view, dtype=np.dtype(entry["dtype"]), count=count,
+                                     offset=body_end + entry["offset"]).reshape(shape)
+    _check_loaded(arrays, header, path)
     return SongDatabase(path=path, header=header, arrays=arrays, sha256=stored.hex())
+
+
+# dtypes a database may declare: plain little-endian numbers only (np.dtype() of an arbitrary
+# string can mean objects, structs or raise SyntaxError).
+ALLOWED_DTYPES = frozenset({"|i1", "|u1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f4", "<f8"})
+_MAX_DIM = 1 << 40
+
+
+def _parse_header(raw: bytes, path: str) -> dict:
+    """The header JSON, checked for the keys and types the loader and the engine rely on."""
+    try:
+        header = json.loads(raw, parse_constant=_refuse_constant)
+    except (ValueError, RecursionError) as exc:
+        raise DatabaseError(f"{path}: the header is not valid JSON ({str(exc)[:120]}): the file is damaged") from None
+    if not isinstance(header, dict):
+        raise DatabaseError(f"{path}: the header is a JSON {type(header).__name__}, expected an object")
+    problems = []
+    for key, kind in (("song", dict), ("skeleton", dict), ("clips", list), ("arrays", dict)):
+        if not isinstance(header.get(key), kind):
+            problems.append(f"header {key} is {type(header.get(key)).__name__}, expected {kind.__name__}")
+    fps = header.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 10_000:
+        problems.append(f"header fps is {str(fps)[:40]!r}, expected a positive frame rate")
+    if isinstance(header.get("skeleton"), dict):
+        names = header["skeleton"].get("joint_names")
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            problems.append("header skeleton.joint_names is not a list of names")
+        orders = header["skeleton"].get("rotation_orders")
+        if orders is not None and not (isinstance(orders, list) and all(
+                isinstance(o, str) and sorted(o) == ["X", "Y", "Z"] for o in orders)):
+            problems.append("header skeleton.rotation_orders is not a list of axis orders such as 'ZXY'")
+    if isinstance(header.get("song"), dict):
+        duration = header["song"].get("duration")
+        if duration is not None and (isinstance(duration, bool) or not isinstance(duration, (int, float))
+                                     or not 0 <= duration < 1e6):
+            problems.append(f"header song.duration is {str(duration)[:40]!r}, expected seconds")
+    if problems:
+        raise DatabaseError(f"{path}: damaged header: " + "; ".join(problems))
+    return header
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a value a database header may hold")
+
+
+def _check_loaded(arrays: dict[str, np.ndarray], header: dict, path: str) -> None:
+    """The writer's consistency check and the invariants the engine indexes by, on loaded contents."""
+    try:
+        _check_consistency(arrays, header, path)
+        problems = _content_problems(arrays, header)
+    except DatabaseError as exc:
+        raise DatabaseError(str(exc).replace(f"cannot write {path}: ", f"{path}: inconsistent contents: ", 1)) from None
+    except Exception as exc:  # the check itself tripped over the contents: that is the finding
+        raise DatabaseError(f"{path}: inconsistent contents ({type(exc).__name__}: {exc})") from None
+    if problems:
+        raise DatabaseError(f"{path}: inconsistent contents: " + "; ".join(problems)
+                            + " (a builder bug or a version skew: rebuild the database)")
+
+
+def _content_problems(a: dict[str, np.ndarray], header: dict) -> list[str]:
+    """Cross-array invariants beyond the writer's: indices in range, offsets ascending, numbers finite."""
+    problems = []
+    joints = len(a["parents"])
+    parents = a["parents"].astype(np.int64)
+    if joints == 0 or parents[0] != -1 or np.any(parents[1:] < 0) or np.any(parents[1:] >= np.arange(1, joints)):
+        problems.append("parents is not a tree listed root first (each parent before its child)")
+    if a["offsets"].shape != (joints, 3):
+        problems.append(f"offsets shape {a['offsets'].shape} does not fit {joints} joints")
+    if len(a["end_site_parents"]) != len(a["end_site_offsets"]) or a["end_site_offsets"].shape[1:] != (3,):
+        problems.append("end_site arrays do not match")
+    elif len(a["end_site_parents"]) and (a["end_site_parents"].min() < 0 or a["end_site_parents"].max() >= joints):
+        problems.append("an End Site hangs from no joint")
+    pool = len(a["pool_rotations"])
+    if len(a["pool_keyframes"]) and (a["pool_keyframes"].min() < 0 or a["pool_keyframes"].max() >= pool):
+        problems.append("a keyframe is outside the frame pool")
+    if a["segments"].shape[1:] != (2,):
+        problems.append(f"segments shape {a['segments'].shape}, expected (S, 2)")
+    if len(a["beats"]) != len(a["beat_in_bar"]):
+        problems.append("beats and beat_in_bar differ in length")
+    if len(a["segment_energy"]) != len(a["segments"]):
+        problems.append("segment_energy and segments differ in length")
+    for name in ("segment_cand_offsets", "trans_offsets"):
+        offsets = a[name]
+        if len(offsets) and (offsets[0] != 0 or np.any(np.diff(offsets) < 0)):
+            problems.append(f"{name} does not start at 0 and ascend")
+    candidates = len(a["cand_clip"])
+    for name in ("cand_start", "cand_frames", "cand_scale", "cand_score", "cand_intensity"):
+        if len(a[name]) != candidates:
+            problems.append(f"{name} has {len(a[name])} entries for {candidates} candidates")
+    if candidates and (a["cand_clip"].min() < 0 or a["cand_clip"].max() >= len(header["clips"])):
+        problems.append("a candidate names no clip of the header")
+    if candidates and a["cand_frames"].min() < 1:
+        problems.append("a candidate spans no frame")
+    transitions = len(a["trans_target"])
+    if len(a["trans_cost"]) != transitions or len(a["trans_fallback"]) != transitions:
+        problems.append("transition arrays differ in length")
+    for name in ("pool_rotations", "pool_root", "pool_weight_effort", "offsets", "beats", "segments",
+                 "cand_scale", "cand_score", "cand_intensity", "trans_cost", "segment_energy"):
+        if a[name].size and not np.isfinite(a[name]).all():
+            problems.append(f"{name} holds NaN or infinity")
+    if candidates and len(a["cand_scale"]) == candidates and not (a["cand_scale"] > 0).all():
+        problems.append("a candidate's time scale is not positive")
+    return problems
 
 
 def _trailer_matches(view: mmap.mmap, size: int) -> bool:
@@ -351,26 +459,43 @@ def _trailer_matches(view: mmap.mmap, size: int) -> bool:
 
 
 def _expected_size(header: dict, body_end: int, path: str) -> int:
+    """Where the arrays end, once every table entry is checked against the schema."""
     if header.get("format") != FORMAT_NAME:
-        raise DatabaseError(f"{path}: header format is {header.get('format')!r}, expected {FORMAT_NAME!r}")
-    table = header.get("arrays")
-    if not isinstance(table, dict):
-        raise DatabaseError(f"{path}: the header has no array table: the file is damaged")
+        raise DatabaseError(f"{path}: header format is {str(header.get('format'))[:40]!r}, expected {FORMAT_NAME!r}")
+    table = header["arrays"]
     missing = [name for name in SCHEMA if name not in table]
     if missing:
         raise DatabaseError(f"{path}: arrays missing from the database: {', '.join(missing)}")
-    end = body_end
+    spans = []
     for name, entry in table.items():
-        try:
-            dtype = np.dtype(entry["dtype"])
-            nbytes = int(np.prod(entry["shape"])) * dtype.itemsize if entry["shape"] else dtype.itemsize
-            stop = body_end + int(entry["offset"]) + nbytes
-        except (KeyError, TypeError, ValueError):
-            raise DatabaseError(f"{path}: array {name!r} has a damaged table entry") from None
-        if name in SCHEMA and dtype.str != np.dtype(SCHEMA[name][0]).str:
-            raise DatabaseError(f"{path}: array {name!r} is {dtype.str}, expected {SCHEMA[name][0]}")
-        end = max(end, stop + _pad(stop - body_end))
-    return end
+        nbytes, offset = _check_entry(name, entry, path)
+        spans.append((offset, offset + nbytes, name))
+    spans.sort()
+    for (_, stop, first), (start, _, second) in zip(spans, spans[1:]):
+        if start < stop:
+            raise DatabaseError(f"{path}: arrays {first!r} and {second!r} overlap: the table is damaged")
+    end = max((stop + _pad(stop) for _, stop, _ in spans), default=0)
+    return body_end + end
+
+
+def _check_entry(name: str, entry, path: str) -> tuple[int, int]:
+    """(bytes, offset) of one array table entry, or a DatabaseError naming what is wrong with it."""
+    where = f"{path}: array {str(name)[:40]!r}"
+    if not isinstance(entry, dict):
+        raise DatabaseError(f"{where} has a damaged table entry (not an object)")
+    dtype, shape, offset = entry.get("dtype"), entry.get("shape"), entry.get("offset")
+    if dtype not in ALLOWED_DTYPES:
+        raise DatabaseError(f"{where} has dtype {str(dtype)[:20]!r}, expected one of {', '.join(sorted(ALLOWED_DTYPES))}")
+    if name in SCHEMA and dtype != np.dtype(SCHEMA[name][0]).str:
+        raise DatabaseError(f"{where} is {dtype}, expected {SCHEMA[name][0]}")
+    if not isinstance(shape, list) or len(shape) > 4 or not all(
+            isinstance(n, int) and not isinstance(n, bool) and 0 <= n < _MAX_DIM for n in shape):
+        raise DatabaseError(f"{where} has shape {str(shape)[:40]}, expected a list of sizes")
+    if name in SCHEMA and len(shape) != SCHEMA[name][1]:
+        raise DatabaseError(f"{where} has {len(shape)} dimensions, expected {SCHEMA[name][1]}")
+    if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0 or offset % ALIGN:
+        raise DatabaseError(f"{where} has offset {str(offset)[:30]}, expected a multiple of {ALIGN} from 0")
+    return math.prod(shape) * np.dtype(dtype).itemsize, offset
 
 
 def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

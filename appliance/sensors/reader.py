@@ -30,14 +30,15 @@ class SensorReader(threading.Thread):
     out_queue : queue.Queue
         Receives Sample, ButtonEvent and SensorState items.
     backoff : (float, float)
-        First and longest delay in seconds between reconnection attempts.
+        First and longest delay in seconds between reconnection attempts; the longest is short
+        so that a remote switched back on dances again within 2 s (an open attempt is cheap).
     read_timeout : float
         Longest wait inside one read, so `stop()` is honoured promptly.
     """
 
     STATES = ("idle", "connecting", "connected", "waiting", "finished", "stopped", "failed")
 
-    def __init__(self, url, out_queue: queue.Queue, *, backoff: tuple[float, float] = (0.5, 8.0),
+    def __init__(self, url, out_queue: queue.Queue, *, backoff: tuple[float, float] = (0.25, 1.5),
                  read_timeout: float = 0.1):
         super().__init__(name="sensor-reader", daemon=True)
         self.source: SensorSource = open_source(url) if isinstance(url, str) else url
@@ -71,25 +72,36 @@ class SensorReader(threading.Thread):
                 self._set_state("connecting", self.source.describe())
                 try:
                     self.source.open()
+                    delay = self.backoff[0]
+                    self._set_state("connected", self.source.describe())
+                    if not self._pump():
+                        break
+                    self.reconnects += 1
+                    continue
                 except SensorError as exc:
                     self._set_state("waiting", str(exc).splitlines()[0])
-                    if self._stop_event.wait(delay):
-                        break
-                    delay = min(delay * 2, self.backoff[1])
-                    continue
-                delay = self.backoff[0]
-                self._set_state("connected", self.source.describe())
-                if not self._pump():
+                except Exception as exc:  # a driver bug on odd bytes: say so, close, try again
+                    self._report_bug(exc)
+                    self._reset_source()
+                if self._stop_event.wait(delay):
                     break
-                self.reconnects += 1
-        except Exception as exc:  # a bug, not a device fault: say so instead of dying silently
-            log.exception("sensor reader crashed")
-            self._set_state("failed", f"{type(exc).__name__}: {exc}")
-            return
+                delay = min(delay * 2, self.backoff[1])
         finally:
             self.source.shutdown()
         if self.state != "finished":
             self._set_state("stopped")
+
+    def _report_bug(self, exc: Exception) -> None:
+        detail = f"{type(exc).__name__}: {exc}"[:200]
+        if detail != self.detail:  # once per distinct fault, not once per retry
+            log.exception("sensor %s failed; retrying", self.source.describe())
+        self._set_state("waiting", detail)
+
+    def _reset_source(self) -> None:
+        try:
+            self.source.close()
+        except Exception:  # closing a half-open source may fail too; the next open starts afresh
+            log.debug("closing %s after a fault failed", self.source.describe(), exc_info=True)
 
     def _pump(self) -> bool:
         """Read until the device goes away (True: reconnect) or we stop/finish (False)."""

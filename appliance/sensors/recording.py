@@ -7,7 +7,9 @@ written by hand or by any tool; nothing in it is executed when it is loaded.
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 from datetime import datetime, timezone
 from typing import IO, Iterable, NamedTuple
 
@@ -18,6 +20,8 @@ VERSION = 1
 TRANSPORTS = ("hid", "serial")
 DIRECTIONS = ("in", "out")  # in: device -> host; out: host -> device
 EVENTS = ("gone", "back")  # the device went away (read failed) / could be opened again
+MAX_T = 1e7  # seconds: a take longer than about four months is a damaged time stamp
+MAX_LINE_CHARS = 1 << 20  # a take line longer than this is not a report (one HID report is 22 bytes)
 
 
 class Record(NamedTuple):
@@ -60,13 +64,51 @@ def _check_header(header, where: str) -> dict:
     if header.get("transport") not in TRANSPORTS:
         raise SensorError(f"{where}: transport must be one of {TRANSPORTS}, "
                           f"got {header.get('transport')!r}")
+    for key, check in _HEADER_FIELDS.items():
+        if key in header and header[key] is not None:
+            why = check(header[key])
+            if why:
+                raise SensorError(f"{where}: header {key} {why}, got {str(header[key])[:40]!r}")
     return header
 
 
+def _hex_id(value) -> str | None:
+    if isinstance(value, str) and re.fullmatch(r"[0-9a-fA-F]{1,4}", value):
+        return None
+    return "must be 1 to 4 hex digits (a USB id such as \"057e\")"
+
+
+def _whole(low: int, high: int):
+    def check(value) -> str | None:
+        if isinstance(value, int) and not isinstance(value, bool) and low <= value <= high:
+            return None
+        return f"must be a whole number in [{low}, {high}]"
+    return check
+
+
+def _positive(value) -> str | None:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
+            and 0 < value < 1e9:
+        return None
+    return "must be a positive finite number"
+
+
+def _text(value) -> str | None:
+    return None if isinstance(value, str) and len(value) < 256 else "must be a short string"
+
+
+# Header fields the replay feeds to the drivers: checked here, so a typo is a clear error naming
+# the take rather than a ValueError deep inside a source.
+_HEADER_FIELDS = {"vendor_id": _hex_id, "product_id": _hex_id, "baud": _whole(50, 4_000_000),
+                  "counts_per_g": _positive, "axes": _text, "protocol": _text, "units": _text}
+
+
 def _parse_record(obj, where: str, line: int) -> Record:
-    if not isinstance(obj, dict) or not isinstance(obj.get("t"), (int, float)):
+    if not isinstance(obj, dict) or isinstance(obj.get("t"), bool) or not isinstance(obj.get("t"), (int, float)):
         raise SensorError(f"{where}: expected an object with a numeric \"t\", got {str(obj)[:80]!r}")
     t = float(obj["t"])
+    if not 0.0 <= t <= MAX_T:
+        raise SensorError(f"{where}: \"t\" must be seconds in [0, {MAX_T:g}], got {obj['t']!r}")
     if "event" in obj:
         if obj["event"] not in EVENTS:
             raise SensorError(f"{where}: event must be one of {EVENTS}, got {obj['event']!r}")
@@ -79,7 +121,45 @@ def _parse_record(obj, where: str, line: int) -> Record:
     except (KeyError, TypeError, ValueError):
         raise SensorError(f"{where}: expected \"hex\" with an even number of hex digits, "
                           f"got {str(obj.get('hex'))[:40]!r}") from None
+    if not data:
+        raise SensorError(f"{where}: \"hex\" is empty: a report has at least one byte")
     return Record(t, direction, data, None, line)
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a number a take may hold")
+
+
+def _loads(text: str):
+    """json.loads for one untrusted line: bounded length and nesting, no NaN or Infinity."""
+    if len(text) > MAX_LINE_CHARS:
+        raise ValueError(f"line of {len(text)} characters, longer than {MAX_LINE_CHARS}")
+    depth = max(text.count("["), text.count("{"))
+    if depth > 64 and _nesting(text) > 64:
+        raise ValueError("nested more than 64 levels deep")
+    return json.loads(text, parse_constant=_refuse_constant)
+
+
+def _nesting(text: str) -> int:
+    """Deepest bracket nesting outside strings (cheap, to refuse before the recursive parser)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
 
 
 def read_take(path: str | os.PathLike) -> Take:
@@ -100,11 +180,13 @@ def read_take(path: str | os.PathLike) -> Take:
             continue
         where = f"{path}:{number}"
         try:
-            obj = json.loads(text)
+            obj = _loads(text)
         except json.JSONDecodeError as exc:
             if number == len(lines):  # a recorder killed mid-line: keep what came before
                 break
             raise SensorError(f"{where}: not JSON ({exc.msg})") from None
+        except (ValueError, RecursionError) as exc:
+            raise SensorError(f"{where}: not a take line ({str(exc)[:120]})") from None
         if header is None:
             header = _check_header(obj, where)
             continue
