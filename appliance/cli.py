@@ -7,6 +7,7 @@ happen inside the handlers so that ``dancebox --help`` and the daemon start fast
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
 import json
 import sys
@@ -60,8 +61,27 @@ def register_modules(subparsers: argparse._SubParsersAction, module_names: tuple
         module.register(subparsers)
 
 
+def flags_anywhere(parser: argparse.ArgumentParser) -> None:
+    """Let each option of a command also be given after its subcommand (``ctl status --json``),
+    as systemctl and git allow: the option is copied into every subcommand, where it is only
+    set when given, so the one given before the subcommand still counts."""
+    for action in parser._actions:
+        if not isinstance(action, argparse._SubParsersAction):
+            continue
+        for child in dict.fromkeys(action.choices.values()):
+            have = {flag for a in child._actions for flag in a.option_strings}
+            for option in parser._actions:
+                if option.option_strings and not have & set(option.option_strings) \
+                        and not isinstance(option, argparse._HelpAction):
+                    twin = copy.copy(option)
+                    twin.default, twin.required = argparse.SUPPRESS, False
+                    child._add_action(twin)
+            flags_anywhere(child)
+
+
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse, run the chosen handler, and turn a DanceboxError into one clear line (exit 2)."""
+    flags_anywhere(parser)
     args = parser.parse_args(argv)
     try:
         return int(args.handler(args) or 0)

@@ -20,6 +20,7 @@ by the daemon's main loop (which owns all state); the server thread only hands i
 from __future__ import annotations
 
 import argparse
+import errno
 import grp
 import json
 import logging
@@ -29,6 +30,7 @@ import socket
 import stat
 import sys
 import threading
+import time
 from typing import Any, Callable
 
 from .errors import DanceboxError
@@ -37,7 +39,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SOCKET = "/run/dancebox/control.sock"
 COMMANDS = ("status", "set", "load", "reload", "calibrate")
-MAX_LINE = 64 * 1024
+MAX_LINE = 64 * 1024    # longest request; a client never makes the daemon buffer more
+BACKLOG = 128           # connections the kernel queues while the clients before them are served
+MAX_CLIENTS = 32        # client threads at once; the rest wait in the backlog, not in memory
 
 
 class ControlError(DanceboxError):
@@ -89,6 +93,7 @@ class ControlServer:
         self.reply_timeout = reply_timeout
         self.requests: queue.Queue[Request] = queue.Queue()
         self._stop = threading.Event()
+        self._slots = threading.BoundedSemaphore(MAX_CLIENTS)
         self._socket = self._bind(path, group)
         self._thread = threading.Thread(target=self._serve, name="control", daemon=True)
 
@@ -112,7 +117,7 @@ class ControlServer:
             os.umask(old)
         os.chmod(path, 0o660)
         _give_to_group(path, group)
-        sock.listen(8)
+        sock.listen(BACKLOG)
         sock.settimeout(0.25)
         return sock
 
@@ -147,29 +152,37 @@ class ControlServer:
     # ------------------------------------------------------------------ serving
     def _serve(self) -> None:
         while not self._stop.is_set():
+            if not self._slots.acquire(timeout=0.25):
+                continue  # every slot busy: new clients wait in the kernel's backlog
             try:
                 conn, _ = self._socket.accept()
-            except TimeoutError:
-                continue
-            except OSError:
+            except (TimeoutError, OSError):
+                self._slots.release()
                 if self._stop.is_set():
                     return
                 continue
-            # One thread per client so a slow client never blocks another (clients are few).
+            # One thread per client so a slow client never blocks another (bounded by the slots).
             threading.Thread(target=self._client, args=(conn,), name="control-client", daemon=True).start()
 
     def _client(self, conn: socket.socket) -> None:
-        with conn:
-            conn.settimeout(30.0)
-            reader = conn.makefile("rb")
-            try:
-                for line in reader:
+        try:
+            with conn:
+                conn.settimeout(30.0)
+                buffer = bytearray()
+                while True:
+                    line = _next_line(conn, buffer)
+                    if line is None:
+                        return  # the client went away
                     if len(line) > MAX_LINE:
                         self._send(conn, {"ok": False, "error": f"request longer than {MAX_LINE} bytes"})
                         return
                     self._send(conn, self.handle_line(line))
-            except (OSError, ValueError):
-                return  # the client went away
+        except (OSError, ValueError):
+            return  # the client went away mid-reply
+        except Exception:  # a reply that cannot be made must not end the server
+            log.exception("control client failed")
+        finally:
+            self._slots.release()
 
     @staticmethod
     def _send(conn: socket.socket, reply: dict) -> None:
@@ -189,6 +202,23 @@ class ControlServer:
         request = Request(message)
         self.requests.put(request)
         return request.wait(self.reply_timeout)
+
+
+def _next_line(conn: socket.socket, buffer: bytearray) -> bytes | None:
+    """The next request line, buffering at most MAX_LINE + 1 bytes (a longer one is returned cut,
+    so the caller refuses it); None at end of stream."""
+    while True:
+        end = buffer.find(b"\n")
+        if end >= 0:
+            line = bytes(buffer[:end + 1])
+            del buffer[:end + 1]
+            return line
+        if len(buffer) > MAX_LINE:
+            return bytes(buffer)
+        chunk = conn.recv(MAX_LINE + 1 - len(buffer))
+        if not chunk:
+            return bytes(buffer) if buffer.strip() else None
+        buffer.extend(chunk)
 
 
 def _jsonable(value: Any) -> Any:
@@ -238,19 +268,18 @@ def send_command(path: str, message: dict, timeout: float = 15.0) -> dict:
     ControlError
         No daemon at `path`, permission denied, or no reply in time.
     """
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-    sock.settimeout(timeout)
+    deadline = time.monotonic() + timeout
     try:
-        sock.connect(path)
+        sock = _connect(path, deadline)
     except FileNotFoundError:
-        sock.close()
         raise ControlError(f"no control socket at {path}: is the dancebox service running?") from None
     except PermissionError:
-        sock.close()
         raise ControlError(f"permission denied on {path}: are you in the dancebox group?") from None
+    except TimeoutError:
+        raise ControlError(f"{path}: the daemon took no connection within {timeout:g} s (busy?)") from None
     except OSError as exc:
-        sock.close()
         raise ControlError(f"cannot connect to {path}: {exc.strerror or exc}") from None
+    sock.settimeout(max(deadline - time.monotonic(), 0.1))
     with sock:
         try:
             sock.sendall(json.dumps(message).encode() + b"\n")
@@ -265,6 +294,25 @@ def send_command(path: str, message: dict, timeout: float = 15.0) -> dict:
         return json.loads(line)
     except ValueError:
         raise ControlError(f"{path}: the reply is not JSON: {line[:80]!r}") from None
+
+
+def _connect(path: str, deadline: float) -> socket.socket:
+    """A connected socket; a full backlog (EAGAIN) means a busy daemon, so wait and try again."""
+    pause = 0.005
+    while True:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        sock.settimeout(max(deadline - time.monotonic(), 0.05))
+        try:
+            sock.connect(path)
+            return sock
+        except OSError as exc:
+            sock.close()
+            if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK) and not isinstance(exc, TimeoutError):
+                raise
+            if time.monotonic() + pause > deadline:
+                raise TimeoutError from None
+        time.sleep(pause)
+        pause = min(pause * 2, 0.2)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -308,8 +308,8 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
         view = mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
     magic, version, header_len = _PREAMBLE.unpack_from(view, 0)
     if magic != MAGIC:
-        raise DatabaseError(f"{path}: not a dancebox song database (starts with {bytes(magic[:8])!r}, "
-                            f"expected {MAGIC!r})")
+        # The file's bytes are not quoted: over the control socket they could be anyone's secret.
+        raise DatabaseError(f"{path}: not a dancebox song database (it does not start with {MAGIC!r})")
     if version != FORMAT_VERSION:
         raise DatabaseError(f"{path}: database format version {version}; this dancebox reads version "
                             f"{FORMAT_VERSION}: rebuild it with the matching dancebox-build")
