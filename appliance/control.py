@@ -221,6 +221,60 @@ def _next_line(conn: socket.socket, buffer: bytearray) -> bytes | None:
         buffer.extend(chunk)
 
 
+# ---------------------------------------------------------------------------------- what a remote may name
+def remote_setting_problem(key: str, value: Any, state_dir: str) -> str | None:
+    """Why `key` = `value`, asked over the socket, is refused (None: it may go to the schema).
+
+    A client of the socket may steer the box but not use the service's rights elsewhere: every
+    path it names must lie in the service's state directory (devices under /dev for sensors),
+    and the socket's own settings are changed only in the config file.
+    """
+    from .config import SCHEMA, List, Path
+
+    section, _, name = str(key).partition(".")
+    if section == "control":
+        return (f"{key} cannot be changed over the control socket (it is the socket itself): "
+                "edit the config file and reload")
+    option = SCHEMA.get(section, {}).get(name)
+    if option is None:
+        return None  # the schema says what is wrong with the key
+    values = value if isinstance(value, list) else [value]
+    texts = [v for v in values if isinstance(v, str) and v]
+    if key == "sensor.url":
+        return next(filter(None, (_sensor_url_problem(key, url, state_dir) for url in texts)), None)
+    kind = option.value.item if isinstance(option.value, List) else option.value
+    if isinstance(kind, Path):
+        return next(filter(None, (_outside(key, path, state_dir) for path in texts)), None)
+    return None
+
+
+def _sensor_url_problem(key: str, url: str, state_dir: str) -> str | None:
+    from urllib.parse import urlsplit
+
+    from .sensors.sources import replay_path
+
+    url = url.strip()
+    if url.startswith("replay:"):
+        try:
+            path, _ = replay_path(url)
+        except DanceboxError as exc:
+            return str(exc)
+        return _outside(key, path, state_dir)
+    if url.startswith(("serial:", "hidraw:")):
+        return _outside(key, urlsplit(url).path, "/dev", what="device")
+    return None
+
+
+def _outside(key: str, path: str, folder: str, *, what: str = "path") -> str | None:
+    if "\0" in path:
+        return f"{key}: a {what} cannot contain a NUL character"
+    real, root = os.path.realpath(os.path.expanduser(path)), os.path.realpath(folder)
+    if real == root or real.startswith(root.rstrip("/") + "/"):
+        return None
+    return (f"{key}: {path} is outside {folder}, the only place a {what} given over the control "
+            f"socket may be (put the file there, or set it in the config file and reload)")
+
+
 def _jsonable(value: Any) -> Any:
     if hasattr(value, "tolist"):
         return value.tolist()

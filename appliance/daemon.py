@@ -1,19 +1,24 @@
 """``dancebox run``: the box's main loop, for weeks on end.
 
-One thread owns all state (Klipper's reactor, in small): each tick it drains the sensor readers'
-queues, answers control requests, asks the player where the music is, asks the engine for the pose
-at exactly that song time, draws it (the GL context lives on this thread), writes the optional
-outputs, pings the systemd watchdog and sleeps until the next tick. Because every frame asks the
-playback clock, the dance cannot drift from the music however late a frame is; a late frame is
-counted and logged, never silently skipped.
+One thread owns all state (Klipper's reactor, in small): each tick it drains the sensors, answers
+control requests, asks the song part for the pose at exactly the player's position, draws it (the
+GL context lives on this thread), writes the optional outputs, pings the systemd watchdog and
+sleeps until the next tick. Because every frame asks the playback clock, the dance cannot drift
+from the music however late a frame is; a late frame is counted and logged, never skipped silently.
 
-Nothing a user can get wrong stops the service: a bad config, a corrupt or missing database, a
-missing sound card leave the daemon up in a *halted* state that shows the message on the display,
-in ``STATUS=`` and in ``dancebox ctl status``, and it retries (on a changed file or after a while).
-A sensor that goes away is not a halt: the dance goes on at a neutral intensity until it returns.
+The work is done by parts (``appliance/parts/``), one per job, each built from its own config
+sections and answering ``status()`` with its own keys: :class:`Playlist` (the song), :class:`SensorHub`,
+:class:`Screen`, :class:`Outputs` and :class:`ControlPort`. The daemon keeps the loop, the halted state
+and the table from config section to part; it calls parts only through their guard, so an exception
+of any type inside one becomes that part's fault (in status and on the screen) and the loop goes on.
+
+Nothing a user can get wrong stops the service: a bad config, a corrupt or missing database or
+song file, a missing sound card leave the daemon up in a *halted* state that shows the message on
+the display, in ``STATUS=`` and in ``dancebox ctl status``, and it retries (on a changed file or after
+a while). A sensor that goes away is not a halt: the dance goes on at a neutral intensity.
 
 Signals: ``SIGHUP`` re-reads the config (a bad one is refused, the running one kept); ``SIGTERM``
-and ``SIGINT`` end the loop cleanly.
+and ``SIGINT`` end the loop cleanly. Nothing else ends it (and ``--duration``).
 """
 
 from __future__ import annotations
@@ -22,103 +27,34 @@ import argparse
 import collections
 import logging
 import os
-import queue
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 
 from . import config as config_mod
 from .config import Config, ConfigError
-from .errors import AudioError, DanceboxError, DatabaseError
 from .notify import Notifier, setup_logging
+from .parts import ControlPort, Outputs, Playlist, Screen, SensorHub, SensorLink, Session, open_session
+from .parts.base import describe
+from .parts.playlist import file_signature
+
+__all__ = ["Daemon", "FrameStats", "SensorLink", "Session", "open_session"]
 
 log = logging.getLogger("dancebox.daemon")
 
-DB_RETRY_S = 30.0       # a corrupt database is retried at once when its file changes, else this often
-AUDIO_RETRY_S = 5.0     # a missing sound card is looked for again this often
 STATUS_EVERY_S = 2.0
 BUDGET_LOG_EVERY_S = 10.0
-RESYNC_S = 0.5          # a sensor clock further than this from the song clock is re-anchored
+DEFAULT_STATE_DIR = "/var/lib/dancebox"
 
-
-# ---------------------------------------------------------------------------------- one song
-@dataclass
-class Session:
-    """A loaded song: its database, the engine dancing to it and the player that is its clock."""
-
-    db: Any
-    engine: Any
-    player: Any
-    database: str
-    song_file: str | None
-    name: str
-    figure_height: float
-    parents: np.ndarray
-    joint_names: list[str]
-
-    def close(self) -> None:
-        self.player.close()
-
-
-def open_session(cfg: Config, database: str, *, clock: Callable[[], float] | None = None) -> Session:
-    """Load `database`, check its song file, build the engine and the player.
-
-    Raises
-    ------
-    DatabaseError, AudioError, ConfigError
-        What is wrong, where, and what to do about it.
-    """
-    from .audio import find_song_file, open_player
-    from .database import file_sha256, load_database
-    from .engine import DanceEngine
-
-    song_cfg, audio_cfg = cfg.section("song"), cfg.section("audio")
-    db = load_database(database, verify=song_cfg["verify"])
-    song = db.header.get("song", {})
-    song_file = _song_file(cfg, database, song, find_song_file)
-    if song_file and song_cfg["verify"] and song.get("sha256"):
-        actual = file_sha256(song_file)
-        if actual != song["sha256"]:
-            raise DatabaseError(f"{song_file} is not the song {database} was built for (SHA-256 "
-                                f"{actual[:12]}..., the database expects {song['sha256'][:12]}...): "
-                                "set [song] song_file to the right file or rebuild the database")
-    duration = float(song.get("duration") or (db.segments[-1, 1] if db.num_segments else 0.0))
-    player = open_player(audio_cfg["backend"], duration=duration, song_path=song_file,
-                         device=audio_cfg["device"], latency=audio_cfg["latency"],
-                         volume=audio_cfg["volume"], clock=clock)
-    engine = DanceEngine(db, cfg.engine_settings(), seed=cfg["engine.seed"])
-    return Session(db=db, engine=engine, player=player, database=database, song_file=song_file,
-                   name=str(song.get("name") or os.path.basename(database)),
-                   figure_height=_figure_height(db),
-                   parents=np.asarray(db.parents, dtype=np.int32), joint_names=list(db.joint_names))
-
-
-def _figure_height(db) -> float:
-    """The header's figure height, checked against the rest skeleton (it scales the camera)."""
-    from .motion.skeleton import figure_height
-
-    measured = figure_height(db.skeleton())
-    stated = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
-    if stated > 0 and 0.33 < stated / measured < 3.0:
-        return stated
-    if stated > 0:
-        log.warning("%s: header figure_height %.3g does not fit the skeleton (%.3g tall at rest); "
-                    "using the skeleton's", db.path, stated, measured)
-    return measured
-
-
-def _song_file(cfg: Config, database: str, song: dict, find_song_file) -> str | None:
-    """The song's audio file; the null backend dances without one (it only needs the length)."""
-    try:
-        return find_song_file(database, song, cfg["song.song_file"])
-    except AudioError:
-        if cfg["audio.backend"] == "null":
-            return None
-        raise
+# Which part a config section belongs to; [buttons] and [logging] are the daemon's own.
+SECTION_PARTS: dict[str, tuple[str, ...]] = {
+    "song": ("playlist",), "audio": ("playlist",), "engine": ("playlist",),
+    "sensor": ("sensors",), "display": ("screen",), "outputs": ("outputs",), "control": ("control",),
+    "buttons": (), "logging": (),
+}
 
 
 # ---------------------------------------------------------------------------------- timing
@@ -159,22 +95,9 @@ class FrameStats:
             self._log_at, self._log_over, self._log_worst = now + BUDGET_LOG_EVERY_S, 0, 0.0
 
 
-@dataclass
-class SensorLink:
-    """One sensor reader, its queue, its state and the offset from its clock to song time."""
-
-    url: str
-    reader: Any
-    queue: queue.Queue
-    state: str = "idle"
-    detail: str = ""
-    offset: float | None = None
-    samples: int = 0
-
-
 # ---------------------------------------------------------------------------------- the daemon
 class Daemon:
-    """The appliance.
+    """The appliance: the loop, the halted state, and the parts by name.
 
     Parameters
     ----------
@@ -185,39 +108,58 @@ class Daemon:
     notifier : Notifier, optional
     clock : callable, optional
         Clock of the null audio backend (a :class:`~appliance.audio.VirtualClock` in benches).
+    config_missing_ok : bool
+        A missing config file means the defaults (``dancebox run`` without ``--config``).
+    state_dir : str, optional
+        The only folder paths given over the control socket may name; default the service's
+        ``$STATE_DIRECTORY`` (systemd's StateDirectory=), else /var/lib/dancebox.
     """
 
     def __init__(self, config_path: str | None, overrides: dict[str, Any] | None = None, *,
                  notifier: Notifier | None = None, clock: Callable[[], float] | None = None,
-                 config_missing_ok: bool = False):
+                 config_missing_ok: bool = False, state_dir: str | None = None):
         self.config_path = config_path
         self.overrides = dict(overrides or {})
         self.notifier = notifier or Notifier()
-        self.clock = clock
         self.config_missing_ok = config_missing_ok
+        self.state_dir = state_dir or (os.environ.get("STATE_DIRECTORY", "").split(":")[0] or DEFAULT_STATE_DIR)
         self.config, self.config_error = self._read_config()
-        self.session: Session | None = None
-        self.song_error: str | None = None
-        self.display = None
-        self.display_error: str | None = None
-        self.control = None
-        self.links: list[SensorLink] = []
-        self.sensor_present = False
-        self.bvh = None
-        self.osc = None
         self.notes: collections.deque[str] = collections.deque(maxlen=4)  # recent warnings for status
         self.stats = FrameStats(self.config["display.fps"])
-        self.playlist_index = 0
-        self.last_frame = None
-        self.snapshots: collections.deque[str] = collections.deque()
         self.started = time.monotonic()
+        self.outputs = Outputs()
+        self.playlist = Playlist(clock=clock, on_song=self._song_changed)
+        self.sensors = SensorHub()
+        self.screen = Screen()
+        self.control = ControlPort(self.status)
+        self.parts = {part.name: part for part in
+                      (self.control, self.screen, self.playlist, self.outputs, self.sensors)}
         self._stop = threading.Event()
         self._reload_requested = False
-        self._retry_at = 0.0
-        self._watched: dict[str, tuple | None] = {}
+        self._config_signature = file_signature(config_path) if config_path else None
         self._status: dict[str, Any] = {}
         self._status_at = 0.0
-        self.waiting_for_start = False
+
+    # ------------------------------------------------------------------ views the tests and benches use
+    @property
+    def session(self) -> Session | None:
+        return self.playlist.session
+
+    @property
+    def links(self) -> list[SensorLink]:
+        return self.sensors.links
+
+    @property
+    def last_frame(self):
+        return self.playlist.last_frame
+
+    @property
+    def waiting_for_start(self) -> bool:
+        return self.playlist.waiting_for_start
+
+    @property
+    def display(self):
+        return self.screen.display
 
     # ------------------------------------------------------------------ config
     def _read_config(self) -> tuple[Config, str | None]:
@@ -228,9 +170,11 @@ class Daemon:
                 base = config_mod.defaults()
             else:
                 base = config_mod.load_config(self.config_path, missing_ok=self.config_missing_ok)
-        except ConfigError as exc:
-            base, error = config_mod.defaults(), str(exc)
-            base.path = self.config_path
+            return base.with_values(self.overrides), None
+        except Exception as exc:  # ConfigError, or anything the file makes the reader trip on
+            error = describe(exc)
+        base = config_mod.defaults()
+        base.path = self.config_path
         return base.with_values(self.overrides), error
 
     @property
@@ -238,21 +182,32 @@ class Daemon:
         """The message shown while the daemon cannot dance (None when it can)."""
         if self.config_error:
             return f"bad config: {self.config_error}"
-        return self.song_error
+        return self.playlist.error
 
     # ------------------------------------------------------------------ start and stop
     def start(self) -> None:
-        """Open everything that can be opened; send READY=1 (also when halted, so no crash loop)."""
+        """Open every part that can be opened; send READY=1 (also when halted, so no crash loop)."""
         setup_logging(self.config["logging.level"])
         if self.config_error:
             log.error("halted: %s", self.config_error)
-        self._open_display()
-        self._open_control()
-        self._load_songs()  # opens the outputs too, once a song is there
-        self._open_sensors()
+        for name in ("screen", "control", "outputs"):
+            self._configure(self.parts[name])
+        if not self.config_error:
+            self._configure(self.playlist)
+        else:
+            self.playlist.config = self.config  # known, not opened: a bad config dances nothing
+        self._configure(self.sensors)
         self._publish_status()
         self.notifier.ready(self.status_line())
         log.info("ready: %s", self.status_line())
+
+    def _configure(self, part, **options) -> list[str]:
+        problems = part.guard("configure", part.configure, self.config, default=None, **options)
+        if problems is None:  # the part itself failed: its fault says how
+            return [part.fault or f"{part.name} could not be configured"]
+        for problem in problems:
+            self.notes.append(problem.splitlines()[0])
+        return problems
 
     def stop(self) -> None:
         """Ask the loop to end (safe from a signal handler or another thread)."""
@@ -260,16 +215,8 @@ class Daemon:
 
     def close(self) -> None:
         self.notifier.stopping()
-        for link in self.links:
-            link.reader.stop()
-        self.links = []
-        for part in (self.bvh, self.osc, self.control, self.session, self.display):
-            if part is not None:
-                try:
-                    part.close()
-                except Exception as exc:  # closing must reach every part
-                    log.warning("closing %s: %s", type(part).__name__, exc)
-        self.bvh = self.osc = self.control = self.session = self.display = None
+        for part in (self.sensors, self.outputs, self.control, self.playlist, self.screen):
+            part.guard("close", part.close)
         self.notifier.close()
 
     def install_signal_handlers(self) -> None:
@@ -302,277 +249,66 @@ class Daemon:
 
     # ------------------------------------------------------------------ one tick
     def step(self) -> None:
-        """One frame: inputs, requests, retries, pose, drawing, outputs, watchdog, status."""
+        """One frame: config, requests, inputs, pose, drawing, outputs, watchdog, status.
+
+        Every stage is guarded on its own, so a fault in one never skips the watchdog."""
         began = time.monotonic()
-        if self._reload_requested:
-            self._reload_requested = False
-            self.reload()
-        self._serve_requests()
-        self._retry_if_due(began)
-        self._drain_sensors()
-        previous = self.last_frame
-        frame = self._advance()
-        self._draw(frame)
+        self._guarded("reload", self._reload_if_asked)
+        self._guarded("control", self._serve_requests)
+        self._guarded("sensors", self._drain_sensors)
+        previous = self.playlist.last_frame
+        frame = None if self.config_error else self.playlist.guard("tick", self.playlist.tick, began)
+        self.screen.guard("draw", self.screen.draw, self._scene(frame))
         if frame is not None and frame is not previous:  # a fresh pose, not a held one
-            self._write_outputs(frame)
+            self.outputs.guard("write", self.outputs.write, frame)
+        self._note_part_messages()
         self.notifier.watchdog()
         now = time.monotonic()
         self.stats.record(now - began, now)
         if now - self._status_at >= STATUS_EVERY_S or self.stats.frames == 1:
             self._status_at = now
             self.notifier.status(self.status_line())
-        self._publish_status()
+        self._guarded("status", self._publish_status)
 
-    def _advance(self):
-        """The engine's pose at the player's position, or None when there is nothing to dance."""
-        session = self.session
-        if session is None or self.halted:
-            return None
-        player = session.player
-        if self.waiting_for_start:
-            return self.last_frame
-        if player.finished:
-            self._song_ended()
-            session = self.session
-            if session is None or self.waiting_for_start:
-                return self.last_frame
+    def _guarded(self, what: str, call: Callable[[], Any]) -> None:
+        """The daemon's own stages: a bug is logged once per distinct message and the loop goes on."""
         try:
-            self.last_frame = session.engine.frame(session.player.position())
-        except Exception as exc:  # an engine bug must not take the box down: halt and say so
-            log.exception("the engine failed")
-            self._drop_session(f"engine error: {type(exc).__name__}: {exc}")
-            return None
-        return self.last_frame
+            call()
+        except Exception as exc:
+            message = f"{what}: {describe(exc)}"
+            if message not in self.notes:
+                log.exception("%s failed", what)
+                self.notes.append(message)
 
-    def _song_ended(self) -> None:
-        playlist = self.config["song.playlist"]
-        if len(playlist) > 1:
-            nxt = self.playlist_index + 1
-            if nxt >= len(playlist) and not self.config["song.loop"]:
-                self._wait_for_start("the playlist has ended")
-                return
-            self._switch_to(nxt % len(playlist))
-        elif self.config["song.loop"]:
-            self._play_from_top()
-        else:
-            self._wait_for_start("the song has ended")
+    def _note_part_messages(self) -> None:
+        while self.playlist.notes:
+            self.notes.append(self.playlist.notes.pop(0))
 
-    def _wait_for_start(self, why: str) -> None:
-        log.info("%s: press %s to start again", why, self.config["buttons.start"])
-        self.waiting_for_start = True
-        if self.session is not None:
-            self.session.player.stop()
-
-    def _play_from_top(self) -> None:
-        session = self.session
-        if session is None:
-            return
-        session.player.start()
-        session.engine.restart(session.player.position())
-        for link in self.links:
-            link.offset = None  # the song clock jumped back: re-anchor the sensors
-        self.waiting_for_start = False
-
-    # ------------------------------------------------------------------ songs
-    def _databases(self) -> list[str]:
-        return list(self.config["song.playlist"]) or [self.config["song.database"]]
-
-    def _load_songs(self) -> None:
-        """Load the current playlist entry (or the database); on failure halt with the reason."""
-        if self.config_error:
-            return
-        databases = self._databases()
-        self.playlist_index = min(self.playlist_index, len(databases) - 1)
-        self._try_open(databases[self.playlist_index])
-
-    def _try_open(self, database: str) -> bool:
-        try:
-            session = open_session(self.config, database, clock=self.clock)
-        except DanceboxError as exc:
-            self._drop_session(str(exc))
-            self._watch(database)
-            retry = AUDIO_RETRY_S if isinstance(exc, AudioError) else DB_RETRY_S
-            self._retry_at = time.monotonic() + retry
-            return False
-        self._install(session)
-        return True
-
-    def _install(self, session: Session) -> None:
-        if self.session is not None:
-            self.session.close()
-        self.session, self.song_error, self.last_frame = session, None, None
-        self._watched.clear()
-        session.engine.set_sensor_present(self.sensor_present)
-        log.info("song %s from %s (%s)", session.name, session.database, session.player.describe())
-        self._open_outputs()
-        if self.config["song.autostart"]:
-            self._play_from_top()
-        else:
-            self._wait_for_start("waiting for the start button")
-
-    def _drop_session(self, message: str) -> None:
-        log.error("halted: %s", message)
-        if self.session is not None:
-            self.session.close()
-        self.session, self.song_error, self.last_frame = None, message, None
-
-    def _switch_to(self, index: int) -> None:
-        databases = self._databases()
-        self.playlist_index = index
-        if not self._try_open(databases[index]):
-            self.notes.append(f"skipped {databases[index]}: {self.song_error}")
-
-    def _watch(self, path: str) -> None:
-        self._watched[path] = _file_signature(path)
-
-    def _retry_if_due(self, now: float) -> None:
-        """While halted: retry when a watched file changed, or when the retry time has come."""
-        if self.config_error:
-            if self.config_path and _file_signature(self.config_path) != self._watched.get(self.config_path, ()):
-                self._watched[self.config_path] = _file_signature(self.config_path)
+    def _reload_if_asked(self) -> None:
+        if self._reload_requested:
+            self._reload_requested = False
+            self.reload()
+        elif self.config_error and self.config_path:
+            # Halted on a bad file: read it again as soon as it changes (the operator's fix).
+            signature = file_signature(self.config_path)
+            if signature != self._config_signature:
+                self._config_signature = signature
                 self.reload()
-            return
-        if self.session is not None or not self.song_error:
-            return
-        changed = any(_file_signature(p) != sig for p, sig in self._watched.items())
-        if changed or now >= self._retry_at:
-            log.info("trying the song again (%s)", "file changed" if changed else "retry")
-            self._load_songs()
 
-    # ------------------------------------------------------------------ config changes
-    def reload(self) -> dict:
-        """Re-read the config file; a bad one is refused and the running config kept."""
-        self.notifier.reloading()
-        new, error = self._read_config()
-        if error:
-            if self.config_error:  # still broken: stay halted with the new message
-                self.config_error = error
-                return {"ok": False, "error": error}
-            log.error("reload refused, keeping the running config: %s", error)
-            self.notes.append(f"reload refused: {error.splitlines()[0]}")
-            self.notifier.ready(self.status_line())
-            return {"ok": False, "error": f"reload refused, keeping the running config: {error}"}
-        # Halted (bad config before, or no song): a reload is also the operator's "try again".
-        retry_song = self.config_error is not None or self.session is None
-        self.config_error = None
-        problems = self.apply(new, force_song=retry_song)
-        log.info("config reloaded from %s", self.config_path)
-        self.notifier.ready(self.status_line())
-        return {"ok": not problems, **({"error": "; ".join(problems)} if problems else {})}
+    def _song_changed(self, session: Session | None) -> None:
+        self.outputs.guard("follow", self.outputs.follow, session)
+        if session is not None:
+            self.sensors.reanchor()
 
-    def apply(self, new: Config, *, force_song: bool = False) -> list[str]:
-        """Make `new` the running config, re-opening only what changed.
-
-        Returns
-        -------
-        list of str
-            What could not be applied (a song that does not load: the old one plays on and its
-            [song] and [audio] settings stay in the running config).
-        """
-        old, self.config = self.config, new
-        changed = new.changed_sections(old)
-        problems: list[str] = []
-        if "logging" in changed:
-            logging.getLogger().setLevel(new["logging.level"].upper())
-        if "display" in changed:
-            self.stats.set_fps(new["display.fps"])
-            if _display_reopen_needed(old, new):
-                self._open_display()
-        if "control" in changed:
-            self._open_control()
-        if force_song or changed & {"song", "audio"} or (self.session is None and "engine" in changed):
-            problems += self._reload_song(old)
-        elif "engine" in changed and self.session is not None:
-            self.session.engine.update_settings(**new.engine_settings().as_dict())
-        if "outputs" in changed:
-            self._open_outputs()
-        if "sensor" in changed:
-            self._open_sensors()
-        return problems
-
-    def _reload_song(self, old: Config) -> list[str]:
-        """Open the (new) song; when one is playing and the new one fails, keep the old one."""
-        if self.session is None:
-            self.playlist_index = 0
-            self._load_songs()
-            return []
-        try:
-            session = open_session(self.config, self._databases()[0], clock=self.clock)
-        except DanceboxError as exc:
-            log.error("cannot switch songs, keeping %s: %s", self.session.name, exc)
-            self.notes.append(f"kept {self.session.name}: {str(exc).splitlines()[0]}")
-            values = self.config.as_dict()
-            values["song"], values["audio"] = old.section("song"), old.section("audio")
-            self.config = Config(values, self.config.path, self.config.mtime, self.config.given)
-            return [f"kept {self.session.name}: {exc}"]
-        self.playlist_index = 0
-        self._install(session)
-        return []
-
-    def set_value(self, key: str, value: Any) -> dict:
-        """``ctl set``: check with the schema, then apply like a reload."""
-        try:
-            new = self.config.with_values({key: value})
-        except ConfigError as exc:
-            return {"ok": False, "error": str(exc)}
-        problems = self.apply(new)
-        if problems:
-            return {"ok": False, "error": "; ".join(problems)}
-        return {"ok": True, "key": key, "value": new[key]}
-
-    def load(self, path: str) -> dict:
-        """``ctl load``: switch to another database; a bad one is refused, the song plays on."""
-        try:
-            new = self.config.with_values({"song.database": path, "song.playlist": []})
-        except ConfigError as exc:
-            return {"ok": False, "error": str(exc)}
-        if self.session is not None:
-            try:
-                session = open_session(new, path, clock=self.clock)
-            except DanceboxError as exc:
-                return {"ok": False, "error": f"not loaded, {self.session.name} plays on: {exc}"}
-            self.config, self.playlist_index = new, 0
-            self._install(session)
-        else:
-            self.config, self.playlist_index = new, 0
-            if not self._try_open(path):
-                return {"ok": False, "error": self.song_error}
-        return {"ok": True, "song": self.session.name, "database": path}
-
-    def calibrate(self) -> dict:
-        if self.session is None:
-            return {"ok": False, "error": "no song is loaded"}
-        # A new visitor: the engine learns their range of movement afresh.
-        self.session.engine.recalibrate()
-        log.info("sensor recalibrated")
-        return {"ok": True}
-
-    # ------------------------------------------------------------------ requests and buttons
-    def _serve_requests(self) -> None:
-        if self.control is None:
-            return
-        for request in self.control.pending():
-            message = request.message
-            try:
-                reply = self._handle(message)
-            except Exception as exc:  # a request must never take the loop down
-                log.exception("control request %r failed", message.get("cmd"))
-                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-            request.answer(reply)
-
-    def _handle(self, message: dict) -> dict:
-        cmd = message["cmd"]
-        if cmd == "set":
-            if "key" not in message or "value" not in message:
-                return {"ok": False, "error": "set needs a key and a value"}
-            return self.set_value(str(message["key"]), message["value"])
-        if cmd == "load":
-            return self.load(str(message.get("path", "")))
-        if cmd == "reload":
-            return self.reload()
-        if cmd == "calibrate":
-            return self.calibrate()
-        return {"ok": False, "error": f"unknown command {cmd!r}"}
+    # ------------------------------------------------------------------ sensors and buttons
+    def _drain_sensors(self) -> None:
+        samples, buttons, presence = self.sensors.tick(time.monotonic(), self.playlist.position)
+        if presence is not None:
+            self.playlist.guard("sensor presence", self.playlist.set_sensor_present, presence)
+        if samples is not None:
+            self.playlist.guard("sensor samples", self.playlist.push_samples, samples)
+        for button in buttons:
+            self._button(button)
 
     def _button(self, name: str) -> None:
         buttons = {v.lower(): k for k, v in self.config.section("buttons").items() if v}
@@ -581,7 +317,8 @@ class Daemon:
             return
         log.info("button %s: %s", name, action)
         if action == "start":
-            self._play_from_top()
+            if self.playlist.play_from_top():
+                self.sensors.reanchor()  # the song clock jumped back
         elif action == "recalibrate":
             self.calibrate()
         elif action in ("gain_up", "gain_down"):
@@ -601,128 +338,119 @@ class Daemon:
             return
         log.info("gain: alpha %.3g, beta %.3g", self.config["engine.alpha"], self.config["engine.beta"])
 
-    # ------------------------------------------------------------------ sensors
-    def _open_sensors(self) -> None:
-        from .sensors import SensorReader
+    # ------------------------------------------------------------------ config changes
+    def reload(self) -> dict:
+        """Re-read the config file; a bad one is refused and the running config kept."""
+        self.notifier.reloading()
+        if self.config_path:
+            self._config_signature = file_signature(self.config_path)
+        new, error = self._read_config()
+        if error:
+            if self.config_error:  # still broken: stay halted with the new message
+                self.config_error = error
+                self.notifier.ready(self.status_line())
+                return {"ok": False, "error": error}
+            log.error("reload refused, keeping the running config: %s", error)
+            self.notes.append(f"reload refused: {error.splitlines()[0]}")
+            self.notifier.ready(self.status_line())
+            return {"ok": False, "error": f"reload refused, keeping the running config: {error}"}
+        # Halted (bad config before, or no song): a reload is also the operator's "try again".
+        retry_song = self.config_error is not None or self.session is None
+        self.config_error = None
+        problems = self.apply(new, force_song=retry_song)
+        log.info("config reloaded from %s", self.config_path)
+        self.notifier.ready(self.status_line())
+        return {"ok": not problems, **({"error": "; ".join(problems)} if problems else {})}
 
-        for link in self.links:
-            link.reader.stop()
-        self.links = []
-        for url in self.config["sensor.url"]:
-            if url == "none":  # no sensor on purpose: neutral intensity, nothing to read
-                continue
-            out: queue.Queue = queue.Queue(maxsize=10000)
-            try:
-                reader = SensorReader(url, out)
-            except DanceboxError as exc:
-                self.notes.append(f"sensor {url}: {exc}")
-                log.error("sensor %s cannot be used: %s", url, exc)
-                continue
-            reader.start()
-            self.links.append(SensorLink(url, reader, out))
-        self._update_presence()
+    def apply(self, new: Config, *, force_song: bool = False) -> list[str]:
+        """Make `new` the running config, reconfiguring only the parts whose sections changed.
 
-    def _drain_sensors(self) -> None:
-        from .sensors import ButtonEvent, Sample, SensorState
-
-        position = self.session.player.position() if self.session is not None else 0.0
-        batch: list[np.ndarray] = []
-        for link in self.links:
-            samples = []
-            while True:
-                try:
-                    item = link.queue.get_nowait()
-                except queue.Empty:
-                    break
-                if isinstance(item, Sample):
-                    samples.append(item)
-                elif isinstance(item, ButtonEvent):
-                    if item.pressed:
-                        self._button(item.button)
-                elif isinstance(item, SensorState):
-                    link.state, link.detail = item.state, item.detail
-                    if item.state != "connected":
-                        link.offset = None
-            if samples:
-                batch.append(self._to_song_time(link, samples, position))
-        self._update_presence()
-        if batch and self.session is not None and not self.waiting_for_start:
-            samples = np.concatenate(batch)
-            self.session.engine.push_samples(samples[np.argsort(samples[:, 0], kind="stable")])
-
-    def _to_song_time(self, link: SensorLink, samples: list, position: float) -> np.ndarray:
-        """``(N, 4)`` samples on song time: the device's spacing kept, the newest one at "now".
-
-        The anchor is set when the sensor (re)connects or its clock jumps (a song loop, a
-        replayed take starting over); samples never land in the song's future.
+        Returns
+        -------
+        list of str
+            What could not be applied (a song that does not load: the old one plays on and its
+            [song] and [audio] settings stay in the running config).
         """
-        array = np.asarray(samples, dtype=np.float64)
-        newest = array[-1, 0]
-        if link.offset is None or abs(newest + link.offset - position) > RESYNC_S:
-            link.offset = position - newest
-        array[:, 0] = np.minimum(array[:, 0] + link.offset, position)
-        link.samples += len(array)
-        return array
+        old, self.config = self.config, new
+        changed = new.changed_sections(old)
+        if "logging" in changed:
+            logging.getLogger().setLevel(new["logging.level"].upper())
+        if "display" in changed:
+            self.stats.set_fps(new["display.fps"])
+        names = {name for section in changed for name in SECTION_PARTS.get(section, ())}
+        if force_song:
+            names.add("playlist")
+        problems: list[str] = []
+        for name in ("control", "screen", "playlist", "outputs", "sensors"):  # outputs follow the song
+            if name in names:
+                options = {"force": force_song} if name == "playlist" else {}
+                problems += self._configure(self.parts[name], **options)
+        self.config = self.playlist.running(self.config)
+        return problems
 
-    def _update_presence(self) -> None:
-        present = any(link.state == "connected" for link in self.links)
-        if present != self.sensor_present:
-            self.sensor_present = present
-            log.info("sensor %s", "present" if present else "absent: dancing at a neutral intensity")
-            if self.session is not None:
-                self.session.engine.set_sensor_present(present)
-
-    # ------------------------------------------------------------------ display and outputs
-    def _open_display(self) -> None:
-        from .display import open_display
-        from .display.null import NullDisplay
-
-        if self.display is not None:
-            self.display.close()
-        d = self.config.section("display")
+    def set_value(self, key: str, value: Any) -> dict:
+        """``ctl set``: check with the schema, then apply like a reload; ok only if it took."""
         try:
-            self.display, self.display_error = open_display(d["backend"], d["width"], d["height"]), None
-        except DanceboxError as exc:
-            # Without a screen the box still dances (OSC, BVH, sound); say so everywhere.
-            self.display_error = str(exc)
-            log.error("display %s unavailable, drawing nowhere: %s", d["backend"], exc)
-            self.display = NullDisplay(d["width"], d["height"])
-        self.snapshots.clear()
+            new = self.config.with_values({key: value})
+        except ConfigError as exc:
+            return {"ok": False, "error": str(exc)}
+        problems = self.apply(new)
+        if problems:
+            return {"ok": False, "error": "; ".join(problems)}
+        return {"ok": True, "key": key, "value": new[key]}
 
-    def _draw(self, frame) -> None:
-        from .display import Scene, write_png
-
-        scene = self._scene(frame, Scene)
+    def load(self, path: str) -> dict:
+        """``ctl load``: switch to another database; a bad one is refused, the song plays on."""
         try:
-            self.display.draw(scene)
-        except DanceboxError as exc:
-            self.notes.append(f"display: {exc}")
-            log.error("display failed, drawing nowhere from now on: %s", exc)
-            from .display.null import NullDisplay
-            self.display.close()
-            self.display, self.display_error = NullDisplay(self.display.width, self.display.height), str(exc)
-            return
-        d = self.config.section("display")
-        every = d["snapshot_every"]
-        if d["snapshot_dir"] and every and (self.display.frames_drawn - 1) % every == 0:
-            self._snapshot(d, write_png)
+            new = self.config.with_values({"song.database": path, "song.playlist": []})
+        except ConfigError as exc:
+            return {"ok": False, "error": str(exc)}
+        reply = self.playlist.load(path, new)
+        self.config = self.playlist.running(self.config)
+        return reply
 
-    def _snapshot(self, d: dict, write_png) -> None:
-        path = os.path.join(d["snapshot_dir"], f"frame-{self.display.frames_drawn:07d}.png")
-        try:
-            os.makedirs(d["snapshot_dir"], exist_ok=True)
-            write_png(path, self.display.snapshot())
-        except (OSError, DanceboxError) as exc:
-            self.notes.append(f"snapshot: {exc}")
-            return
-        self.snapshots.append(path)
-        while len(self.snapshots) > d["snapshot_keep"]:
+    def calibrate(self) -> dict:
+        return self.playlist.calibrate()
+
+    # ------------------------------------------------------------------ requests
+    def _serve_requests(self) -> None:
+        for request in self.control.pending():
+            message = request.message
             try:
-                os.unlink(self.snapshots.popleft())
-            except OSError:
-                pass
+                reply = self._handle(message)
+            except Exception as exc:  # a request must never take the loop down
+                log.exception("control request %r failed", message.get("cmd"))
+                reply = {"ok": False, "error": describe(exc)}
+            request.answer(reply)
 
-    def _scene(self, frame, Scene):
+    def _handle(self, message: dict) -> dict:
+        from .control import remote_setting_problem
+
+        cmd = message["cmd"]
+        if cmd == "set":
+            if "key" not in message or "value" not in message:
+                return {"ok": False, "error": "set needs a key and a value"}
+            key = str(message["key"])
+            refused = remote_setting_problem(key, message["value"], self.state_dir)
+            if refused:
+                return {"ok": False, "error": refused}
+            return self.set_value(key, message["value"])
+        if cmd == "load":
+            path = message.get("path", "")
+            refused = remote_setting_problem("song.database", path, self.state_dir)
+            if refused:
+                return {"ok": False, "error": refused}
+            return self.load(str(path))
+        if cmd == "reload":
+            return self.reload()
+        if cmd == "calibrate":
+            return self.calibrate()
+        return {"ok": False, "error": f"unknown command {cmd!r}"}
+
+    # ------------------------------------------------------------------ the screen's scene
+    def _scene(self, frame):
+        from .display import Scene
+
         session = self.session
         if frame is None or session is None:
             return Scene(positions=np.zeros((0, 3), np.float32), parents=np.zeros(0, np.int32),
@@ -733,54 +461,11 @@ class Daemon:
                      motion_intensity=float(frame.motion_intensity), halted=self.halted,
                      joint_names=session.joint_names, time=float(frame.t))
 
-    def _open_outputs(self) -> None:
-        from .outputs import BvhRecorder, OscSender
-
-        for part in (self.bvh, self.osc):
-            if part is not None:
-                part.close()
-        self.bvh = self.osc = None
-        out = self.config.section("outputs")
-        if self.session is None:
-            return
-        try:
-            if out["bvh_record"]:
-                self.bvh = BvhRecorder(out["bvh_record"], self.session.db.skeleton(), self.config["display.fps"],
-                                       seconds=out["bvh_seconds"], keep=out["bvh_keep"])
-            if out["osc_host"]:
-                self.osc = OscSender(out["osc_host"], out["osc_port"], rate=out["osc_rate"],
-                                     prefix=out["osc_prefix"], joint_names=self.session.joint_names)
-        except DanceboxError as exc:
-            # An optional output that cannot start is switched off with a clear line, not a halt.
-            self.notes.append(str(exc))
-            log.error("output disabled: %s", exc)
-
-    def _write_outputs(self, frame) -> None:
-        if self.bvh is not None:
-            self.bvh.add(frame.rotations, frame.root)
-        if self.osc is not None:
-            self.osc.send(frame)
-
-    def _open_control(self) -> None:
-        from .control import ControlError, ControlServer
-
-        if self.control is not None:
-            self.control.close()
-            self.control = None
-        c = self.config.section("control")
-        if not c["socket"]:
-            return
-        try:
-            self.control = ControlServer(c["socket"], self.status, group=c["group"]).start()
-        except ControlError as exc:
-            self.notes.append(str(exc))
-            log.error("no control socket: %s", exc)
-
     # ------------------------------------------------------------------ status
-    def sensor_summary(self) -> str:
-        if not self.links:
-            return "none"
-        return ", ".join(link.state for link in self.links)
+    def faults(self) -> list[str]:
+        """Why parts are degraded though the box dances (the halt aside)."""
+        return [part.fault.splitlines()[0] for part in self.parts.values()
+                if part.fault and not part.fault.startswith("halted:")]
 
     def status_line(self) -> str:
         """One line for the display and ``STATUS=``: song, position, sensor, fps, or the halt."""
@@ -791,53 +476,41 @@ class Daemon:
             return "starting"
         where = "waiting for start" if self.waiting_for_start else \
             f"{session.player.position():5.1f}/{session.player.duration:.0f} s"
-        return f"{session.name} {where} | sensor {self.sensor_summary()} | {self.stats.fps:.0f} fps"
+        line = f"{session.name} {where} | sensor {self.sensors.summary()} | {self.stats.fps:.0f} fps"
+        faults = self.faults()
+        return line + (f" | {faults[0]}" if faults else "")
 
     def _publish_status(self) -> None:
-        """Build the status dict once per frame; the control thread only reads the reference."""
-        session, frame = self.session, self.last_frame
-        self._status = {
-            "song": session.name if session else None,
-            "database": session.database if session else None,
-            "position": round(session.player.position(), 3) if session else None,
-            "duration": session.player.duration if session else None,
-            "playing": bool(session and session.player.playing and not self.waiting_for_start),
-            "audio": session.player.describe() if session else self.config["audio.backend"],
+        """Build the status dict once per frame (the union of the parts' status); the control
+        thread only reads the reference."""
+        status: dict[str, Any] = {}
+        for part in self.parts.values():
+            status.update(part.guard("status", part.status, default={}) or {})
+        status.update({
             "fps": round(self.stats.fps, 2),
             "frames": self.stats.frames,
             "over_budget": self.stats.over_budget,
-            "sensor": self.sensor_summary(),
-            "sensors": [{"url": l.url, "state": l.state, "detail": l.detail, "samples": l.samples}
-                        for l in self.links],
-            "sensor_present": self.sensor_present,
-            "user_intensity": round(float(frame.user_intensity), 4) if frame is not None else None,
-            "motion_intensity": round(float(frame.motion_intensity), 4) if frame is not None else None,
-            "segment": int(frame.segment) if frame is not None else None,
             "halted": self.halted,
-            "display": self.display.kind if self.display is not None else None,
-            "display_error": self.display_error,
+            "faults": self.faults(),
             "notes": list(self.notes),
-            "config": self.config_path,
+            "config": self._config_source(),
+            "state_dir": self.state_dir,
             "uptime": round(time.monotonic() - self.started, 1),
             "rss_mb": _rss_mb(),
-        }
+        })
+        self._status = status
+
+    def _config_source(self) -> str:
+        """The file that was read, or why none was (never a path that was not read)."""
+        if self.config_path is None:
+            return "defaults (no config file)"
+        if self.config.mtime is None and not self.config_error:
+            return f"defaults ({self.config_path} does not exist)"
+        return self.config_path
 
     def status(self) -> dict:
         """The latest status (safe to call from any thread)."""
         return dict(self._status)
-
-
-def _display_reopen_needed(old: Config, new: Config) -> bool:
-    keys = ("backend", "width", "height")
-    return any(old[f"display.{k}"] != new[f"display.{k}"] for k in keys)
-
-
-def _file_signature(path: str) -> tuple | None:
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return (st.st_mtime_ns, st.st_size, st.st_ino)
 
 
 def _rss_mb() -> float:

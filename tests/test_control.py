@@ -110,7 +110,7 @@ def live_daemon(tmp_path):
     db = synthetic_database(tmp_path / "song.dbx")
     path = str(tmp_path / "ctl.sock")
     daemon = Daemon(None, {"song.database": str(db), "audio.backend": "null", "display.backend": "none",
-                           "sensor.url": ["none"], "control.socket": path})
+                           "sensor.url": ["none"], "control.socket": path}, state_dir=str(tmp_path))
     started = threading.Event()
 
     def run():
@@ -166,3 +166,28 @@ def test_ctl_against_a_running_daemon(live_daemon, capsys, tmp_path):
 
     code, out = ctl(capsys, "--socket", path, "status")  # the human form
     assert code == 0 and "song" in out and "synthetic" in out
+    code, out = ctl(capsys, "status", "--json", "--socket", path)  # options after the subcommand
+    assert code == 0 and json.loads(out)["song"] == "synthetic"
+
+
+def test_paths_over_the_socket_stay_in_the_state_directory(live_daemon, capsys, tmp_path):
+    daemon, path, db = live_daemon
+    for args, why in ((("load", "/etc/passwd"), "is outside"),
+                      (("set", "outputs.bvh_record", "/tmp/anywhere"), "is outside"),
+                      (("set", "display.snapshot_dir", str(tmp_path / ".." / "up")), "is outside"),
+                      (("set", "sensor.url", "replay:///etc/passwd"), "is outside"),
+                      (("set", "control.socket", str(tmp_path / "other.sock")), "cannot be changed over")):
+        code, out = ctl(capsys, "--json", "--socket", path, *args)
+        reply = json.loads(out)
+        assert code == 1 and not reply["ok"] and why in reply["error"], (args, reply)
+        assert "root:" not in reply["error"]  # no byte of a file is echoed
+    assert not (tmp_path / "up").exists() and not os.path.exists("/tmp/anywhere")
+    assert daemon.session is not None and daemon.config["outputs.bvh_record"] == ""
+
+    take = tmp_path / "bad_take.jsonl"
+    take.write_text('{"format": "dancebox-sensor-take", "version": 1, "transport": "hid", "vendor_id": "zz"}\n')
+    code, out = ctl(capsys, "--json", "--socket", path, "set", "sensor.url", f"replay://{take}")
+    reply = json.loads(out)
+    assert code == 1 and not reply["ok"] and "vendor_id" in reply["error"]  # a setting that failed says so
+    status = json.loads(ctl(capsys, "--json", "--socket", path, "status")[1])
+    assert "vendor_id" in status["sensor_error"] and status["halted"] is None

@@ -166,7 +166,7 @@ def test_sensor_samples_arrive_on_song_time(dbs):
     try:
         link.queue.put(SensorState(0.0, "connected", ""))
         run_for(daemon, clock, 1.0)
-        assert daemon.sensor_present
+        assert daemon.sensors.present
         # The device's own clock is at 500 s; its spacing is kept, anchored at the song's 1.0 s.
         for k in range(10):
             link.queue.put(Sample(500.0 + k * 0.01, 0.0, 1.0, 0.0))
@@ -176,7 +176,7 @@ def test_sensor_samples_arrive_on_song_time(dbs):
         assert times[1] - times[0] == pytest.approx(0.01)
         link.queue.put(SensorState(2.0, "waiting", "gone"))
         daemon.step()
-        assert not daemon.sensor_present and link.offset is None  # re-anchored when it returns
+        assert not daemon.sensors.present and link.offset is None  # re-anchored when it returns
     finally:
         daemon.close()
 
