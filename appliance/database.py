@@ -373,6 +373,9 @@ def _parse_header(raw: bytes, path: str) -> dict:
         names = header["skeleton"].get("joint_names")
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             problems.append("header skeleton.joint_names is not a list of names")
+        height = header["skeleton"].get("figure_height")
+        if height is not None and (isinstance(height, bool) or not isinstance(height, (int, float))):
+            problems.append(f"header skeleton.figure_height is {str(height)[:40]!r}, expected a number")
         orders = header["skeleton"].get("rotation_orders")
         if orders is not None and not (isinstance(orders, list) and all(
                 isinstance(o, str) and sorted(o) == ["X", "Y", "Z"] for o in orders)):
@@ -423,6 +426,12 @@ def _content_problems(a: dict[str, np.ndarray], header: dict) -> list[str]:
         problems.append("a keyframe is outside the frame pool")
     if a["segments"].shape[1:] != (2,):
         problems.append(f"segments shape {a['segments'].shape}, expected (S, 2)")
+    elif len(a["segments"]) and np.isfinite(a["segments"]).all():
+        seg = a["segments"]
+        if seg[0, 0] < 0 or seg[-1, 1] > 1e6 or np.any(seg[:, 1] <= seg[:, 0]) or np.any(np.diff(seg[:, 0]) < 0):
+            problems.append("segments are not ascending [start, end) spans of the song")
+    if len(a["beats"]) and np.isfinite(a["beats"]).all() and (np.any(np.diff(a["beats"]) < 0) or a["beats"][0] < 0):
+        problems.append("beats are not ascending song times")
     if len(a["beats"]) != len(a["beat_in_bar"]):
         problems.append("beats and beat_in_bar differ in length")
     if len(a["segment_energy"]) != len(a["segments"]):
@@ -439,6 +448,9 @@ def _content_problems(a: dict[str, np.ndarray], header: dict) -> list[str]:
         problems.append("a candidate names no clip of the header")
     if candidates and a["cand_frames"].min() < 1:
         problems.append("a candidate spans no frame")
+    if candidates and len(a["cand_start"]) == candidates == len(a["cand_frames"]) and (
+            a["cand_start"].min() < 0 or (a["cand_start"].astype(np.int64) + a["cand_frames"]).max() > pool):
+        problems.append("a candidate reaches outside the frame pool")  # in 64 bits: no i4 wrap-around
     transitions = len(a["trans_target"])
     if len(a["trans_cost"]) != transitions or len(a["trans_fallback"]) != transitions:
         problems.append("transition arrays differ in length")
@@ -446,6 +458,11 @@ def _content_problems(a: dict[str, np.ndarray], header: dict) -> list[str]:
                  "cand_scale", "cand_score", "cand_intensity", "trans_cost", "segment_energy"):
         if a[name].size and not np.isfinite(a[name]).all():
             problems.append(f"{name} holds NaN or infinity")
+    rotations = a["pool_rotations"]
+    if rotations.size and rotations.shape[-1] == 4 and np.isfinite(rotations).all():
+        norms = np.einsum("...i,...i->...", rotations, rotations, dtype=np.float64)
+        if np.any(np.abs(norms - 1.0) > 0.1):
+            problems.append("pool_rotations holds rotations that are not unit quaternions")
     if candidates and len(a["cand_scale"]) == candidates and not (a["cand_scale"] > 0).all():
         problems.append("a candidate's time scale is not positive")
     return problems
