@@ -66,11 +66,11 @@ class Part:
             self.set_fault(f"{what}: {describe(exc)}", exc)
             return default
 
-    def set_fault(self, message: str, exc: BaseException | None = None) -> None:
-        """Enter the degraded state, logging the cause once (not once per frame)."""
+    def set_fault(self, message: str, exc: BaseException | None = None, *, cause: str | None = None) -> None:
+        """Enter the degraded state, logging once per `cause` (default the message), not per frame."""
         self.fault = message
-        if message != self._logged:
-            self._logged = message
+        if (cause or message) != self._logged:
+            self._logged = cause or message
             if exc is not None and not _expected(exc):
                 log.error("%s: %s", self.name, message, exc_info=exc)
             else:

@@ -306,7 +306,8 @@ class Playlist(Part):
         except Exception as exc:  # an engine bug must not stop the song: hold, say so, retry
             self._engine_retry_at = self._next_decision(session, position)
             self.set_fault(f"engine error at {position:.1f} s (holding the pose, retrying at "
-                           f"{self._engine_retry_at:.1f} s): {describe(exc)}", exc)
+                           f"{self._engine_retry_at:.1f} s): {describe(exc)}", exc,
+                           cause=f"engine: {describe(exc)}")
             return self.last_frame
         if self._engine_retry_at is not None:
             self._engine_retry_at = None
