@@ -190,6 +190,7 @@ class Daemon:
         setup_logging(self.config["logging.level"])
         if self.config_error:
             log.error("halted: %s", self.config_error)
+        self._publish_status()  # a client that connects during the start gets a status, not {}
         for name in ("screen", "control", "outputs"):
             self._configure(self.parts[name])
         if not self.config_error:
@@ -490,6 +491,7 @@ class Daemon:
             "fps": round(self.stats.fps, 2),
             "frames": self.stats.frames,
             "over_budget": self.stats.over_budget,
+            "state": self._state(),
             "halted": self.halted,
             "faults": self.faults(),
             "notes": list(self.notes),
@@ -499,6 +501,16 @@ class Daemon:
             "rss_mb": _rss_mb(),
         })
         self._status = status
+
+    def _state(self) -> str:
+        """One word: starting, halted, waiting (for the start button), degraded or dancing."""
+        if self.halted:
+            return "halted"
+        if self.session is None:
+            return "starting"
+        if self.waiting_for_start:
+            return "waiting"
+        return "degraded" if self.faults() else "dancing"
 
     def _config_source(self) -> str:
         """The file that was read, or why none was (never a path that was not read)."""
