@@ -49,8 +49,11 @@ class Notifications:
             if "WATCHDOG=1" in data:
                 self.watchdog.append(now)
 
-    def longest_watchdog_gap(self, since: float = 0.0) -> float:
-        times = [since] + [t for t in self.watchdog if t >= since] + [time.monotonic()]
+    def longest_watchdog_gap(self) -> float:
+        """Longest silence of the watchdog from the first READY=1 to now (0 before READY)."""
+        if not self.ready:
+            return 0.0
+        times = [self.ready[0]] + [t for t in self.watchdog if t >= self.ready[0]] + [time.monotonic()]
         return max(b - a for a, b in zip(times, times[1:]))
 
     def close(self) -> None:

@@ -171,7 +171,7 @@ def test_a_sensor_url_that_cannot_be_used_is_shown_and_retried(db, tmp_path):
         status = daemon.status()
         assert "vendor_id must be 1 to 4 hex digits" in status["sensor_error"] and status["halted"] is None
         take.write_text('{"format": "dancebox-sensor-take", "version": 1, "transport": "hid"}\n')
-        daemon.sensors.links[0].retry_at = 0.0  # the 2 s retry, without waiting for it
+        daemon.sensors.links[0].retry_at = 0.0  # the retry, without waiting for it
         daemon.step()
         assert daemon.status()["sensor_error"] is None and daemon.links[0].reader is not None
     finally:
