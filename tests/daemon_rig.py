@@ -1,4 +1,4 @@
-"""A real ``dancebox run`` process for fault injection, shared by tests/hil/test_daemon_faults.py and
+"""A real ``dancebox run`` process for fault injection, shared by tests/hil/test_fault_table.py and
 bench/bench_faults.py: its config file, state directory, control socket and sd_notify socket.
 
 The daemon runs as systemd runs it (Type=notify, a watchdog, $STATE_DIRECTORY), with the null

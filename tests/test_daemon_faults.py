@@ -1,6 +1,6 @@
 """Each fault of the fault table, in-process on a virtual clock: the loop goes on, status names
 the cause, and the daemon recovers by itself once the cause is fixed (the real process is in
-tests/hil/test_daemon_faults.py)."""
+tests/hil/test_fault_table.py)."""
 
 from __future__ import annotations
 
