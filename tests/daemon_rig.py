@@ -49,6 +49,14 @@ class Notifications:
             if "WATCHDOG=1" in data:
                 self.watchdog.append(now)
 
+    def wait_ready(self, timeout: float = 20.0) -> float:
+        """Arrival time of the first READY=1, waiting for it."""
+        deadline = time.monotonic() + timeout
+        while not self.ready:
+            assert time.monotonic() < deadline, f"no READY=1 within {timeout} s"
+            time.sleep(0.02)
+        return self.ready[0]
+
     def longest_watchdog_gap(self) -> float:
         """Longest silence of the watchdog from the first READY=1 to now (0 before READY)."""
         if not self.ready:

@@ -38,7 +38,7 @@ def test_faults_at_start_halt_with_the_cause_and_each_fix_is_picked_up(tmp_path,
     try:
         _, status = daemon.wait_status(lambda s: s["halted"] is not None)
         assert "recent_count: expected a finite number, got inf" in status["halted"]
-        assert daemon.notify.ready, "READY=1 is sent while halted (no crash loop)"
+        assert daemon.notify.wait_ready(), "READY=1 is sent while halted (no crash loop)"
 
         daemon.rewrite_config(config(current), hup=False)  # the fix alone is enough: the file is watched
         _, status = daemon.wait_status(lambda s: "checksum mismatch" in (s["halted"] or ""))
