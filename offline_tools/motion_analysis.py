@@ -29,6 +29,8 @@ at 30, 60, 100 or 120 fps give the same curves. Then:
 - the **motion rhythm feature** is the keyframe impulse train convolved with a Gaussian of
   ``rhythm_sigma`` seconds, sampled at any rate: a function of time, like the music's.
 
+A dummy root above the body (game exporters' ``joint_Root`` over ``Hips``) is folded into the body
+root first (:func:`appliance.motion.skeleton.rooted_at_body`), so the database's root is the hips.
 A reference pose (T-pose) held at the start or end of a file is cut first
 (:func:`trim_reference_pose`), so no candidate shows it.
 
@@ -53,9 +55,9 @@ import numpy as np
 from appliance.errors import AnalysisError, BvhError
 from appliance.motion import Motion, load_bvh, skeleton_family, to_y_up
 from appliance.motion import quaternions as quat
-from appliance.motion.skeleton import split_side
+from appliance.motion.skeleton import rooted_at_body, split_side
 
-ANALYSIS_VERSION = 3  # bump when the computation changes, so old cache entries are not reused
+ANALYSIS_VERSION = 4  # bump when the computation changes, so old cache entries are not reused
 
 # Joint parts (after the side is split off) that carry no dance: fingers, toe digits, rig helpers,
 # face. Matched against the lower-case part name from `split_side`.
@@ -465,7 +467,8 @@ def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSetti
         cached = _read_entry(entry, path)
         if cached is not None:
             return cached
-    source = load_bvh(path)
+    # A dummy root above the hips (game exporters) is folded away: the database root is the body's.
+    source = rooted_at_body(load_bvh(path))
     dance, _ = trim_reference_pose(source)  # at the file's rate, before resampling blurs the jump
     motion = to_y_up(dance).resampled(settings.fps)
     # The cache and the database hold float32 rotations: analyse exactly those, so a cached and a

@@ -2,8 +2,12 @@
 
 Reads the BVH found in the wild: any rotation order per joint, 3 or 6 channels (or any subset of
 the six) on any joint, ``End Site`` in any letter case, tabs, CRLF, blank lines, scientific
-notation. Every malformed file raises :class:`BvhError` naming the file, the line and what was
-expected.
+notation, a UTF-8 byte order mark. Every malformed file raises :class:`BvhError` naming the file,
+the line and what was expected, whatever the bytes: the hierarchy is read with a loop, not by
+recursion, so a joint nested thousands deep is no special case; numbers are ASCII decimals (``float``
+would take ``'٣'``, ``int`` refuses ``'³'`` after ``isdigit`` accepted it); the frame time lies in
+:data:`FRAME_TIME_RANGE` and every value within :data:`MAX_ABS_VALUE`, so that resampling and
+kinematics never meet a frame rate or a length they cannot represent.
 
 Position channels are meant two ways in the wild: *added* to the joint's OFFSET (the root OFFSET
 holds the hip height and the channels are small) or *replacing* it (Blender's importer, Mixamo,
@@ -16,6 +20,7 @@ channels, so that both readings of the saved file agree.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,14 +37,25 @@ _CHANNELS = {
     "xrotation": ("rot", "X"), "yrotation": ("rot", "Y"), "zrotation": ("rot", "Z"),
 }
 POSITION_MODES = ("auto", "add", "replace")
+# Seconds per frame accepted: 10 kHz to 0.1 Hz. Capture runs at 24-1000 fps; outside this range a
+# file is broken (1e-320 or 1e308 once made resampling divide by zero or overflow).
+FRAME_TIME_RANGE = (1e-4, 10.0)
+# Largest magnitude of any OFFSET or channel value: 1e9 mm is 1000 km, 1e9 degrees 2.8 million turns.
+# Beyond it nothing is a capture, and squares in the kinematics would head for overflow.
+MAX_ABS_VALUE = 1e9
+MAX_CHANNELS = 6
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_WHOLE = re.compile(r"[+]?[0-9]+")
 
 
 @dataclass
 class _Joint:
     name: str
     parent: int
+    line: int  # of the name, for messages
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     channels: list[str] = field(default_factory=list)
+    channels_line: int | None = None
 
 
 class _Tokens:
@@ -84,14 +100,14 @@ class _Tokens:
 
     def number(self, what: str) -> float:
         token = self.take(what)
-        try:
-            value = float(token)
-        except ValueError:
+        if not _NUMBER.fullmatch(token):
             self.pos -= 1
-            raise self.error(f"expected {what} (a number), found '{token}'") from None
-        if not np.isfinite(value):
+            finite = " finite" if token.lower().lstrip("+-") in ("nan", "inf", "infinity") else ""
+            raise self.error(f"expected {what} (a{finite} number), found '{token[:40]}'")
+        value = float(token)
+        if not abs(value) <= MAX_ABS_VALUE:
             self.pos -= 1
-            raise self.error(f"expected {what} (a finite number), found '{token}'")
+            raise self.error(f"expected {what} (a finite number within +-{MAX_ABS_VALUE:g}), found '{token}'")
         return value
 
 
@@ -122,7 +138,7 @@ def load_bvh(path: str | os.PathLike, position_mode: str = "auto") -> Motion:
         raw = Path(path).read_bytes()
     except OSError as exc:
         raise BvhError(f"cannot read the file: {exc.strerror or exc}", path) from None
-    text = raw.decode("utf-8", errors="replace")
+    text = raw.decode("utf-8-sig", errors="replace")  # -sig: a byte order mark is no part of 'HIERARCHY'
     lines = text.splitlines()
     tokens = _Tokens(lines, path)
     joints, end_parents, end_offsets = _parse_hierarchy(tokens)
@@ -146,48 +162,23 @@ def _parse_hierarchy(tokens: _Tokens) -> tuple[list[_Joint], list[int], list[np.
     if keyword.upper() != "ROOT":
         tokens.pos -= 1
         raise tokens.error(f"expected 'ROOT', found '{keyword}'")
-    _parse_joint(tokens, -1, joints, end_parents, end_offsets)
-    if tokens.peek() is not None:
-        extra = tokens.peek()
-        if extra.upper() == "ROOT":
-            raise tokens.error("a second ROOT: files with several skeletons are not supported")
-        raise tokens.error(f"expected 'MOTION' after the hierarchy, found '{extra}'")
-    return joints, end_parents, end_offsets
-
-
-def _parse_joint(tokens: _Tokens, parent: int, joints: list[_Joint],
-                 end_parents: list[int], end_offsets: list[np.ndarray]) -> None:
-    name_line = tokens.line()
-    name_parts = []
-    while tokens.peek() is not None and tokens.peek() != "{" and tokens.items[tokens.pos][1] == name_line:
-        name_parts.append(tokens.take("a joint name"))
-    if not name_parts:
-        raise tokens.error("expected a joint name")
-    index = len(joints)
-    joint = _Joint(" ".join(name_parts), parent)
-    joints.append(joint)
-    tokens.expect("{")
-    while True:
+    open_joints = [_open_joint(tokens, -1, joints)]  # a stack, not recursion: any depth reads
+    while open_joints:
+        index = open_joints[-1]
+        joint = joints[index]
         keyword = tokens.take("'OFFSET', 'CHANNELS', 'JOINT', 'End Site' or '}'")
         upper = keyword.upper()
         if upper == "OFFSET":
             joint.offset = np.array([tokens.number(f"OFFSET {axis} of joint '{joint.name}'") for axis in "xyz"])
         elif upper == "CHANNELS":
-            count_token = tokens.take("a channel count")
-            if not count_token.isdigit():
+            if joint.channels_line is not None:
                 tokens.pos -= 1
-                raise tokens.error(f"expected a channel count after CHANNELS, found '{count_token}'")
-            for _ in range(int(count_token)):
-                channel = tokens.take(f"a channel name of joint '{joint.name}'")
-                if channel.lower() not in _CHANNELS:
-                    tokens.pos -= 1
-                    raise tokens.error(
-                        f"unknown channel name '{channel}' on joint '{joint.name}' "
-                        "(expected Xposition, Yposition, Zposition, Xrotation, Yrotation or Zrotation)")
-                joint.channels.append(channel.lower())
-            _check_channels(tokens, joint)
+                raise tokens.error(f"a second CHANNELS line in joint '{joint.name}' "
+                                   f"(the first is on line {joint.channels_line})")
+            joint.channels_line = tokens.items[tokens.pos - 1][1]
+            _parse_channels(tokens, joint)
         elif upper == "JOINT":
-            _parse_joint(tokens, index, joints, end_parents, end_offsets)
+            open_joints.append(_open_joint(tokens, index, joints))
         elif upper == "END":
             site = tokens.take("'Site'")
             if site.upper() != "SITE":
@@ -196,12 +187,47 @@ def _parse_joint(tokens: _Tokens, parent: int, joints: list[_Joint],
             end_parents.append(index)
             end_offsets.append(_parse_end_site(tokens, joint.name))
         elif upper == "}":
-            return
+            open_joints.pop()
         else:
             tokens.pos -= 1
             raise tokens.error(
                 f"expected 'OFFSET', 'CHANNELS', 'JOINT', 'End Site' or '}}' in joint '{joint.name}', "
                 f"found '{keyword}'")
+    if tokens.peek() is not None:
+        extra = tokens.peek()
+        if extra.upper() == "ROOT":
+            raise tokens.error("a second ROOT: files with several skeletons are not supported")
+        raise tokens.error(f"expected 'MOTION' after the hierarchy, found '{extra}'")
+    return joints, end_parents, end_offsets
+
+
+def _open_joint(tokens: _Tokens, parent: int, joints: list[_Joint]) -> int:
+    """Read a joint's name (the rest of its line) and its '{'; returns the new joint's index."""
+    name_line = tokens.line()
+    name_parts = []
+    while tokens.peek() is not None and tokens.peek() != "{" and tokens.items[tokens.pos][1] == name_line:
+        name_parts.append(tokens.take("a joint name"))
+    if not name_parts:
+        raise tokens.error("expected a joint name")
+    joints.append(_Joint(" ".join(name_parts), parent, name_line))
+    tokens.expect("{")
+    return len(joints) - 1
+
+
+def _parse_channels(tokens: _Tokens, joint: _Joint) -> None:
+    count_token = tokens.take("a channel count")
+    if not _WHOLE.fullmatch(count_token) or int(count_token) > MAX_CHANNELS:
+        tokens.pos -= 1
+        raise tokens.error(f"expected a channel count of 0 to {MAX_CHANNELS} after CHANNELS, found '{count_token}'")
+    for _ in range(int(count_token)):
+        channel = tokens.take(f"a channel name of joint '{joint.name}'")
+        if channel.lower() not in _CHANNELS:
+            tokens.pos -= 1
+            raise tokens.error(
+                f"unknown channel name '{channel}' on joint '{joint.name}' "
+                "(expected Xposition, Yposition, Zposition, Xrotation, Yrotation or Zrotation)")
+        joint.channels.append(channel.lower())
+    _check_channels(tokens, joint)
 
 
 def _check_channels(tokens: _Tokens, joint: _Joint) -> None:
@@ -244,18 +270,18 @@ def _parse_motion_header(lines: list[str], motion_line: int, path: str) -> tuple
             raise BvhError(f"missing '{label}' line after MOTION", path, index)
     frames_text, frames_line = values["frames"]
     time_text, time_line = values["frame time"]
-    try:
-        num_frames = int(frames_text)
-    except ValueError:
-        raise BvhError(f"expected a whole number after 'Frames:', found '{frames_text}'", path, frames_line) from None
-    try:
-        frame_time = float(time_text)
-    except ValueError:
-        raise BvhError(f"expected seconds after 'Frame Time:', found '{time_text}'", path, time_line) from None
+    if not _WHOLE.fullmatch(frames_text):
+        raise BvhError(f"expected a whole number after 'Frames:', found '{frames_text}'", path, frames_line)
+    num_frames = int(frames_text)
     if num_frames < 1:
         raise BvhError(f"expected at least one frame, 'Frames:' says {num_frames}", path, frames_line)
-    if not np.isfinite(frame_time) or frame_time <= 0.0:
-        raise BvhError(f"expected a positive 'Frame Time:', found '{time_text}'", path, time_line)
+    low, high = FRAME_TIME_RANGE
+    if not _NUMBER.fullmatch(time_text):
+        raise BvhError(f"expected seconds after 'Frame Time:', found '{time_text}'", path, time_line)
+    frame_time = float(time_text)
+    if not low <= frame_time <= high:
+        raise BvhError(f"expected a positive 'Frame Time:' of {low:g} to {high:g} seconds ({1 / low:g} to "
+                       f"{1 / high:g} frames per second), found '{time_text}'", path, time_line)
     return num_frames, frame_time, index
 
 
@@ -289,21 +315,27 @@ def _parse_frames(lines: list[str], first: int, num_frames: int, num_channels: i
             flat = np.fromstring(" ".join(data_lines), dtype=np.float64, sep=" ")
     except ValueError:  # numpy >= 2.3 raises on a token it cannot read; older ones stop short
         flat = np.zeros(0)
-    if flat.size != num_frames * num_channels or not np.all(np.isfinite(flat)):
+    if flat.size != num_frames * num_channels or not np.all(np.abs(flat) <= MAX_ABS_VALUE):
         _raise_bad_value(data_lines, numbers, path)
     return flat.reshape(num_frames, num_channels)
 
 
 def _raise_bad_value(data_lines: list[str], numbers: list[int], path: str) -> None:
+    """Find the token that spoiled the fast read and raise its line and column."""
     for line, number in zip(data_lines, numbers):
         for column, token in enumerate(line.split(), start=1):
-            try:
-                value = float(token)
-            except ValueError:
-                raise BvhError(f"expected a number in column {column}, found '{token}'", path, number) from None
-            if not np.isfinite(value):
+            if token.lower().lstrip("+-") in ("nan", "inf", "infinity"):
                 raise BvhError(f"expected a finite number in column {column}, found '{token}'", path, number)
-    raise BvhError("the motion block could not be read as numbers", path)
+            if not _NUMBER.fullmatch(token):
+                raise BvhError(f"expected a number in column {column}, found '{token[:40]}'", path, number)
+            if not abs(float(token)) <= MAX_ABS_VALUE:
+                raise BvhError(f"expected a finite number within +-{MAX_ABS_VALUE:g} in column {column}, "
+                               f"found '{token[:40]}'", path, number)
+    # Every token is a number, yet numpy read something else: a separator it does not take.
+    for line, number in zip(data_lines, numbers):
+        if not line.isascii():
+            raise BvhError("a frame line holds characters other than ASCII numbers and spaces", path, number)
+    raise BvhError("the motion block could not be read as numbers", path, numbers[0] if numbers else None)
 
 
 def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: list[np.ndarray],
@@ -329,7 +361,7 @@ def _build_motion(joints: list[_Joint], end_parents: list[int], end_offsets: lis
             column += 1
         if len(order) not in (0, 3) or (order and len(set(order)) != 3):
             raise BvhError(f"joint '{joint.name}' has rotation channels '{order}': expected none or all "
-                           "three axes once each", path)
+                           "three axes once each", path, joint.channels_line or joint.line)
         orders.append(order or "ZXY")
         if order:
             by_order.setdefault(order, ([], []))
@@ -384,11 +416,20 @@ def _guess_position_mode(offset: np.ndarray, values: np.ndarray) -> str:
     while the hips stay near one height, so the up axis decides. (Comparing the whole 3-D median
     let the travel win: a Mixamo dancer starting 60 cm off-centre read as "add", hips at twice
     their height.) An axis whose OFFSET is zero reads the same both ways and votes nothing.
+
+    One sign outweighs the vote: a channel whose median restates an OFFSET component (within 25 %),
+    keeping to a band narrower than half that component, is a replacement. Under "add" that joint would sit at twice its offset, a coincidence;
+    while channels near zero under "replace" only mean the body is near the origin, which is where
+    captures are made. (Bandai Namco's hips restate the hip height in Y, but their OFFSET also holds
+    Z = -452 cm, another rest place: the vote read "add", hips at 187 cm.)
     """
     if np.linalg.norm(offset) < 1e-9:
         return "add"  # both readings agree
     median = np.median(values, axis=0)
     spread = np.percentile(values, 75, axis=0) - np.percentile(values, 25, axis=0)
+    tight = np.abs(offset) > 2 * spread  # the channel keeps to a band narrower than the offset
+    if np.any(tight & (np.abs(median - offset) <= 0.25 * np.abs(offset))):
+        return "replace"
     closer_to_offset = np.abs(median) - np.abs(median - offset)
     votes = closer_to_offset / (spread + 1e-3 * np.abs(offset).max())
     return "replace" if votes.sum() > 0 else "add"
@@ -411,7 +452,7 @@ def save_bvh(motion: Motion, path: str | os.PathLike, *, precision: int = 6) -> 
     columns: list[np.ndarray] = []
     local = motion.local_translations()
 
-    def write_joint(j: int, depth: int) -> None:
+    def open_joint(j: int, depth: int) -> None:
         pad = "\t" * depth
         keyword = "ROOT" if j == 0 else "JOINT"
         out.append(f"{pad}{keyword} {motion.joint_names[j]}")
@@ -426,8 +467,9 @@ def save_bvh(motion: Motion, path: str | os.PathLike, *, precision: int = 6) -> 
         euler = np.degrees(np.unwrap(quat.to_euler(motion.rotations[:, j], order), axis=0))
         columns.append(euler)
         out.append(pad + f"\tCHANNELS {len(names)} " + " ".join(names))
-        for child in children[j]:
-            write_joint(child, depth + 1)
+
+    def close_joint(j: int, depth: int) -> None:
+        pad = "\t" * depth
         for end in ends.get(j, []):
             out.append(pad + "\tEnd Site")
             out.append(pad + "\t{")
@@ -435,7 +477,16 @@ def save_bvh(motion: Motion, path: str | os.PathLike, *, precision: int = 6) -> 
             out.append(pad + "\t}")
         out.append(pad + "}")
 
-    write_joint(0, 0)
+    stack = [(0, 0, False)]  # (joint, depth, children written): a loop, so any depth writes
+    while stack:
+        j, depth, done = stack.pop()
+        if done:
+            close_joint(j, depth)
+            continue
+        open_joint(j, depth)
+        stack.append((j, depth, True))
+        stack.extend((child, depth + 1, False) for child in reversed(children[j]))
+
     out.append("MOTION")
     out.append(f"Frames: {motion.num_frames}")
     out.append(f"Frame Time: {motion.frame_time:.7f}")

@@ -139,8 +139,9 @@ class Motion:
                 world_pos[:, j] = self.root_translation
                 continue
             world_rot[:, j] = world_rot[:, p] @ local_rot[:, j]
-            offset = self.translations[:, j] if animated else self.offsets[j]
-            world_pos[:, j] = world_pos[:, p] + np.einsum("fab,...b->fa", world_rot[:, p], offset)
+            # Animated translations are (F, 3), one per frame; a fixed offset (3,) serves every frame.
+            offset = self.translations[:, j] if animated else np.broadcast_to(self.offsets[j], (self.num_frames, 3))
+            world_pos[:, j] = world_pos[:, p] + np.einsum("fab,fb->fa", world_rot[:, p], offset)
         return world_rot, world_pos
 
     def world_positions(self, include_end_sites: bool = False) -> np.ndarray:

@@ -65,6 +65,82 @@ def end_sites_by_joint(motion: Motion) -> dict[int, list[np.ndarray]]:
     return ends
 
 
+def _never_moves(motion: Motion, joint: int) -> bool:
+    """Whether ``joint``'s local rotation and translation are the same in every frame (2 or more)."""
+    if motion.num_frames < 2:
+        return False
+    local = motion.root_translation if joint == 0 else (
+        motion.translations[:, joint] if motion.translations is not None else None)
+    scale = 1e-9 * max(1.0, float(np.abs(motion.offsets).max(initial=0.0)))
+    if local is not None and np.ptp(local, axis=0).max() > scale:
+        return False
+    turn = quat.qangle(quat.qmul(quat.qconj(motion.rotations[:1, joint]), motion.rotations[:, joint]))
+    return bool(turn.max() < 1e-6)
+
+
+def body_root(motion: Motion) -> int:
+    """The joint that carries the body: the root, or the first joint below placement roots.
+
+    Game pipelines (Bandai Namco's dataset, many Unity and Unreal exporters) put a dummy ROOT above
+    the hips: one child, no End Site, never moving, while the hips' own position channels carry
+    the body. Such roots are passed over (a chain of them too); any other root is the body root.
+    """
+    children = children_of(motion.parents)
+    has_end = set(int(p) for p in motion.end_site_parents)
+    joint = 0
+    while len(children[joint]) == 1 and joint not in has_end and _never_moves(motion, joint):
+        joint = children[joint][0]
+    return joint
+
+
+def rooted_at_body(motion: Motion) -> Motion:
+    """``motion`` with the placement roots above :func:`body_root` folded into it, exactly.
+
+    The body root becomes joint 0, its world rotation and position per frame the new root's, so
+    every remaining joint stays where it was, frame for frame. Up axis, facing, the floor and foot
+    contact then read the body as in any other file, and the database's root (rotations and one
+    root translation) carries the dancer's travel. Returns ``motion`` itself when joint 0 already
+    is the body root.
+    """
+    top = body_root(motion)
+    if top == 0:
+        return motion
+    chain = set()
+    joint = top
+    while motion.parents[joint] >= 0:
+        joint = int(motion.parents[joint])
+        chain.add(joint)
+    kept = [j for j in range(motion.num_joints) if j not in chain]
+    remap = np.full(motion.num_joints, -1)
+    remap[kept] = np.arange(len(kept))
+    world_rotation = motion.rotations[:, top].copy()
+    for j in sorted(chain, reverse=True):  # from the body root's parent up to joint 0
+        world_rotation = quat.qmul(motion.rotations[:, j], world_rotation)
+    root = motion.world_positions()[:, top]
+    rotations = motion.rotations[:, kept].copy()
+    rotations[:, 0] = world_rotation
+    translations = None
+    if motion.translations is not None:
+        translations = motion.translations[:, kept].copy()
+        translations[:, 0] = root
+        scale = 1e-9 * max(1.0, float(np.abs(motion.offsets).max(initial=0.0)))
+        if len(kept) < 2 or np.ptp(translations[:, 1:], axis=0).max() <= scale:
+            translations = None  # below the body, the channels only restate the offsets
+    ends = np.isin(motion.end_site_parents, kept)
+    return replace(
+        motion,
+        joint_names=[motion.joint_names[j] for j in kept],
+        parents=np.array([remap[motion.parents[j]] if j != top else -1 for j in kept], dtype=np.int64),
+        offsets=motion.offsets[kept].copy(),
+        rotations=rotations,
+        root_translation=root.copy(),
+        translations=translations,
+        end_site_parents=remap[motion.end_site_parents[ends]].astype(np.int64),
+        end_site_offsets=motion.end_site_offsets[ends].reshape(-1, 3).copy(),
+        rotation_orders=[motion.rotation_orders[j] for j in kept],
+    )
+
+
 def find_joint(motion: Motion, role: str) -> int:
     """Index of the joint that plays ``role`` (one of :data:`ROLES`).
 
@@ -83,7 +159,7 @@ def find_joint(motion: Motion, role: str) -> int:
     matches = [j for j, n in enumerate(motion.joint_names) if split_side(n) == (side, split_side(n)[1])
                and split_side(n)[1] in wanted]
     if role == "hips" and not matches:
-        return 0
+        return body_root(motion)
     if not matches:
         raise KeyError(f"no joint for role {role!r} in {motion.name or 'the skeleton'} "
                        f"(joints: {', '.join(motion.joint_names)})")
@@ -142,9 +218,13 @@ def up_axis(motion: Motion) -> int:
 
 
 def _chain_length(motion: Motion, joint: int) -> float:
-    """Summed bone lengths from the root down to ``joint``."""
+    """Summed bone lengths from the body root (:func:`body_root`) down to ``joint``.
+
+    Not from joint 0: a placement root's child holds the body's place in its offset, no bone.
+    """
     length = 0.0
-    while motion.parents[joint] >= 0:
+    top = body_root(motion)
+    while motion.parents[joint] >= 0 and joint != top:
         length += float(np.linalg.norm(motion.offsets[joint]))
         joint = int(motion.parents[joint])
     return length
