@@ -352,7 +352,7 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
     timings["music"] = time.perf_counter() - clock
 
     result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings)
-    result.summary["library_errors"] = [{"path": p, "error": e} for p, e in library.errors]
+    result.summary["library_errors"] = [e.as_dict() for e in library.errors]
     if report_dir is not None:
         clock = time.perf_counter()
         from .report import write_report
@@ -451,7 +451,8 @@ def _cmd_library(args: Any) -> int:
     library = load_library(args.folders, MotionSettings(fps=args.fps), jobs=args.jobs,
                            use_cache=not args.no_cache, progress=_file_bar("motion library", _progress_enabled()))
     if not library.clips and not library.errors:
-        raise AnalysisError(f"no BVH files under {', '.join(args.folders)}: the motion library is empty")
+        raise AnalysisError(f"no BVH files under {', '.join(args.folders)} (nor in any subfolder or linked "
+                            "folder): the motion library is empty")
     files = []
     for clip in library.clips:
         intensity = clip.analysis.intensity
@@ -464,7 +465,7 @@ def _cmd_library(args: Any) -> int:
             "cached": clip.from_cache})
     families = {name: {"files": len(c), "seconds": round(sum(x.motion.duration for x in c), 2)}
                 for name, c in library.families.items()}
-    errors = [{"path": p, "error": e} for p, e in library.errors]
+    errors = [e.as_dict() for e in library.errors]
     if args.json:
         print(json.dumps({"ok": not errors, "files": files, "errors": errors, "families": families,
                           "library_seconds": round(library.seconds, 3)}))
@@ -474,7 +475,7 @@ def _cmd_library(args: Any) -> int:
             print(f"{f['path']}: {f['frames']} frames at {f['fps']:g} fps ({f['duration']:.1f} s), "
                   f"{f['joints']} joints, {f['skeleton']}, intensity {span} rad/s")
         for e in errors:
-            print(f"{e['path']}: error: {e['error']}")
+            print(f"error: {e['error']}" + ("" if e["where"] in e["error"] else f" (at {e['where']})"))
         for name, info in families.items():
             print(f"family {name}: {info['files']} files, {info['seconds'] / 60:.1f} min")
     return 1 if errors else 0

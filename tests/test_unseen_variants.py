@@ -287,3 +287,24 @@ def test_a_leading_reference_pose_is_cut_and_a_dance_left_alone(shared_data):
     assert trim_reference_pose(cc)[1] == 0
     calm = replace(trimmed, rotations=quat.slerp(quat.identity(trimmed.rotations.shape[:2]), trimmed.rotations, 0.3))
     assert trim_reference_pose(calm) == (calm, 0)  # rest pose not distinct from the dance
+
+
+def test_game_exporter_gestures_build_and_render_a_standing_dancer(workdir, shared_data, base_song):
+    """Bandai Namco's files (a dummy ROOT above the hips, 6 channels on every joint) build with the
+    commands a user runs, and the rendered dancer stands: hips about 93 cm over the floor."""
+    out = workdir / "out" / "bandai_namco"
+    out.mkdir(parents=True)
+    code, build = _cli_json(dancebox_build, ["db", "--music", str(base_song), "--library",
+                                             str(shared_data / "gestures" / "bandai_namco"),
+                                             "--out", str(out / "song.dbx"), "--max-candidates", "60"])
+    assert code == 0 and build["library_errors"] == [], build
+    db = SongDatabase.load(out / "song.dbx")
+    assert db.joint_names[0] == "Hips" and len(db.joint_names) == 21  # the dummy root folded away
+    code, render = _cli_json(dancebox, ["render", "--db", str(out / "song.dbx"), "--out", str(out / "dance.bvh"),
+                                        "--seconds", str(RENDER_SECONDS)])
+    assert code == 0, render
+    dance = load_bvh(out / "dance.bvh")
+    y = dance.world_positions()[..., 1]
+    assert 80.0 < np.median(y[:, 0]) < 100.0, f"hips {np.median(y[:, 0]):.1f} cm over the floor"
+    assert 0.0 < np.median(y.min(axis=1)) < 10.0, "the toes are not on the floor"
+    _assert_standing(_stance(dance, figure_height(db.skeleton())), "rendered gestures")

@@ -3,7 +3,8 @@
 dancebox is scored on held-out songs and capture with other skeletons, frame rates, units and
 up axes. Each generator here takes shared data (a :class:`Motion`, a decoded song) and writes a file
 a real exporter could have written: Mixamo (position channels on every joint that restate the
-OFFSET, the "replace" reading), CMU's original naming with a different Euler order per joint, a
+OFFSET, the "replace" reading), game pipelines (a dummy root above the hips, 6 channels on every
+joint, Bandai Namco style), CMU's original naming with a different Euler order per joint, a
 Z-up world, other frame rates, inches or millimetres, a leading T-pose; songs at other rates, channel
 counts and containers, with leading silence, in 3/4, very slow or very fast.
 
@@ -263,6 +264,43 @@ def save_bvh_positions_everywhere(motion: Motion, path: str | os.PathLike, preci
     Path(path).write_text("\n".join(lines) + "\n" + "\n".join(row % tuple(r) for r in table) + "\n")
 
 
+def save_bvh_game_exporter(motion: Motion, path: str | os.PathLike, precision: int = 6) -> None:
+    """Write BVH as game pipelines do (Bandai Namco's dataset, many Unity and Unreal exporters): a
+    dummy ROOT ``joint_Root`` (zero OFFSET, never moving) above the body, 6 channels on every joint
+    (``Zrotation Xrotation Yrotation``), each joint's position channels restating its OFFSET, and
+    the body root's channels holding its place while its OFFSET holds another rest place (three
+    figure heights behind, as Bandai Namco's hips hold Z = -452 cm)."""
+    from appliance.motion import figure_height
+
+    children = children_of(motion.parents)
+    ends = end_sites_by_joint(motion)
+    fmt = f"{{:.{precision}f}}"
+    rest_place = motion.root_translation[0] + np.array([0.0, 0.0, -3.0 * figure_height(motion)])
+    channels = "CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
+    lines = ["HIERARCHY", "ROOT joint_Root", "{", "\tOFFSET 0 0 0", "\t" + channels]
+    columns = [np.zeros((motion.num_frames, 6))]
+
+    def write(j: int, depth: int) -> None:
+        pad = "\t" * depth
+        lines.extend([f"{pad}JOINT {motion.joint_names[j]}", pad + "{"])
+        offset = rest_place if j == 0 else motion.offsets[j]
+        lines.extend([pad + "\tOFFSET " + " ".join(fmt.format(v) for v in offset), pad + "\t" + channels])
+        position = motion.root_translation if j == 0 else np.broadcast_to(motion.offsets[j], (motion.num_frames, 3))
+        columns.extend([position, np.degrees(np.unwrap(quat.to_euler(motion.rotations[:, j], "ZXY"), axis=0))])
+        for c in children[j]:
+            write(c, depth + 1)
+        for end in ends.get(j, []):
+            lines.extend([pad + "\tEnd Site", pad + "\t{",
+                          pad + "\t\tOFFSET " + " ".join(fmt.format(v) for v in end), pad + "\t}"])
+        lines.append(pad + "}")
+
+    write(0, 1)
+    lines += ["}", "MOTION", f"Frames: {motion.num_frames}", f"Frame Time: {motion.frame_time:.7f}"]
+    table = np.concatenate(columns, axis=1)
+    row = " ".join([f"%.{precision}f"] * table.shape[1])
+    Path(path).write_text("\n".join(lines) + "\n" + "\n".join(row % tuple(r) for r in table) + "\n")
+
+
 BROKEN_BVH = "HIERARCHY\nROOT Hips\n{\n\tOFFSET 0 0 0\n\tCHANNELS 6 Xposition Yposition Zposition\n"
 
 
@@ -308,6 +346,8 @@ def write_motion_variant(name: str, data: Path, root: Path) -> MotionVariant:
     skeleton = None
     if name == "mixamo":
         clips, convention, writer = [mixamo_from_daz(m) for m in sources], "mixamo", save_bvh_positions_everywhere
+    elif name == "game_exporter":
+        clips, convention, writer = [rescaled(m, 100.0) for m in sources], "daz", save_bvh_game_exporter
     elif name == "cmu_orders":
         clips, convention = [cmu_from_daz(m) for m in sources], "cmu"
     elif name == "z_up_cc":
@@ -335,7 +375,7 @@ def write_motion_variant(name: str, data: Path, root: Path) -> MotionVariant:
                          height=figure_height(first), files=len(clips), broken=broken, skeleton=skeleton)
 
 
-MOTION_VARIANTS = ("mixamo", "cmu_orders", "z_up_cc", "fps_120", "fps_30", "fps_24", "fps_100", "inches",
+MOTION_VARIANTS = ("mixamo", "game_exporter", "cmu_orders", "z_up_cc", "fps_120", "fps_30", "fps_24", "fps_100", "inches",
                    "millimetres_cc", "tpose_start", "mixed_broken")
 
 

@@ -138,6 +138,27 @@ def load_bvh(path: str | os.PathLike, position_mode: str = "auto") -> Motion:
         raw = Path(path).read_bytes()
     except OSError as exc:
         raise BvhError(f"cannot read the file: {exc.strerror or exc}", path) from None
+    return parse_bvh(raw, path, position_mode)
+
+
+def parse_bvh(raw: bytes, path: str = "<bytes>", position_mode: str = "auto") -> Motion:
+    """Read BVH from bytes (what :func:`load_bvh` does after reading the file).
+
+    Parameters
+    ----------
+    raw : bytes
+        The file's content, UTF-8 (a byte order mark is skipped; undecodable bytes are replaced).
+    path : str
+        Named in messages and as the motion's name.
+    position_mode : {"auto", "add", "replace"}
+
+    Raises
+    ------
+    BvhError
+        Whatever the bytes, when they are not a BVH this reader takes; names path, line and reason.
+    """
+    if position_mode not in POSITION_MODES:
+        raise BvhError(f"position_mode must be one of {', '.join(POSITION_MODES)}, not {position_mode!r}")
     text = raw.decode("utf-8-sig", errors="replace")  # -sig: a byte order mark is no part of 'HIERARCHY'
     lines = text.splitlines()
     tokens = _Tokens(lines, path)

@@ -156,15 +156,15 @@ def find_joint(motion: Motion, role: str) -> int:
     if role in ("hips", "spine", "chest", "neck", "head"):
         side, part = None, role
     wanted = _PARTS[part]
-    matches = [j for j, n in enumerate(motion.joint_names) if split_side(n) == (side, split_side(n)[1])
-               and split_side(n)[1] in wanted]
+    sides = [split_side(n) for n in motion.joint_names]
+    matches = [j for j, (s, p) in enumerate(sides) if s == side and p in wanted]
     if role == "hips" and not matches:
         return body_root(motion)
     if not matches:
         raise KeyError(f"no joint for role {role!r} in {motion.name or 'the skeleton'} "
                        f"(joints: {', '.join(motion.joint_names)})")
     # Prefer the name earliest in the part's synonym list, then the one nearest the root.
-    return min(matches, key=lambda j: (wanted.index(split_side(motion.joint_names[j])[1]), j))
+    return min(matches, key=lambda j: (wanted.index(sides[j][1]), j))
 
 
 def skeleton_signature(motion: Motion) -> str:
