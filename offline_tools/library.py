@@ -136,8 +136,12 @@ def _walk(folder: Path, seen: set[str], errors: list[FileError] | None) -> list[
         subfolders.sort()
         for name in names:
             path = Path(here) / name
-            if path.suffix.lower() == ".bvh" and path.is_file():
+            if path.suffix.lower() != ".bvh":
+                continue
+            if path.is_file():
                 found.append(path)
+            elif path.is_symlink() and errors is not None:
+                errors.append(FileError(str(path), f"{path}: a link to nothing ({os.readlink(path)})", str(path)))
     return found
 
 
@@ -176,6 +180,7 @@ def load_library(folders: Sequence[str | os.PathLike], settings: MotionSettings 
     AnalysisError
         A folder does not exist.
     """
+    folders = list(folders)
     search_errors: list[FileError] = []
     paths = [str(p) for p in find_bvh_files(folders, search_errors)]
     work = [(p, settings, use_cache) for p in paths]
