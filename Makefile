@@ -36,7 +36,7 @@ venv: .stamp-venv
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[offline,device,test]'
-	$(BIN)/python -m offline_tools.numba_guard
+	$(BIN)/python -m offline_tools.music_analysis  # compiles and caches librosa's numba kernels once
 	@touch $@
 
 test: setup

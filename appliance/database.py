@@ -46,7 +46,7 @@ trans_fallback         (T,) u1     1 where no candidate was under the threshold:
 =====================  ==========  ==========================================================
 
 Header keys: ``format``, ``version``, ``song`` (``name``, ``sha256``, ``duration``, ``tempo``,
-``meter``), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
+``meter``, ``beats_source``: "tracked" or the beat file / ``--bpm`` the user gave), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
 ``fps`` (frame rate of the pool), ``clips`` (list of ``name``, ``sha256``, ``fps``), ``builder``
 (settings used), ``arrays`` (the table: dtype, shape, offset).
 """
@@ -275,6 +275,7 @@ class SongDatabase:
             "song_sha256": self.header["song"].get("sha256"),
             "song_seconds": self.header["song"].get("duration"),
             "tempo": self.header["song"].get("tempo"),
+            "beats_source": self.header["song"].get("beats_source", "tracked"),
             "skeleton": self.header["skeleton"].get("family"),
             "joints": len(self.arrays["parents"]),
             "fps": self.fps,

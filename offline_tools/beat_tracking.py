@@ -1,27 +1,27 @@
 """Onset envelope, tempo, beats and downbeats of a song.
 
-The tracker is librosa's dynamic-programming beat tracker (Ellis 2007) fed with a better tempo:
+The tracker is librosa's (Ellis 2007: onset envelope, tempo from the prior-weighted tempogram,
+beats by dynamic programming at that tempo), and departs from it in one place only, on strong
+evidence: the metrical level.
 
-* onset envelope: positive log-mel spectral flux averaged over 128 mel bands (librosa's
-  `onset_strength`), hop 512 at 22050 Hz (43 frames/s);
-* tempo: the autocorrelation of the whole envelope, weighted by a log-normal prior centred on
-  120 BPM with a one-octave spread (people tap near 120 BPM), with the peak lag refined by parabolic
-  interpolation. librosa's own estimate snaps to whole lags, which at 43 frames/s is 3-5 % apart above
-  120 BPM; a beat grid that far off drifts off the beat within a few bars;
-* beats: librosa's DP (`librosa.beat.beat_track`) with that tempo, on the envelope interpolated to
-  4x the frame rate (librosa rounds the period to whole frames, which would undo the sub-frame tempo);
-* metrical level: the autocorrelation and the prior cannot tell a fast song's beat from its half
-  time, or a slow song's beat from its eighth notes. Drums can: in most popular music the kick and
-  the snare take turns beat by beat (kick on 1 and 3, snare on the backbeat 2 and 4), so the level
-  whose beats alternate between a kick-band and a snare-band accent is the one people tap. The half and
-  double tempo are tracked too, and one of them replaces the first choice only when it shows that
-  alternation clearly and the first choice does not (`choose_metrical_level`). Music with no drums
-  shows none at any level and keeps the first choice.
+* onset envelope: positive log-mel spectral flux pooled over 128 mel bands (librosa's
+  `onset_strength`; the median over bands, as librosa's `beat_track` takes it, unless the fit says
+  the mean), hop 512 at 22050 Hz (43 frames/s);
+* tempo: librosa's estimate (`librosa.feature.tempo`, log-normal prior at 120 BPM);
+* beats: librosa's DP (`librosa.beat.beat_track`) at the chosen tempo, so the beats are placed the
+  way librosa places them (an earlier 4x-upsampled, tighter DP placed them worse on unseen clips);
+* metrical level: the tempogram and its prior cannot tell a fast song's beat from its half time, or
+  a slow song's beat from its eighth notes. Drums can: in most popular music the kick and the snare
+  take turns beat by beat (kick on 1 and 3, snare on the backbeat 2 and 4), so the level whose beats
+  alternate between a kick-band and a snare-band accent is the one people tap. The half and double
+  tempo are tracked too, and one of them replaces librosa's level only when its alternation is above
+  a threshold and a margin above that of librosa's level (`choose_metrical_level`; the half and the
+  double have their own). Music with no drums shows none at any level and keeps librosa's.
 
-Measured on the 30 annotated GTZAN clips (bench/bench_beats.py): mean F 0.882 against librosa's
-0.812 (the backbeat level choice alone: 0.839 -> 0.882). The other choices tried (superflux-style
-median aggregation, multi-band flux, HPSS percussive flux, a comb filter over tempo harmonics, a
-learned octave rule) did not beat this on the held-back half.
+Every band, threshold and the DP's tightness (`TrackerSettings`) is fitted by
+`bench/bench_beats.py`, by leave-one-genre-out cross-validation over the annotated shared GTZAN
+clips; the defaults below are the same procedure's choice on all the annotated shared music, and
+the figures to quote are the bench's left-out-fold scores.
 
 Downbeats: the meter (3 or 4) and the bar phase come from per-beat cues that rise at bar starts
 (bass onsets and harmonic change); see `estimate_bars`.
@@ -35,32 +35,48 @@ import numpy as np
 
 HOP_LENGTH = 512
 N_FFT = 2048  # librosa onset strength's frame: 93 ms at 22050 Hz
-TEMPO_PRIOR_BPM = 120.0
-TEMPO_PRIOR_OCTAVES = 1.0
-MIN_BPM, MAX_BPM = 50.0, 320.0  # below 50 BPM a dancer feels the half bar, not the beat
-# librosa's DP rounds the beat period to whole frames: at 43 frames/s that is up to 2-3 % off at
-# 100-170 BPM, so a sub-frame tempo would be thrown away. The DP runs on the envelope interpolated
-# to DP_UPSAMPLE times the frame rate, where the rounding costs at most 0.5 %.
-DP_UPSAMPLE = 4
-# Penalty on log(interval / period)^2. On the coarse grid the 1-frame quantisation itself held the
-# beats to the period; on the 4x grid a 1-frame step is only 1 %, so the penalty must do that work.
-TIGHTNESS = 800.0
-# Kick drum fundamentals sit at 40-120 Hz; stopping at 150 Hz keeps most bass-guitar notes out (with
-# the band taken up to 300 Hz the bass line blurs the kick pattern and the cue stops working).
-KICK_BAND_HZ = (30.0, 150.0)
-# The snare's crack (and claps), below the hi-hats: dance music's off-beat hats above ~5 kHz would
-# otherwise alternate with a four-on-the-floor kick just like a backbeat, and double its tempo
-# (a kick-and-hat house loop at 100-118 BPM read as 200-236 with a 2-8 kHz band; GTZAN F is the same
-# 0.882 with either band).
-SNARE_BAND_HZ = (1000.0, 4000.0)
-# Alternation a level must show to replace the first choice (product of two z-score contrasts: about
-# 1 for a plain rock beat, mostly within +-0.2 and as often negative for music without drums), and
-# its lead over the first choice.
-BACKBEAT_MIN = 0.2
-BACKBEAT_MARGIN = 0.15
-# Levels the drums may move the beat to. Below 60 BPM listeners tap the faster pulse; above 240 BPM
-# (four taps a second) the slower one, whatever the drums do.
-LEVEL_RANGE_BPM = (60.0, 240.0)
+AGGREGATES = {"mean": np.mean, "median": np.median}
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """The tracker's fitted choices (bench/bench_beats.py fits them; the defaults are its choice).
+
+    Attributes
+    ----------
+    aggregate : {"median", "mean"}
+        How `beat_envelope` pools the mel bands' flux (librosa's beat tracker: median).
+    kick_band_hz : tuple of float
+        Band of the kick drum's onsets (fundamentals at 40-120 Hz; a band reaching the bass guitar
+        blurs the kick pattern).
+    snare_band_hz : tuple of float
+        Band of the snare's crack and claps, below the hi-hats (off-beat hats alternate with a
+        four-on-the-floor kick just like a backbeat would).
+    double_min, half_min : float
+        Backbeat alternation (`backbeat_alternation`, about 1 for a plain rock beat, mostly within
+        +-0.2 without drums) the double (half) tempo must show to replace librosa's level.
+    double_margin, half_margin : float
+        Its lead over the alternation at librosa's level.
+    level_range_bpm : tuple of float
+        Levels the drums may move the beat to.
+    tightness : float
+        librosa's DP tightness (its default is 100).
+    """
+
+    aggregate: str = "median"
+    kick_band_hz: tuple[float, float] = (30.0, 150.0)
+    snare_band_hz: tuple[float, float] = (500.0, 2000.0)
+    double_min: float = 0.4
+    double_margin: float = 0.4
+    half_min: float = 0.6
+    half_margin: float = 0.4
+    level_range_bpm: tuple[float, float] = (60.0, 320.0)
+    tightness: float = 150.0
+
+
+# The defaults are bench/bench_beats.py's fit on all the annotated shared music (its last lines say
+# whether they still match).
+DEFAULT_SETTINGS = TrackerSettings()
 ALTERNATION_WINDOW = 16  # beats (four bars of 4/4) over which the drums' alternation is measured
 
 
@@ -105,25 +121,36 @@ def power_spectrogram(y: np.ndarray, *, hop_length: int = HOP_LENGTH) -> np.ndar
 
 
 def _mel_onsets(y: np.ndarray, sr: int, hop_length: int, power: np.ndarray | None, *,
-                n_mels: int = 128, fmin: float = 0.0, fmax: float | None = None) -> np.ndarray:
-    """librosa's onset strength (positive log-mel flux, mean over bands) of one band, shape (T,)."""
+                n_mels: int = 128, fmin: float = 0.0, fmax: float | None = None, aggregate: str = "mean") -> np.ndarray:
+    """librosa's onset strength (positive log-mel flux, mean or median over bands) of one band, shape (T,)."""
     import librosa
 
     if power is None:
         power = power_spectrogram(y, hop_length=hop_length)
     mel = librosa.feature.melspectrogram(S=power, sr=sr, n_mels=n_mels, fmin=fmin,
                                          fmax=None if fmax is None else min(fmax, sr / 2))
-    return librosa.onset.onset_strength(S=librosa.power_to_db(mel), sr=sr, n_fft=N_FFT,
-                                        hop_length=hop_length).astype(np.float64)
+    return librosa.onset.onset_strength(S=librosa.power_to_db(mel), sr=sr, n_fft=N_FFT, hop_length=hop_length,
+                                        aggregate=AGGREGATES[aggregate]).astype(np.float64)
 
 
 def onset_envelope(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
                    power: np.ndarray | None = None) -> np.ndarray:
     """Onset strength: mean positive log-mel flux, shape (T,), frame t at t*hop_length/sr s.
 
-    ``power``: the song's `power_spectrogram`, when the caller has it already.
+    The same curve as librosa's default `onset_strength(y=y, sr=sr)`. ``power``: the song's
+    `power_spectrogram`, when the caller has it already.
     """
     return _mel_onsets(y, sr, hop_length, power)
+
+
+def beat_envelope(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH, power: np.ndarray | None = None,
+                  settings: TrackerSettings = DEFAULT_SETTINGS) -> np.ndarray:
+    """The onset strength the tempo and the beats are found on, shape (T,).
+
+    With ``settings.aggregate == "median"`` it is librosa's `beat_track` default (the median over
+    mel bands ignores a flux that only a few bands show); with "mean", `onset_envelope`.
+    """
+    return _mel_onsets(y, sr, hop_length, power, aggregate=settings.aggregate)
 
 
 def low_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
@@ -136,14 +163,20 @@ def low_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
     return _mel_onsets(y, sr, hop_length, power, n_mels=16, fmax=300.0)
 
 
-def drum_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH,
-                     power: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Onset strength of the kick band and of the snare band, each shape (T,)."""
+def band_onsets(y: np.ndarray, sr: int, band_hz: tuple[float, float], *, hop_length: int = HOP_LENGTH,
+                power: np.ndarray | None = None) -> np.ndarray:
+    """Onset strength of one frequency band, shape (T,): 8 mel bands below 400 Hz, else 24."""
+    low, high = band_hz
+    return _mel_onsets(y, sr, hop_length, power, n_mels=8 if high <= 400.0 else 24, fmin=low, fmax=high)
+
+
+def drum_band_onsets(y: np.ndarray, sr: int, *, hop_length: int = HOP_LENGTH, power: np.ndarray | None = None,
+                     settings: TrackerSettings = DEFAULT_SETTINGS) -> tuple[np.ndarray, np.ndarray]:
+    """Onset strength of the kick band and of the snare band (`settings`), each shape (T,)."""
     if power is None:
         power = power_spectrogram(y, hop_length=hop_length)
-    (kick_low, kick_high), (snare_low, snare_high) = KICK_BAND_HZ, SNARE_BAND_HZ
-    return (_mel_onsets(y, sr, hop_length, power, n_mels=8, fmin=kick_low, fmax=kick_high),
-            _mel_onsets(y, sr, hop_length, power, n_mels=24, fmin=snare_low, fmax=snare_high))
+    return (band_onsets(y, sr, settings.kick_band_hz, hop_length=hop_length, power=power),
+            band_onsets(y, sr, settings.snare_band_hz, hop_length=hop_length, power=power))
 
 
 def backbeat_alternation(beat_frames: np.ndarray, kick: np.ndarray, snare: np.ndarray) -> float:
@@ -182,78 +215,61 @@ def backbeat_alternation(beat_frames: np.ndarray, kick: np.ndarray, snare: np.nd
     return float(np.mean(products))
 
 
-def choose_metrical_level(
-    envelope: np.ndarray, kick: np.ndarray, snare: np.ndarray, frame_rate: float, tempo: float
-) -> tuple[float, np.ndarray]:
-    """Tempo and beat frames at the level the drums' backbeat points to.
+def librosa_tempo(envelope: np.ndarray, frame_rate: float) -> float:
+    """librosa's global tempo estimate (BPM) of `envelope` (shape (T,)); 0.0 for a flat envelope."""
+    import librosa
 
-    Tracks `tempo` and its half and double (those within LEVEL_RANGE_BPM), and keeps `tempo` unless
-    another level's `backbeat_alternation` is above BACKBEAT_MIN and BACKBEAT_MARGIN above tempo's.
-
-    Parameters
-    ----------
-    envelope, kick, snare : np.ndarray [shape=(T,)]
-        Full-band onset envelope and the two drum bands.
-    frame_rate : float
-        Envelope frames per second.
-    tempo : float
-        First-choice tempo in BPM.
-
-    Returns
-    -------
-    tempo : float
-    beat_frames : np.ndarray [shape=(B,), dtype=int]
-    """
-    frames = dp_beats(envelope, frame_rate, tempo)
-    first = backbeat_alternation(frames, kick, snare)
-    best = (first, tempo, frames)
-    low, high = LEVEL_RANGE_BPM
-    for candidate in (tempo / 2, tempo * 2):
-        if not low <= candidate <= high:
-            continue
-        candidate_frames = dp_beats(envelope, frame_rate, candidate)
-        score = backbeat_alternation(candidate_frames, kick, snare)
-        if score > BACKBEAT_MIN and score > first + BACKBEAT_MARGIN and score > best[0]:
-            best = (score, candidate, candidate_frames)
-    return best[1], best[2]
+    if len(envelope) < 4 or not np.any(envelope - envelope.mean()):
+        return 0.0
+    tempo = librosa.feature.tempo(onset_envelope=envelope, sr=frame_rate, hop_length=1)
+    return float(np.atleast_1d(tempo)[0])
 
 
-def estimate_tempo(envelope: np.ndarray, frame_rate: float) -> float:
-    """Global tempo in BPM from the prior-weighted autocorrelation of `envelope` (shape (T,)).
+def place_beats(envelope: np.ndarray, frame_rate: float, tempo: float, *,
+                tightness: float = DEFAULT_SETTINGS.tightness) -> np.ndarray:
+    """Beat frames (shape (B,), int, increasing) of `envelope` (shape (T,)) at `tempo` BPM.
 
-    Returns 0.0 when the envelope has no periodicity at all (flat or too short).
+    librosa's dynamic program (Ellis 2007), exactly as `librosa.beat.beat_track` runs it.
     """
     import librosa
 
-    centred = envelope - envelope.mean()
-    max_lag = min(len(centred) - 1, int(frame_rate * 60.0 / MIN_BPM) + 2)
-    if max_lag < 3 or not np.any(centred):
-        return 0.0
-    ac = librosa.autocorrelate(centred, max_size=max_lag + 2)
-    # A period between two whole lags splits its peak over both, so a beat at 21.5 frames can score
-    # below its own 1.5-beat multiple at 32.3 frames. Levels are compared on the peak's mass (a
-    # 3-lag sum) and the lag is then refined on the raw autocorrelation.
-    mass = np.convolve(np.maximum(ac, 0), np.ones(3), mode="same")
-    lags = np.arange(len(ac), dtype=np.float64)
-    bpm = 60.0 * frame_rate / np.maximum(lags, 1e-9)
-    prior = np.exp(-0.5 * (np.log2(bpm / TEMPO_PRIOR_BPM) / TEMPO_PRIOR_OCTAVES) ** 2)
-    score = np.where((bpm >= MIN_BPM) & (bpm <= MAX_BPM), mass * prior, 0.0)
-    best = int(np.argmax(score))
-    if score[best] <= 0 or best < 1 or best >= len(ac) - 1:
-        return 0.0
-    best = best - 1 + int(np.argmax(ac[best - 1 : best + 2]))
-    if best < 1 or best >= len(ac) - 1 or ac[best] <= 0:
-        return 0.0
-    return float(60.0 * frame_rate / (best + _parabolic_offset(ac[best - 1 : best + 2])))
+    if tempo <= 0 or not np.any(envelope):
+        return np.zeros(0, dtype=int)
+    # librosa only uses sr / hop_length (the frame rate)
+    _, frames = librosa.beat.beat_track(onset_envelope=envelope, sr=frame_rate, hop_length=1, bpm=tempo,
+                                        tightness=tightness, units="frames")
+    return np.asarray(frames, dtype=int)
 
 
-def _parabolic_offset(three: np.ndarray) -> float:
-    """Sub-sample offset of the peak of a parabola through three samples, in [-0.5, 0.5]."""
-    a, b, c = three
-    denominator = a - 2 * b + c
-    if denominator == 0:
-        return 0.0
-    return float(np.clip(0.5 * (a - c) / denominator, -0.5, 0.5))
+LEVELS = (1.0, 0.5, 2.0)  # librosa's tempo, its half, its double
+
+
+def choose_metrical_level(tempo: float, alternations: np.ndarray, settings: TrackerSettings = DEFAULT_SETTINGS) -> int:
+    """Index into LEVELS of the level to keep, given each level's backbeat alternation.
+
+    Parameters
+    ----------
+    tempo : float
+        librosa's tempo in BPM (LEVELS[0]).
+    alternations : np.ndarray [shape=(3,)]
+        `backbeat_alternation` of the beats at each of LEVELS.
+
+    Returns
+    -------
+    int
+        0 (librosa's level) unless the half or the double tempo lies within ``level_range_bpm`` and
+        its alternation is above its ``*_min`` and ``*_margin`` above librosa's level's; then the one
+        of those two with the higher alternation.
+    """
+    low, high = settings.level_range_bpm
+    first = alternations[0]
+    best, best_score = 0, -np.inf
+    for index, minimum, margin in ((1, settings.half_min, settings.half_margin),
+                                   (2, settings.double_min, settings.double_margin)):
+        score = alternations[index]
+        if low <= tempo * LEVELS[index] <= high and score > minimum and score > first + margin and score > best_score:
+            best, best_score = index, score
+    return best
 
 
 def track_beats(
@@ -262,36 +278,36 @@ def track_beats(
     *,
     hop_length: int = HOP_LENGTH,
     drum_bands: tuple[np.ndarray, np.ndarray] | None = None,
+    settings: TrackerSettings = DEFAULT_SETTINGS,
 ) -> tuple[float, np.ndarray]:
-    """Tempo (BPM) and beat frames (shape (B,), int) from an onset envelope (shape (T,)).
+    """Tempo (BPM, `beat_rate` of the beats) and beat frames (shape (B,), int) from an onset envelope (shape (T,)).
 
     With `drum_bands` (kick and snare onsets from `drum_band_onsets`, each shape (T,)), the
-    metrical level is chosen by `choose_metrical_level`; without, the prior's choice stands.
+    metrical level is chosen by `choose_metrical_level`; without, librosa's level stands.
     """
     frame_rate = sr / hop_length
-    tempo = estimate_tempo(envelope, frame_rate)
+    tempo = librosa_tempo(envelope, frame_rate)
     if tempo <= 0:
         return 0.0, np.zeros(0, dtype=int)
-    if drum_bands is not None:
-        return choose_metrical_level(envelope, *drum_bands, frame_rate, tempo)
-    return tempo, dp_beats(envelope, frame_rate, tempo)
+    if drum_bands is None:
+        frames = place_beats(envelope, frame_rate, tempo, tightness=settings.tightness)
+        return beat_rate(frames, frame_rate, tempo), frames
+    frames = [place_beats(envelope, frame_rate, tempo * level, tightness=settings.tightness) for level in LEVELS]
+    chosen = choose_metrical_level(tempo, np.array([backbeat_alternation(f, *drum_bands) for f in frames]), settings)
+    return beat_rate(frames[chosen], frame_rate, tempo * LEVELS[chosen]), frames[chosen]
 
 
-def dp_beats(envelope: np.ndarray, frame_rate: float, tempo: float, *, tightness: float = TIGHTNESS) -> np.ndarray:
-    """Beat frames (shape (B,), int, increasing) of `envelope` (shape (T,)) at `tempo` BPM.
+def beat_rate(beat_frames: np.ndarray, frame_rate: float, fallback: float) -> float:
+    """The tempo (BPM) the placed beats keep: 60 / the least-squares slope of beat time over index.
 
-    Ellis's dynamic program (librosa's), run at DP_UPSAMPLE times the frame rate so that the beat
-    period keeps its sub-frame precision; the beats are rounded back to envelope frames.
+    librosa's tempo estimate snaps to whole frame lags (117.5 or 123.0 BPM, never 120); the DP's
+    beats follow the onsets between whole frames, so their mean period is the finer figure.
+    `fallback` for fewer than 8 beats.
     """
-    import librosa
-
-    fine = np.interp(np.arange(len(envelope) * DP_UPSAMPLE) / DP_UPSAMPLE, np.arange(len(envelope)), envelope)
-    # librosa only uses sr / hop_length (the frame rate); any pair with the fine rate will do.
-    _, fine_frames = librosa.beat.beat_track(
-        onset_envelope=fine, sr=frame_rate * DP_UPSAMPLE, hop_length=1, bpm=tempo, tightness=tightness, units="frames"
-    )
-    frames = np.round(np.asarray(fine_frames, dtype=np.float64) / DP_UPSAMPLE).astype(int)
-    return np.unique(np.clip(frames, 0, len(envelope) - 1))
+    if len(beat_frames) < 8:
+        return fallback
+    slope = np.polyfit(np.arange(len(beat_frames)), beat_frames / frame_rate, 1)[0]
+    return float(60.0 / slope) if slope > 0 else fallback
 
 
 def estimate_bars(

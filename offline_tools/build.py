@@ -150,7 +150,8 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     arrays, clip_table = _assemble(music, segments, energy, candidates, transitions, clips, root_scale)
     header = {
         "song": {"name": Path(music.path).name, "sha256": music.sha256, "duration": float(music.duration),
-                 "tempo": float(music.tempo), "meter": int(music.meter)},
+                 "tempo": float(music.tempo), "meter": int(music.meter),
+                 "beats_source": getattr(music, "beats_source", "tracked")},
         "skeleton": {"family": family, "joint_names": list(reference.joint_names),
                      "rotation_orders": list(reference.rotation_orders), "figure_height": float(height)},
         "fps": float(fps),
@@ -324,8 +325,11 @@ def _jsonable(value: Any) -> Any:
 def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | os.PathLike,
                    settings: BuildSettings = BuildSettings(), *, skeleton: str | None = None, jobs: int = 1,
                    use_cache: bool = True, report_dir: str | os.PathLike | None = None,
-                   progress: bool = False) -> BuildResult:
+                   progress: bool = False, given_beats: Any = None) -> BuildResult:
     """The whole offline method for one song (see the module docstring).
+
+    ``given_beats`` (:class:`offline_tools.given_beats.GivenBeats`, from ``--beats``/``--bpm``)
+    replaces the tracked beats.
 
     Returns
     -------
@@ -348,7 +352,7 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
     timings["library"] = time.perf_counter() - started
 
     clock = time.perf_counter()
-    music = analyse_music(song, progress=_stage_bar("music analysis", progress))
+    music = analyse_music(song, progress=_stage_bar("music analysis", progress), given_beats=given_beats)
     timings["music"] = time.perf_counter() - clock
 
     result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings)
@@ -412,6 +416,7 @@ def register(subparsers: Any) -> None:
 
     mus = subparsers.add_parser("music", help="analyse a song: tempo, beats, segments with energy")
     mus.add_argument("song", metavar="SONG", help="wav, flac, ogg or mp3")
+    _add_beat_options(mus)
     mus.add_argument("--json", action="store_true", help="print one JSON object")
     mus.set_defaults(handler=_cmd_music)
 
@@ -430,6 +435,7 @@ def register(subparsers: Any) -> None:
     db.add_argument("--max-segment-seconds", type=float, default=BuildSettings.max_segment_seconds,
                     help="cut longer music phrases at downbeats (default %(default)s)")
     _add_motion_options(db)
+    _add_beat_options(db)
     db.add_argument("--json", action="store_true", help="print one JSON summary")
     db.set_defaults(handler=_cmd_db)
 
@@ -439,6 +445,29 @@ def _add_motion_options(parser: Any) -> None:
                         help="analysis and database frame rate (default %(default)s)")
     parser.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes for the library")
     parser.add_argument("--no-cache", action="store_true", help="do not read or write the analysis cache")
+
+
+def _add_beat_options(parser: Any) -> None:
+    beats = parser.add_mutually_exclusive_group()
+    beats.add_argument("--beats", metavar="FILE",
+                       help="use these beats instead of tracking them: one time in seconds per line, optionally "
+                            "a beat-in-bar number after it (1 = downbeat)")
+    beats.add_argument("--bpm", type=float, metavar="N", help="impose a constant tempo of N beats per minute")
+    parser.add_argument("--first-beat", type=float, metavar="T",
+                        help="with --bpm: the first beat is at T seconds (default: fitted to the music)")
+
+
+def _given_beats(args: Any) -> Any:
+    """The ``--beats``/``--bpm`` choice as a GivenBeats, or None to track the beats."""
+    from .given_beats import read_beat_file, tempo_grid
+
+    if args.first_beat is not None and args.bpm is None:
+        raise AnalysisError("--first-beat needs --bpm (a beat file gives its own first beat)")
+    if args.beats is not None:
+        return read_beat_file(args.beats)
+    if args.bpm is not None:
+        return tempo_grid(args.bpm, args.first_beat)
+    return None
 
 
 def _progress_enabled() -> bool:
@@ -483,7 +512,8 @@ def _cmd_library(args: Any) -> int:
 def _cmd_music(args: Any) -> int:
     from .music_analysis import analyse_music
 
-    music = analyse_music(args.song, progress=_stage_bar("music analysis", _progress_enabled()))
+    given = _given_beats(args)
+    music = analyse_music(args.song, progress=_stage_bar("music analysis", _progress_enabled()), given_beats=given)
     info = music.to_dict()
     if args.json:
         print(json.dumps(dict(info, ok=True)))
@@ -503,8 +533,10 @@ def _cmd_db(args: Any) -> int:
         max_segment_seconds=args.max_segment_seconds)
     if settings.max_segment_seconds < 2.0:
         raise AnalysisError(f"--max-segment-seconds must be at least 2, got {settings.max_segment_seconds}")
+    given = _given_beats(args)  # a bad beat file fails before the library is read
     result = build_database(args.music, args.library, args.out, settings, skeleton=args.skeleton, jobs=args.jobs,
-                            use_cache=not args.no_cache, report_dir=args.report, progress=_progress_enabled())
+                            use_cache=not args.no_cache, report_dir=args.report, progress=_progress_enabled(),
+                            given_beats=given)
     s = result.summary
     if args.json:
         print(json.dumps(s))

@@ -18,6 +18,8 @@ import numpy as np
 from appliance.errors import AnalysisError
 from offline_tools import beat_tracking, structure
 from offline_tools.audio_io import load_audio
+from offline_tools.given_beats import GivenBeats, check_within, lay_grid
+from offline_tools.numba_guard import compile_lock
 
 MIN_SECONDS = 8.0
 MIN_SONG_BARS = 2
@@ -71,6 +73,8 @@ class MusicAnalysis:
         Excitement of each segment in [0, 1] across the song (see `structure.segment_energy`).
     timings : dict[str, float]
         Seconds spent per stage.
+    beats_source : str
+        Where the beats came from: "tracked", or what the user gave (`GivenBeats.source`).
     """
 
     path: str
@@ -90,6 +94,7 @@ class MusicAnalysis:
     segments: np.ndarray
     segment_energy: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
+    beats_source: str = "tracked"
 
     def rhythm_feature(
         self, start: float, end: float, rate: float, *, kind: str = "beats", smoothing: float = 0.05, normalize: bool = False
@@ -160,6 +165,7 @@ class MusicAnalysis:
             "sample_rate": self.sample_rate,
             "tempo": round(self.tempo, 3),
             "meter": self.meter,
+            "beats_source": self.beats_source,
             "beats": [round(float(t), 4) for t in self.beats],
             "beat_in_bar": [int(b) for b in self.beat_in_bar],
             "bars": [round(float(t), 4) for t in self.bars],
@@ -178,7 +184,8 @@ class MusicAnalysis:
         return json.dumps(self.to_dict(), indent=indent)
 
 
-def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progress | None = None) -> MusicAnalysis:
+def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progress | None = None,
+                  given_beats: GivenBeats | None = None) -> MusicAnalysis:
     """Analyse a song file.
 
     Parameters
@@ -189,6 +196,9 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
         Analysis sample rate in Hz.
     progress : callable(stage: str, fraction_done: float), optional
         Called after each stage.
+    given_beats : GivenBeats, optional
+        Beats the user gave (`given_beats.read_beat_file` or `tempo_grid`), used instead of the
+        tracker's.
 
     Returns
     -------
@@ -197,54 +207,131 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     Raises
     ------
     AnalysisError
-        Unreadable file, silent audio, a song shorter than 8 s or than two bars, or no steady beat.
+        Unreadable file, silent audio, a song shorter than 8 s or than two bars, no steady beat, or
+        given beats past the song's end.
     """
-    import librosa
-
-    from .numba_guard import compile_kernels
-
-    compile_kernels()  # before any librosa kernel runs: parallel first compilations corrupt numba's cache
+    warm_up()  # before any librosa kernel runs: parallel first compilations corrupt numba's cache
     path = os.fspath(path)
     clock = _StageClock(progress, n_stages=6)
     audio = load_audio(path, sr=sr)
-    y = audio.samples
-    _check_playable(path, y, audio.duration)
     clock.done("decode")
+    return analyse_samples(audio.samples, sr, name=path, sha256=audio.sha256, clock=clock, given_beats=given_beats)
+
+
+def analyse_samples(y: np.ndarray, sr: int, *, name: str = "<samples>", sha256: str = "",
+                    progress: Progress | None = None, given_beats: GivenBeats | None = None,
+                    clock: "_StageClock | None" = None) -> MusicAnalysis:
+    """Analyse decoded mono samples (shape (N,), at `sr` Hz); `analyse_music` without the file.
+
+    ``name`` stands for the path in messages and in the result. Callers other than `analyse_music`
+    run `warm_up` first when other processes may be compiling librosa's kernels at the same time.
+    """
+    import librosa
+
+    clock = clock or _StageClock(progress, n_stages=6)
+    duration = len(y) / sr
+    _check_playable(name, y, duration)
 
     hop = beat_tracking.HOP_LENGTH
     power = beat_tracking.power_spectrogram(y, hop_length=hop)  # one STFT for every onset band
     envelope = beat_tracking.onset_envelope(y, sr, hop_length=hop, power=power)
-    drum_bands = beat_tracking.drum_band_onsets(y, sr, hop_length=hop, power=power)
     bass = beat_tracking.low_band_onsets(y, sr, hop_length=hop, power=power)
+    if given_beats is None:
+        beat_envelope = beat_tracking.beat_envelope(y, sr, hop_length=hop, power=power)
+        drum_bands = beat_tracking.drum_band_onsets(y, sr, hop_length=hop, power=power)
     del power  # ~50 MB for a five-minute song; the CQT comes next
     clock.done("onsets")
 
-    tempo, beat_frames = beat_tracking.track_beats(envelope, sr, hop_length=hop, drum_bands=drum_bands)
+    if given_beats is None:
+        tempo, beat_frames = beat_tracking.track_beats(beat_envelope, sr, hop_length=hop, drum_bands=drum_bands)
+        beats_source = "tracked"
+    else:
+        given_beats = _lay_given(given_beats, name, duration, envelope, sr / hop)
+        tempo = 60.0 / float(np.median(np.diff(given_beats.times)))
+        beat_frames = np.round(given_beats.times * sr / hop).astype(int)
+        beats_source = given_beats.source
     clock.done("beats")
 
     cqt_db, chroma = _constant_q(y, sr, hop)
     clock.done("cqt")
 
-    beat_frames, n_frames = _usable_beats(path, beat_frames, tempo, min(len(envelope), cqt_db.shape[1]))
+    n_frames = min(len(envelope), cqt_db.shape[1])
     rms = librosa.feature.rms(y=y, hop_length=hop)[0]
-    meter, beat_in_bar = beat_tracking.estimate_bars(beat_frames, bass, chroma, librosa.amplitude_to_db(rms))
-    beats = beat_frames * hop / sr
+    if given_beats is None:
+        beat_frames, n_frames = _usable_beats(name, beat_frames, tempo, n_frames)
+        meter, beat_in_bar = beat_tracking.estimate_bars(beat_frames, bass, chroma, librosa.amplitude_to_db(rms))
+        beats = beat_frames * hop / sr
+    else:
+        beat_frames = np.minimum(beat_frames, n_frames - 1)  # the last frame may end a few ms early
+        beats = given_beats.times
+        if given_beats.beat_in_bar is not None:
+            beat_in_bar = given_beats.beat_in_bar
+            meter = int(beat_in_bar.max())
+        else:
+            meter, beat_in_bar = beat_tracking.estimate_bars(beat_frames, bass, chroma, librosa.amplitude_to_db(rms))
     bar_frames = beat_frames[beat_in_bar == 1]
     if len(bar_frames) < MIN_SONG_BARS:
         raise AnalysisError(
-            f"{path}: only {len(bar_frames)} bar(s) found at {tempo:.0f} BPM; at least {MIN_SONG_BARS} bars "
+            f"{name}: only {len(bar_frames)} bar(s) found at {tempo:.0f} BPM; at least {MIN_SONG_BARS} bars "
             f"are needed to cut the song into phrases"
         )
     clock.done("bars")
 
-    segments, energy = _phrases(y, sr, hop, cqt_db, chroma, envelope, bar_frames, n_frames, audio.duration)
+    segments, energy = _phrases(y, sr, hop, cqt_db, chroma, envelope, bar_frames, n_frames, duration)
     clock.done("segments")
     return MusicAnalysis(
-        path=path, duration=audio.duration, sample_rate=sr, sha256=audio.sha256, tempo=float(tempo), meter=meter,
-        beats=beats, beat_in_bar=beat_in_bar, bars=bar_frames * hop / sr, onset_envelope=envelope,
+        path=name, duration=duration, sample_rate=sr, sha256=sha256, tempo=float(tempo), meter=meter,
+        beats=beats, beat_in_bar=beat_in_bar, bars=beats[beat_in_bar == 1], onset_envelope=envelope,
         onset_rate=sr / hop, cqt_db=cqt_db, cqt_fmin=CQT_FMIN_HZ, hop_length=hop, segments=segments,
-        segment_energy=energy, timings=clock.timings,
+        segment_energy=energy, timings=clock.timings, beats_source=beats_source,
     )
+
+
+def _lay_given(given: GivenBeats, name: str, duration: float, envelope: np.ndarray, frame_rate: float) -> GivenBeats:
+    """The given beats checked against the song (a tempo grid laid over it first)."""
+    if given.bpm > 0:
+        given = lay_grid(given, duration, envelope, frame_rate)
+    check_within(given, duration, name)
+    if len(given.times) < 3 * MIN_SONG_BARS:
+        raise AnalysisError(f"{name}: {given.source} gives {len(given.times)} beats; at least "
+                            f"{3 * MIN_SONG_BARS} are needed to find {MIN_SONG_BARS} bars")
+    return given
+
+
+_warm = {"done": False}
+WARM_UP_SR = 22050
+
+
+def warm_up() -> None:
+    """Compile or load librosa's numba kernels in this process, one process at a time.
+
+    Analyses 16 s of a synthetic kick, snare and hi-hat loop at 120 BPM under the compile lock
+    (`numba_guard.compile_lock`): that runs every kernel the real analysis uses, while any other
+    process waits. Once the cache is written, later processes hold the lock only for the ~0.3 s
+    it takes to load it. Once per process.
+    """
+    if _warm["done"]:
+        return
+    with compile_lock():
+        try:
+            analyse_samples(_drum_loop(WARM_UP_SR), WARM_UP_SR, name="<warm-up drum loop>")
+        except AnalysisError:
+            pass  # a loop has no phrases to find; the kernels ran all the same
+    _warm["done"] = True
+
+
+def _drum_loop(sr: int) -> np.ndarray:
+    """16 s of kick, snare and hi-hat at 120 BPM, shape (16 * sr,)."""
+    rng = np.random.default_rng(0)
+    y = np.zeros(16 * sr)
+    for i, start in enumerate(np.arange(0.1, 15.5, 0.5)):
+        at = int(start * sr)
+        t = np.arange(int(0.12 * sr)) / sr
+        hit = np.sin(2 * np.pi * 60 * t) if i % 2 == 0 else rng.standard_normal(len(t)) * 0.5
+        y[at:at + len(t)] += hit * np.exp(-t / 0.04)
+        hat = int((start + 0.25) * sr)
+        y[hat:hat + 800] += 0.2 * rng.standard_normal(800) * np.exp(-np.arange(800) / 130.0)
+    return (0.5 * y / np.abs(y).max()).astype(np.float32)
 
 
 class _StageClock:
@@ -319,3 +406,18 @@ def _phrases(y, sr, hop, cqt_db, chroma, envelope, bar_frames, n_frames, duratio
     times = np.arange(n) * hop / sr
     energy = structure.segment_energy(segments, times, rms[:n], density, envelope[:n])
     return segments, energy
+
+
+def main() -> int:
+    """``python -m offline_tools.music_analysis``: compile and cache librosa's kernels once (setup)."""
+    import sys
+
+    from offline_tools.numba_guard import lock_path
+
+    warm_up()
+    print(f"librosa's numba kernels are compiled and cached (lock {lock_path()})", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,4 +1,4 @@
-"""Beat tracker on known-answer synthetic signals: sub-frame beat periods, metrical level, no pulse."""
+"""Beat tracker on known-answer synthetic signals: librosa's placement, metrical level, no pulse."""
 
 from __future__ import annotations
 
@@ -51,8 +51,9 @@ def backbeat(bpm: float, seconds: float, rng: np.random.Generator, hats: float =
 
 
 def tempo_of(y: np.ndarray, *, drums: bool = True) -> float:
-    envelope = beat_tracking.onset_envelope(y, SR)
-    bands = beat_tracking.drum_band_onsets(y, SR) if drums else None
+    power = beat_tracking.power_spectrogram(y)
+    envelope = beat_tracking.beat_envelope(y, SR, power=power)
+    bands = beat_tracking.drum_band_onsets(y, SR, power=power) if drums else None
     return beat_tracking.track_beats(envelope, SR, drum_bands=bands)[0]
 
 
@@ -103,11 +104,23 @@ def test_four_on_the_floor_with_off_beat_hats_is_not_doubled(bpm):
     assert tempo_of(y) == pytest.approx(bpm, rel=0.02)
 
 
-def test_tempo_between_whole_lags_is_not_taken_for_its_one_and_a_half_multiple():
-    # 120 BPM is 21.5 frames: its autocorrelation peak splits over lags 21 and 22 and, compared
-    # lag by lag, loses to the 1.5-beat lag (80 BPM) that lands on a whole frame.
-    y = backbeat(120.0, 30.0, np.random.default_rng(1), hats=0.25)
-    assert tempo_of(y, drums=False) == pytest.approx(120.0, rel=0.02)
+def test_without_drum_evidence_the_beats_are_librosas():
+    # No drums, no alternation at any level: tempo and beats are exactly librosa.beat.beat_track's
+    # (at the fitted tightness) on the same envelope.
+    import librosa
+
+    rng = np.random.default_rng(1)
+    y = np.zeros(int(20.0 * SR))
+    for t in np.arange(0.1, 19.7, 60.0 / 100.0):
+        add(y, burst(rng, 0.04, 0.006, 0.5), t)
+    envelope = beat_tracking.beat_envelope(y, SR)
+    tempo, frames = beat_tracking.track_beats(envelope, SR, drum_bands=beat_tracking.drum_band_onsets(y, SR))
+    librosa_tempo, librosa_frames = librosa.beat.beat_track(
+        onset_envelope=envelope, sr=SR, tightness=beat_tracking.DEFAULT_SETTINGS.tightness)
+    np.testing.assert_array_equal(frames, librosa_frames)
+    # the tempo reported is the beats' own rate, finer than librosa's whole-lag estimate
+    assert abs(float(np.atleast_1d(librosa_tempo)[0]) - 100.0) > 0.5  # lag 26 frames: 99.4 BPM
+    assert tempo == pytest.approx(100.0, rel=0.003)
 
 
 def test_backbeat_alternation_sign():
@@ -125,7 +138,7 @@ def test_backbeat_alternation_sign():
 
 def test_off_beat_hi_hats_do_not_double_the_tempo():
     y = drum_loop(90.0, 30.0, np.random.default_rng(3))
-    envelope = beat_tracking.onset_envelope(y, SR)
+    envelope = beat_tracking.beat_envelope(y, SR)
     tempo, frames = beat_tracking.track_beats(envelope, SR)
     assert tempo == pytest.approx(90.0, rel=0.02)
     beats = frames / FRAME_RATE
@@ -138,29 +151,22 @@ def test_off_beat_hi_hats_do_not_double_the_tempo():
 
 
 def test_beat_period_between_whole_frames_does_not_drift():
-    # 25.4 frames per beat (101.7 BPM at 43 frames/s): a DP on whole-frame periods would use 25
-    # and, held tight, slip a beat every ~60 beats; soft onsets make the DP lean on the period.
+    # 25.4 frames per beat (101.7 BPM at 43 frames/s): librosa's DP rounds the period to 25 frames,
+    # but its penalty is soft enough to follow the onsets rather than slip a beat every ~60 beats.
     period = 25.4
     n_beats = 100
     envelope = np.full(int(period * (n_beats + 1)), 0.2)
     onsets = np.round(np.arange(n_beats) * period + 5).astype(int)
     envelope[onsets] += 1.0
     tempo = 60.0 * FRAME_RATE / period
-    frames = beat_tracking.dp_beats(envelope, FRAME_RATE, tempo)
+    frames = beat_tracking.place_beats(envelope, FRAME_RATE, tempo)
     nearest = np.min(np.abs(frames[:, None] - onsets[None, :]), axis=1)
     assert len(frames) >= n_beats - 2
     assert np.all(nearest <= 1), nearest.max()
 
 
-def test_estimated_tempo_interpolates_between_lags():
-    period = 25.4
-    envelope = np.zeros(2000)
-    envelope[np.round(np.arange(0, 1990, period)).astype(int)] = 1.0
-    assert beat_tracking.estimate_tempo(envelope, FRAME_RATE) == pytest.approx(60 * FRAME_RATE / period, rel=0.01)
-
-
 def test_flat_or_tiny_envelope_has_no_tempo():
-    assert beat_tracking.estimate_tempo(np.ones(500), FRAME_RATE) == 0.0
-    assert beat_tracking.estimate_tempo(np.ones(2), FRAME_RATE) == 0.0
+    assert beat_tracking.librosa_tempo(np.ones(500), FRAME_RATE) == 0.0
+    assert beat_tracking.librosa_tempo(np.ones(2), FRAME_RATE) == 0.0
     tempo, frames = beat_tracking.track_beats(np.zeros(500), SR)
     assert tempo == 0.0 and len(frames) == 0

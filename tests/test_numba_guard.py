@@ -21,7 +21,7 @@ def test_a_second_process_waits_for_the_compile_lock_then_succeeds(tmp_path):
     lock_file.parent.mkdir()
     with open(lock_file, "a") as held:
         fcntl.flock(held, fcntl.LOCK_EX)
-        process = subprocess.Popen([sys.executable, "-m", "offline_tools.numba_guard"], env=env,
+        process = subprocess.Popen([sys.executable, "-m", "offline_tools.music_analysis"], env=env,
                                    stderr=subprocess.PIPE, text=True)
         waiting = process.stderr.readline()
         assert "waiting for another dancebox process" in waiting and str(lock_file) in waiting
