@@ -164,6 +164,7 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     digest = write_database(out, header, arrays)
     timings["write"] = time.perf_counter() - clock
     summary = _summary(music, segments, candidates, transitions, clips, arrays, digest, out, family, timings)
+    summary["segment_cap_seconds"] = round(float(max_seconds), 2)  # phrases are cut to at most this
     return BuildResult(summary=summary, segments=segments, segment_energy=energy, candidates=candidates,
                        transitions=transitions, clips=clips, timings=timings)
 
@@ -515,14 +516,31 @@ def _cmd_music(args: Any) -> int:
     given = _given_beats(args)
     music = analyse_music(args.song, progress=_stage_bar("music analysis", _progress_enabled()), given_beats=given)
     info = music.to_dict()
+    # the pieces `db` will cut the phrases into (at the default cap; a library of shorter clips cuts more)
+    cap = BuildSettings.max_segment_seconds
+    pieces, piece_energy = split_long_segments(music.segments, music.segment_energy, music.bars, music.beats, cap)
+    info["db_segments"] = [{"start": round(float(a), 4), "end": round(float(b), 4), "energy": round(float(e), 4)}
+                           for (a, b), e in zip(pieces, piece_energy)]
     if args.json:
         print(json.dumps(dict(info, ok=True)))
     else:
         print(f"{args.song}: {music.duration:.1f} s, {music.tempo:.1f} BPM, {music.meter}/4, "
-              f"{len(music.beats)} beats, {len(music.segments)} segments")
-        for seg in info["segments"]:
-            print(f"  {seg['start']:7.2f} - {seg['end']:7.2f} s  energy {seg['energy']:.2f}")
+              f"{len(music.beats)} beats ({music.beats_source}), {len(music.segments)} phrases, cut into "
+              f"{len(pieces)} segments of at most {cap:g} s as `dancebox-build db` will (more where the "
+              f"library's clips are shorter)")
+        print("  excitement: 0 = this song's calmest phrase, 1 = its liveliest (relative within the song, not loudness)")
+        for (start, end), energy in zip(pieces, piece_energy):
+            print(f"  {start:7.2f} - {end:7.2f} s  excitement {energy:.2f}{_excitement_word(energy)}")
     return 0
+
+
+def _excitement_word(energy: float) -> str:
+    """A word for the ends of the relative scale, so that 0.00 does not read as silence."""
+    if energy <= 0.05:
+        return " (calmest)"
+    if energy >= 0.95:
+        return " (liveliest)"
+    return ""
 
 
 def _cmd_db(args: Any) -> int:
@@ -541,7 +559,8 @@ def _cmd_db(args: Any) -> int:
     if args.json:
         print(json.dumps(s))
     else:
-        print(f"{s['out']}: {s['music_segments']} segments, {s['candidates_per_segment_mean']:.0f} candidates per "
+        print(f"{s['out']}: {s['music_segments']} segments (the song's {s['music_phrases']} phrases cut to at most "
+              f"{s['segment_cap_seconds']:g} s), {s['candidates_per_segment_mean']:.0f} candidates per "
               f"segment, {s['transitions']} transitions ({s['transition_fallbacks']} fallbacks), "
               f"{s['pool_frames']} frames, {s['timings']['total']:.1f} s")
         for error in result.summary["library_errors"]:
