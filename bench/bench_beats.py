@@ -14,7 +14,21 @@ defaults are `fit` on all of it; the figures to quote are the left-out folds'.
 F-measure: mir_eval's (70 ms window, first 5 s trimmed). librosa: `librosa.beat.beat_track(y, sr)`
 with its defaults.
 
-Run: .venv/bin/python bench/bench_beats.py  (about 2 minutes)
+Run: .venv/bin/python bench/bench_beats.py  (2-7 minutes; BENCH_BEATS_CACHE=FILE.json keeps the
+measurements so that a changed grid re-fits in seconds)
+
+Measured (mean beat F over the 10 left-out GTZAN genres, 3 clips each):
+
+    librosa beat_track, defaults                                        0.812
+    ours, this grid (switch thresholds >= 0.4)                          0.861  (+0.049; below librosa
+        in 1 fold: blues -0.026, where the fitted tightness 200 costs blues.00047 0.08)
+    ours, the same grid with switch thresholds down to 0                0.847  (+0.035; below in 3:
+        loose thresholds halve disco/reggae/pop clips on noise)
+    extra folds (GTZAN 22 kHz, SIMAC, 4 silver Frets-on-Fire charts)    0.612 against librosa 0.630
+        (the tighter DP loses 0.04 and 0.10 on the two single clips)
+
+The restriction to thresholds >= 0.4 was decided after the looser grid's cross-validated figures
+were seen, so 0.861 is slightly optimistic; the sealed clips are the unbiased check.
 """
 
 from __future__ import annotations
