@@ -47,7 +47,8 @@ trans_fallback         (T,) u1     1 where no candidate was under the threshold:
 
 Header keys: ``format``, ``version``, ``song`` (``name``, ``sha256``, ``duration``, ``tempo``,
 ``meter``), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
-``fps`` (frame rate of the pool), ``clips`` (list of ``name``, ``sha256``, ``fps``), ``builder``
+``fps`` (frame rate of the pool), ``clips`` (list of ``name``, ``sha256``, ``fps``, ``frames``, and
+``family``, the skeleton family the clip was captured on, with ``retargeted``), ``builder``
 (settings used), ``arrays`` (the table: dtype, shape, offset).
 """
 
@@ -284,7 +285,26 @@ class SongDatabase:
             "candidates_per_segment_mean": float(per_segment.mean()) if len(per_segment) else 0.0,
             "transitions": len(self.arrays["trans_target"]),
             "pool_frames": len(self.arrays["pool_rotations"]),
+            "skeleton_mix": self.skeleton_mix(),
         }
+
+    def skeleton_mix(self) -> dict[str, dict[str, Any]]:
+        """Per source skeleton family: clips, seconds, candidates, and whether they were retargeted.
+
+        Clips without a ``family`` entry (databases built before retargeting) count as the
+        database's own family.
+        """
+        own = self.header["skeleton"].get("family")
+        per_clip = np.bincount(np.asarray(self.arrays["cand_clip"], dtype=np.int64), minlength=len(self.header["clips"]))
+        mix: dict[str, dict[str, Any]] = {}
+        for clip, count in zip(self.header["clips"], per_clip):
+            family = clip.get("family", own)
+            entry = mix.setdefault(family, {"clips": 0, "seconds": 0.0, "candidates": 0,
+                                            "retargeted": bool(clip.get("retargeted", False))})
+            entry["clips"] += 1
+            entry["seconds"] = round(entry["seconds"] + clip.get("frames", 0) / self.fps, 3)
+            entry["candidates"] += int(count)
+        return mix
 
 
 def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDatabase:

@@ -10,7 +10,10 @@ into near-equal pieces: a candidate must fit inside one clip (at scale 0.9 it sp
 seconds), and the engine reacts to the user at segment ends. The cap is lowered to 0.9 x the longest
 clip of the library so that every piece can have candidates.
 
-The database skeleton is that of the family's first clip (by path). Clips of the same family by
+A library mixing skeleton families is put on one skeleton first (:mod:`offline_tools.retarget`):
+the family with the most seconds of motion, or the one ``--skeleton`` names; clips of the others are
+retargeted onto it, and the header's clip table records each clip's source ``family`` and whether it
+was ``retargeted``. The database skeleton is that of the target family's first clip (by path). Clips of the same family by
 other performers differ in bone lengths; their root translations are scaled by the ratio of figure
 heights so that the feet land where the database skeleton's feet are. Animated translations of
 non-root joints are not carried (the database holds rotations and the root).
@@ -148,6 +151,8 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
 
     clock = time.perf_counter()
     arrays, clip_table = _assemble(music, segments, energy, candidates, transitions, clips, root_scale)
+    for entry, clip in zip(clip_table, clips):  # which skeleton each clip was captured on
+        entry["family"], entry["retargeted"] = clip.family, clip.family != family
     header = {
         "song": {"name": Path(music.path).name, "sha256": music.sha256, "duration": float(music.duration),
                  "tempo": float(music.tempo), "meter": int(music.meter)},
@@ -163,6 +168,7 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     digest = write_database(out, header, arrays)
     timings["write"] = time.perf_counter() - clock
     summary = _summary(music, segments, candidates, transitions, clips, arrays, digest, out, family, timings)
+    summary["skeleton_mix"] = _skeleton_mix(clips, family, candidates)
     return BuildResult(summary=summary, segments=segments, segment_energy=energy, candidates=candidates,
                        transitions=transitions, clips=clips, timings=timings)
 
@@ -313,6 +319,19 @@ def _summary(music: Any, segments: np.ndarray, candidates: Candidates, transitio
     }
 
 
+def _skeleton_mix(clips: list[AnalysedClip], family: str, candidates: Candidates) -> dict[str, dict]:
+    """Per source family: clips, seconds, candidates, and whether its clips were retargeted."""
+    per_clip = np.bincount(candidates.clip, minlength=len(clips))
+    mix: dict[str, dict] = {}
+    for clip, count in zip(clips, per_clip):
+        entry = mix.setdefault(clip.family, {"clips": 0, "seconds": 0.0, "candidates": 0,
+                                             "retargeted": clip.family != family})
+        entry["clips"] += 1
+        entry["seconds"] = round(entry["seconds"] + clip.motion.duration, 3)
+        entry["candidates"] += int(count)
+    return mix
+
+
 def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _jsonable(v) for k, v in value.items()}
@@ -335,29 +354,40 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
     Raises
     ------
     AnalysisError
-        Bad song, empty or mixed library without ``skeleton``, a segment without candidates.
+        Bad song, empty library, a ``skeleton`` matching no single family, a segment without candidates.
     """
-    from .library import load_library, select_family
+    from .library import load_library
     from .music_analysis import analyse_music
+    from .retarget import onto_one_skeleton
 
     started = time.perf_counter()
     timings: dict[str, float] = {}
     library = load_library(library_dirs, settings.motion, jobs=jobs, use_cache=use_cache,
                            progress=_file_bar("motion library", progress))
-    family, clips = select_family(library, skeleton)  # before the song: a mixed library fails fast
     timings["library"] = time.perf_counter() - started
+    clock = time.perf_counter()
+    # Before the song: a library that cannot be put on one skeleton fails fast.
+    mixed = onto_one_skeleton(library, skeleton, settings.motion, use_cache=use_cache,
+                              progress=_file_bar("retargeting", progress))
+    family, clips = mixed.family, mixed.clips
+    timings["retarget"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
     music = analyse_music(song, progress=_stage_bar("music analysis", progress))
     timings["music"] = time.perf_counter() - clock
 
     result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings)
-    result.summary["library_errors"] = [{"path": p, "error": e} for p, e in library.errors]
+    result.summary["library_errors"] = [{"path": p, "error": e} for p, e in library.errors + mixed.errors]
     if report_dir is not None:
         clock = time.perf_counter()
         from .report import write_report
 
         result.summary["report"] = write_report(report_dir, music, result)
+        if mixed.examples:
+            from .retarget import plot_side_by_side
+
+            pairs = [(source.family, source.motion, moved.motion) for source, moved in mixed.examples]
+            result.summary["report"].append(plot_side_by_side(Path(report_dir) / "retarget.png", pairs))
         result.timings["report"] = time.perf_counter() - clock
     result.timings["total"] = time.perf_counter() - started
     result.summary["timings"] = {k: round(v, 3) for k, v in result.timings.items()}
@@ -419,7 +449,9 @@ def register(subparsers: Any) -> None:
     db.add_argument("--music", required=True, metavar="SONG", help="the song (wav, flac, ogg or mp3)")
     db.add_argument("--library", required=True, nargs="+", metavar="DIR", help="motion library folders")
     db.add_argument("--out", required=True, metavar="SONG.dbx", help="database file to write")
-    db.add_argument("--skeleton", metavar="FAMILY", help="skeleton family to use when the library mixes several")
+    db.add_argument("--skeleton", metavar="FAMILY",
+                    help="the skeleton the database plays, every other family retargeted onto it: a family name "
+                         "or a prefix, any letter case (default: the family with the most motion)")
     db.add_argument("--report", metavar="DIR", help="write PNG plots of the analysis into DIR")
     db.add_argument("--threshold", type=float, default=CandidateSettings.threshold,
                     help="minimum rhythm correlation of a candidate (default %(default)s)")
@@ -512,6 +544,9 @@ def _cmd_db(args: Any) -> int:
         print(f"{s['out']}: {s['music_segments']} segments, {s['candidates_per_segment_mean']:.0f} candidates per "
               f"segment, {s['transitions']} transitions ({s['transition_fallbacks']} fallbacks), "
               f"{s['pool_frames']} frames, {s['timings']['total']:.1f} s")
+        for name, mix in s["skeleton_mix"].items():
+            how = f"retargeted onto {s['skeleton']}" if mix["retargeted"] else "the database's skeleton"
+            print(f"  {name}: {mix['clips']} clips, {mix['seconds'] / 60:.1f} min, {mix['candidates']} candidates, {how}")
         for error in result.summary["library_errors"]:
             print(f"warning: skipped {error['path']}: {error['error']}", file=sys.stderr)
     return 0

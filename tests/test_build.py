@@ -109,18 +109,34 @@ def test_empty_library_is_a_clear_error(shared_data, tmp_path, capsys):
     assert not (tmp_path / "x.dbx").exists()
 
 
-def test_mixed_families_need_a_choice_and_the_error_lists_them(shared_data, tmp_path, capsys, monkeypatch):
+def test_a_mixed_library_builds_onto_the_family_with_most_motion(shared_data, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("DANCEBOX_CACHE", str(tmp_path / "cache"))
     mocap = shared_data / "mocap"
     for path in (mocap / "cmu_60_61_salsa" / "60_01_scaled.bvh", mocap / "cmu_005_modern_dance" / "005_03.bvh"):
         shutil.copy(path, tmp_path / path.name)
     song = shared_data / "music" / "gtzan" / "blues.00017.wav"
-    code = main(["db", "--music", str(song), "--library", str(tmp_path), "--out", str(tmp_path / "x.dbx")])
-    err = capsys.readouterr().err
-    assert code == 2 and "--skeleton" in err and "daz-43" in err and "cc_base-100" in err
+    code = main(["db", "--music", str(song), "--library", str(tmp_path), "--out", str(tmp_path / "x.dbx"), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["skeleton"].startswith("daz-43")  # 37 s of salsa against 3.6 s of modern
+    db = load_database(tmp_path / "x.dbx")
+    assert len(db.parents) == 43
+    by_name = {c["name"]: c for c in db.header["clips"]}
+    assert by_name["005_03.bvh"]["family"].startswith("cc_base-100") and by_name["005_03.bvh"]["retargeted"]
+    assert by_name["60_01_scaled.bvh"]["family"].startswith("daz-43") and not by_name["60_01_scaled.bvh"]["retargeted"]
+    mix = db.summary()["skeleton_mix"]
+    assert {name.split("-")[0]: m["retargeted"] for name, m in mix.items()} == {"daz": False, "cc_base": True}
+    assert sum(m["candidates"] for m in mix.values()) == db.num_candidates
+    assert mix == {k: dict(v) for k, v in summary["skeleton_mix"].items()}
+
+    # --skeleton picks the other family, by a prefix in any letter case; an unknown one lists the families.
+    code = main(["db", "--music", str(song), "--library", str(tmp_path), "--out", str(tmp_path / "y.dbx"),
+                 "--skeleton", "CC_Base", "--json"])
+    assert code == 0 and json.loads(capsys.readouterr().out)["skeleton"].startswith("cc_base-100")
+    assert len(load_database(tmp_path / "y.dbx").parents) == 100
     code = main(["db", "--music", str(song), "--library", str(tmp_path), "--out", str(tmp_path / "x.dbx"),
                  "--skeleton", "nosuch"])
-    assert code == 2 and "matches none" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert code == 2 and "matches none" in err and "daz-43" in err and "cc_base-100" in err
 
 
 def test_no_candidate_names_the_segment_and_a_threshold(shared_data, salsa_subset, tmp_path, monkeypatch):
