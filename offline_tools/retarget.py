@@ -191,10 +191,12 @@ def _tip(motion: Motion, rest: np.ndarray, roles: dict[str, int], role: str) -> 
 
 def _secondary(motion: Motion, rest: np.ndarray, roles: dict[str, int], role: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(rest vector, canonical direction) that fixes a joint's turn about its bone, where one is known."""
+    # Only joints reached through non-role joints (at identity in the T-pose) are read, so each
+    # vector is in the role joint's own frame whatever the axes of the role joints in between.
     r = roles
     if role in ("hips", "chest"):
-        pair = ("left_upper_leg", "right_upper_leg") if role == "hips" else ("left_upper_arm", "right_upper_arm")
-        return rest[r[pair[0]]] - rest[r[pair[1]]], _X
+        limb = "upper_leg" if role == "hips" else ("shoulder" if "left_shoulder" in r else "upper_arm")
+        return rest[r[f"left_{limb}"]] - rest[r[f"right_{limb}"]], _X
     if role == "head":
         eyes = [j for j in _descendants(motion, r["head"]) if "eye" in motion.joint_names[j].lower()]
         if len(eyes) == 2:
