@@ -9,9 +9,10 @@ candidates per music segment (target: mixed >= 5x modern alone), beat alignment 
 excerpts of the same library (target >= 2.5x), the intensity-change correlation (target >= 0.7), and
 joint jumps against the library's 99.9th percentile per-frame step.
 
-Then the warm build: the 91 s song (``bench_table1``'s cut) against the mixed library repeated to 69
-minutes, with the library's analysis and retargeting read from the cache (the song analysed before,
-on its own line, as in ``bench_table1``'s "transition DB" column). Target: under 3 s.
+Then the warm build: the 91 s song (``bench_table1``'s cut) against ``bench_table1``'s 69-minute
+library (the salsa skeleton), side by side without and with the modern takes retargeted into it,
+with the library's analysis and the retargeting read from the cache (the song analysed before, on
+its own line, as in ``bench_table1``'s "transition DB" column). Target: under 3 s.
 
 Run: ``.venv/bin/python bench/bench_retarget.py [--quick] [--work DIR]``
 """
@@ -70,27 +71,45 @@ def score_song(name: str, data: Path, work: Path, family: str, sets: dict) -> li
     return rows
 
 
-def warm_build(data: Path, clips: list, family: str) -> dict:
-    """The 91 s song against the mixed library repeated to 69 minutes, everything but the song cached."""
-    from offline_tools.build import BuildSettings, build_from_analyses
-    from offline_tools.music_analysis import analyse_music
+def warm_build(data: Path) -> list[dict]:
+    """The 91 s song against ``bench_table1``'s 69-minute library, side by side with and without retargeting.
 
+    Both onto the salsa skeleton (``bench_table1``'s): the salsa takes repeated to 69 minutes, and
+    the salsa takes plus the modern ones retargeted onto them, repeated to 69 minutes. Everything
+    but the song comes from the cache (one cold pass first fills it).
+    """
+    from offline_tools.build import BuildSettings, build_from_analyses
+    from offline_tools.library import Library, load_library
+    from offline_tools.music_analysis import analyse_music
+    from offline_tools.retarget import onto_one_skeleton
+
+    onto_one_skeleton(load_library([data / "mocap"], jobs=2), "daz")  # fills the cache when cold
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         song = cut_song(data / TABLE1_SONGS[91], 91.0, Path(tmp))
         clock = time.perf_counter()
         music = analyse_music(song)
         music_s = time.perf_counter() - clock
-        clock = time.perf_counter()
-        family, _, mixed, _ = libraries(data)  # warm: every file and every retargeted clip from the cache
-        load_s = time.perf_counter() - clock
-        library = repeated_library(mixed, LIBRARY_MINUTES)
-        clock = time.perf_counter()
-        result = build_from_analyses(music, library, family, Path(tmp) / "91.dbx", BuildSettings())
-        build_s = time.perf_counter() - clock
-    return {"music_s": music_s, "library_s": load_s, "build_s": build_s, "total_s": load_s + build_s,
-            "minutes": sum(c.motion.duration for c in library) / 60, "clips": len(library),
-            "candidates_per_segment": result.summary["candidates_per_segment_mean"],
-            "stages": result.timings}
+        for label, retargeted in (("salsa alone", False), ("salsa + modern retargeted", True)):
+            clock = time.perf_counter()
+            library = load_library([data / "mocap"], jobs=2)
+            load_s = time.perf_counter() - clock
+            if not retargeted:
+                library = Library(clips=[c for c in library.clips if c.family.startswith("daz")])
+            clock = time.perf_counter()
+            mixed = onto_one_skeleton(library, "daz")
+            clips = mixed.clips
+            retarget_s = time.perf_counter() - clock
+            clips = repeated_library(clips, LIBRARY_MINUTES)
+            clock = time.perf_counter()
+            result = build_from_analyses(music, clips, mixed.family, Path(tmp) / "91.dbx", BuildSettings())
+            build_s = time.perf_counter() - clock
+            rows.append({"library": label, "music_s": music_s, "library_s": load_s, "retarget_s": retarget_s,
+                         "build_s": build_s, "total_s": load_s + retarget_s + build_s,
+                         "minutes": sum(c.motion.duration for c in clips) / 60, "clips": len(clips),
+                         "candidates_per_segment": result.summary["candidates_per_segment_mean"],
+                         "stages": result.timings})
+    return rows
 
 
 def main() -> int:
@@ -130,15 +149,18 @@ def main() -> int:
               f"r {a['correlation_lag1']} -> {m['correlation_lag1']} (>= {TARGETS['correlation']}); "
               + ", ".join(f"{k} {'PASS' if v else 'FAIL'}" for k, v in verdict.items()))
     if not args.quick:
-        w = warm_build(data, mixed, family)
         print()
-        print(f"warm build, 91 s song against {w['clips']} clips ({w['minutes']:.1f} min, salsa retargeted): "
-              f"library + retargeting from the cache {w['library_s']:.2f} s, database {w['build_s']:.2f} s, "
-              f"total {w['total_s']:.2f} s (target < {TARGETS['warm_build_s']:g} s: "
-              f"{'PASS' if w['total_s'] < TARGETS['warm_build_s'] else 'FAIL'}); "
-              f"the song's analysis before it {w['music_s']:.2f} s; "
-              f"{w['candidates_per_segment']:.0f} candidates per segment")
-        print("  stages: " + ", ".join(f"{k} {v:.2f} s" for k, v in w["stages"].items()))
+        print("warm build of the 91 s song against the 69-minute library (bench_table1's, the salsa skeleton), "
+              "library analysis and retargeting from the cache:")
+        print("| library | clips | min | library load | retargeting | database | total | cand./segment |")
+        print("|---|---|---|---|---|---|---|---|")
+        for w in warm_build(data):
+            print(f"| {w['library']} | {w['clips']} | {w['minutes']:.1f} | {w['library_s']:.2f} s | "
+                  f"{w['retarget_s']:.2f} s | {w['build_s']:.2f} s | {w['total_s']:.2f} s "
+                  f"({'PASS' if w['total_s'] < TARGETS['warm_build_s'] else 'FAIL'} < {TARGETS['warm_build_s']:g} s) | "
+                  f"{w['candidates_per_segment']:.0f} |")
+        print(f"  (the song's analysis before it: {w['music_s']:.2f} s; database stages of the last row: "
+              + ", ".join(f"{k} {v:.2f} s" for k, v in w["stages"].items()) + ")")
     return 0
 
 

@@ -46,7 +46,7 @@ from appliance.motion import quaternions as quat
 from .motion_analysis import (AnalysedClip, MotionSettings, _read_entry, _write_entry, analyse_motion, cache_dir,
                               is_dance_joint)
 
-RETARGET_VERSION = 1  # bump when the mapping changes, so cached retargeted clips are not reused
+RETARGET_VERSION = 2  # bump when the mapping changes, so cached retargeted clips are not reused
 
 TRUNK = ("hips", "spine", "chest", "neck", "head")
 ARM = ("shoulder", "upper_arm", "forearm", "hand")
@@ -366,10 +366,12 @@ def retarget(source: Motion, target: Target, source_rig: Rig | None = None) -> M
                    frame_time=source.frame_time, end_site_parents=skeleton.end_site_parents.copy(),
                    end_site_offsets=skeleton.end_site_offsets.copy(),
                    rotation_orders=list(skeleton.rotation_orders), name=source.name)
+    scale = t_rig.leg_length / max(s_rig.leg_length, 1e-9)
+    _keep_contacts(moved, t_rig, source_pos, s_rig, scale)
+    _pin_planted_feet(moved, t_rig, source_pos, s_rig, scale)
     # Feet of other proportions (ankle height, toe length) reach a little above or below: one shift
     # puts the clip's soles on the target's floor.
     moved.root_translation[:, 1] += target.floor - floor_height(moved, t_rig.roles)
-    _keep_contacts(moved, t_rig, source_pos, s_rig, t_rig.leg_length / max(s_rig.leg_length, 1e-9))
     return moved
 
 
@@ -434,6 +436,83 @@ def _root_path(source: Motion, source_hips: np.ndarray, s_rig: Rig, target: Targ
     for j in chain[1:]:  # a dummy root above the hips: the hips hang at its offsets
         below_root += quat.qrot(world[:, int(skeleton.parents[j])], np.broadcast_to(skeleton.offsets[j], hips.shape))
     return hips - below_root
+
+
+BLEND_OUT_FRAMES = 6  # a pinned foot eases back onto its own path over this many frames after lift-off
+
+
+def _pin_planted_feet(moved: Motion, t_rig: Rig, source_pos: np.ndarray, s_rig: Rig, scale: float) -> None:
+    """Two-bone leg IK while a source foot is planted: the ankle moves as the source's does (scaled).
+
+    With both feet down, the root cannot take back what the other hip width and leg proportions do
+    to the distance between the feet; bending the thigh and knee a little can. The foot keeps its
+    world orientation; after lift-off the correction fades out over :data:`BLEND_OUT_FRAMES`.
+    """
+    frames = moved.num_frames
+    if frames < 2:
+        return
+    feet_s = source_pos[:, [s_rig.roles["left_foot"], s_rig.roles["right_foot"]]]
+    planted = foot_contacts(feet_s, moved.fps, s_rig.leg_length)  # (F-1, 2)
+    positions = moved.world_positions()
+    world = moved.world_rotations()
+    hip_axis = positions[:, t_rig.roles["left_upper_leg"]] - positions[:, t_rig.roles["right_upper_leg"]]
+    for k, side in enumerate(("left", "right")):
+        thigh, shin, foot = (t_rig.roles[f"{side}_{part}"] for part in ("upper_leg", "shin", "foot"))
+        if moved.parents[shin] != thigh or moved.parents[foot] != shin:
+            continue  # helper joints inside the leg chain: leave the leg as it is
+        offset = _ankle_offsets(positions[:, foot], feet_s[:, k], planted[:, k], scale)
+        rows = np.flatnonzero(np.linalg.norm(offset, axis=1) > 1e-9 * t_rig.leg_length)
+        if len(rows) == 0:
+            continue
+        h, kn, a = positions[rows, thigh], positions[rows, shin], positions[rows, foot]
+        new_knee, new_ankle = _two_bone(h, kn, a, a + offset[rows], hip_axis[rows])
+        turn_thigh = rotation_between(kn - h, new_knee - h)
+        thigh_world = quat.qmul(turn_thigh, world[rows, thigh])
+        shin_world = quat.qmul(turn_thigh, world[rows, shin])
+        shin_world = quat.qmul(rotation_between(quat.qrot(turn_thigh, a - kn), new_ankle - new_knee), shin_world)
+        parent = moved.parents[thigh]
+        moved.rotations[rows, thigh] = quat.qmul(quat.qconj(world[rows, parent]), thigh_world)
+        moved.rotations[rows, shin] = quat.qmul(quat.qconj(thigh_world), shin_world)
+        moved.rotations[rows, foot] = quat.qmul(quat.qconj(shin_world), world[rows, foot])
+    moved.rotations = quat.make_continuous(quat.qnormalize(moved.rotations), axis=0)
+
+
+def _ankle_offsets(ankle: np.ndarray, source_ankle: np.ndarray, planted: np.ndarray, scale: float) -> np.ndarray:
+    """Per frame, where the ankle should be minus where it is ``(F, 3)``: zero off the floor."""
+    frames = len(ankle)
+    offset = np.zeros((frames, 3))
+    wanted = ankle[0].copy()
+    fade = 0
+    for f in range(1, frames):
+        if planted[f - 1]:
+            start = not planted[f - 2] if f >= 2 else True
+            base = ankle[f - 1] + (offset[f - 1] if not start else 0.0)
+            wanted = base + scale * (source_ankle[f] - source_ankle[f - 1])
+            offset[f] = wanted - ankle[f]
+            fade = BLEND_OUT_FRAMES
+        elif fade > 0:
+            fade -= 1
+            offset[f] = offset[f - 1] * fade / (fade + 1)
+    return offset
+
+
+def _two_bone(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray, wanted: np.ndarray, axis: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Knee and ankle positions ``(n, 3)`` that reach ``wanted`` with the same bone lengths, the knee
+    on the side it was (``axis``, the hips' left-right line, decides for a straight leg)."""
+    upper = np.linalg.norm(knee - hip, axis=1, keepdims=True)
+    lower = np.linalg.norm(ankle - knee, axis=1, keepdims=True)
+    reach = wanted - hip
+    distance = np.linalg.norm(reach, axis=1, keepdims=True)
+    direction = reach / np.maximum(distance, 1e-12)
+    distance = np.clip(distance, np.abs(upper - lower) + 1e-6, upper + lower - 1e-6)
+    side = (knee - hip) - direction * np.sum((knee - hip) * direction, axis=1, keepdims=True)
+    fallback = np.cross(axis, direction)
+    side = np.where(np.linalg.norm(side, axis=1, keepdims=True) > 1e-6 * upper, side, fallback)
+    side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-12)
+    cos_hip = np.clip((upper ** 2 + distance ** 2 - lower ** 2) / (2 * upper * distance), -1.0, 1.0)
+    new_knee = hip + upper * (cos_hip * direction + np.sqrt(1 - cos_hip ** 2) * side)
+    return new_knee, hip + distance * direction
 
 
 # ===================================================================== library and cache

@@ -22,7 +22,11 @@ from offline_tools.motion_analysis import AnalysedClip, analyse_file, analyse_mo
 from offline_tools.retarget import (ROLES, Rig, Target, find_roles, floor_height, foot_contacts, next_role,
                                     onto_one_skeleton, plot_side_by_side, retarget)
 
-MAX_DIRECTION_DEGREES = 1.0  # matched bones of the retargeted clip against the source's, every frame
+# Matched bones of the retargeted clip against the source's: trunk and arms in every frame; legs
+# bend a little more (leg IK keeps a planted foot as still as the source's): every frame, and 99 %.
+MAX_DIRECTION_DEGREES = 1.0
+MAX_LEG_DEGREES, LEG_P99_DEGREES = 10.0, 5.0
+LEG_BONES = ("upper_leg", "shin")
 KEYFRAME_FRACTION = 0.9       # keyframes within one frame of the other clip's, both ways
 SALSA = ("60_01_scaled.bvh", "61_03_scaled.bvh", "60_10_scaled.bvh")
 MODERN = "*.bvh"  # all 19 modern takes (2.5 minutes)
@@ -79,15 +83,16 @@ def _new_bone_axes(motion: Motion, seed: int = 1) -> Motion:
     return replace(motion, rotations=rotations, offsets=offsets, end_site_offsets=ends)
 
 
-def _bone_angles(source: Motion, moved: Motion) -> np.ndarray:
-    """Per frame and matched bone, degrees between the source's and the retargeted bone ``(F, B)``."""
+def _bone_angles(source: Motion, moved: Motion, legs: bool = False) -> np.ndarray:
+    """Per frame and matched bone, degrees between the source's and the retargeted bone ``(F, B)``:
+    the leg bones (thighs and shins) with ``legs``, else the others."""
     s_roles, t_roles = find_roles(source), find_roles(moved)
     matched = [r for r in ROLES if r in s_roles and r in t_roles]
     ps, pt = source.world_positions(), moved.world_positions()
     angles = []
     for role in matched:
         following = next_role(role, matched)
-        if following is None or role == "hips":
+        if following is None or role == "hips" or role.endswith(LEG_BONES) != legs:
             continue
         a = ps[:, s_roles[following]] - ps[:, s_roles[role]]
         b = pt[:, t_roles[following]] - pt[:, t_roles[role]]
@@ -110,6 +115,7 @@ def test_a_pose_onto_t_pose_copies_directions_keeps_lengths_and_scales_the_root_
     moved = retarget(source, Target.of(target_rig))
     assert moved.joint_names == target_rig.joint_names and moved.num_frames == source.num_frames
     assert _bone_angles(source, moved).max() < 1e-3  # degrees (arccos rounding)
+    assert _bone_angles(source, moved, legs=True).max() < MAX_LEG_DEGREES
     _assert_target_bone_lengths(moved, target_rig)
     # Legs 1.2 x longer at 100 x the units: the path travels 120 x as far, the hips ride 120 x as high.
     travel_s = source.root_translation[-1, [0, 2]] - source.root_translation[0, [0, 2]]
@@ -210,12 +216,14 @@ def _check_retargeted(sources: list[AnalysedClip], target_clip: AnalysedClip) ->
     target = Target.of(target_clip.motion)
     rig = Rig.of(sources[0].motion)
     found = near = kept = total = 0
-    skate_source, skate_moved = [], []
+    skate_source, skate_moved, leg_angles = [], [], []
     for clip in sources:
         moved = retarget(clip.motion, target, rig)
         assert moved.joint_names == target_clip.motion.joint_names
         # Matched bones point where the source's do, in every frame.
         assert _bone_angles(clip.motion, moved).max() < MAX_DIRECTION_DEGREES, clip.name
+        leg_angles.append(_bone_angles(clip.motion, moved, legs=True).ravel())
+        assert leg_angles[-1].max() < MAX_LEG_DEGREES, clip.name
         _assert_target_bone_lengths(moved, target_clip.motion)
         # The figure stands on the target's floor (its soles there, the hips above), the hips as high
         # above it as the source's in leg lengths, every frame (floor moves included).
@@ -243,6 +251,7 @@ def _check_retargeted(sources: list[AnalysedClip], target_clip: AnalysedClip) ->
         skate_moved.append(speed_t[planted].sum())
     assert kept / total >= KEYFRAME_FRACTION and found / near >= KEYFRAME_FRACTION, (kept / total, found / near)
     assert sum(skate_moved) <= 1.01 * sum(skate_source)
+    assert np.percentile(np.concatenate(leg_angles), 99) < LEG_P99_DEGREES
     return {"recall": kept / total, "precision": found / near}
 
 
