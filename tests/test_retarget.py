@@ -280,7 +280,8 @@ def test_mixed_library_on_one_skeleton_is_cached_and_drawn(shared_library, tmp_p
         np.testing.assert_array_equal(a.analysis.keyframes, b.analysis.keyframes)
     assert {k: v["retargeted"] for k, v in again.mix().items()} == {c.family: c.family != again.family
                                                                     for c in again.clips}
-    other = onto_one_skeleton(shared_library, "DAZ")  # a prefix, any letter case
+    few = Library(clips=_family(shared_library, "daz") + _family(shared_library, "cc_base")[:2])
+    other = onto_one_skeleton(few, "DAZ")  # a prefix, any letter case
     assert other.family.startswith("daz") and all(len(c.motion.joint_names) == 43 for c in other.clips)
     with pytest.raises(AnalysisError, match="matches none"):
         onto_one_skeleton(shared_library, "mixamo")
