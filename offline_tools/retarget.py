@@ -609,8 +609,8 @@ def onto_one_skeleton(library, family: str | None = None, settings: MotionSettin
     Raises
     ------
     AnalysisError
-        The library is empty, ``family`` matches no single family, or the target skeleton cannot be
-        retargeted onto (no legs, arms or head found). A source clip that cannot be retargeted is
+        The library is empty or ``family`` matches no single family. A clip that cannot be
+        retargeted (its skeleton, or the target's, has no recognisable legs, arms or head) is
         listed in ``errors`` and the rest goes on.
     """
     families = library.families
@@ -625,8 +625,9 @@ def onto_one_skeleton(library, family: str | None = None, settings: MotionSettin
         return mixed
     try:
         target = Target.of(own[0].motion)
-    except AnalysisError as exc:
-        raise AnalysisError(f"cannot retarget the other families onto {name}: {exc}") from None
+    except AnalysisError as exc:  # the target's own clips still make a database: list the rest
+        mixed.errors += [(clip.path, f"not retargeted onto {name}: {exc}") for clip in others]
+        return mixed
     rigs: dict[str, Rig | AnalysisError] = {}
     for done, clip in enumerate(others, 1):
         try:

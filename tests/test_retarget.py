@@ -176,6 +176,9 @@ def test_a_family_without_legs_is_listed_and_the_rest_goes_on(salsa_bvh, tmp_pat
     assert mixed.family == clip.family and len(mixed.clips) == 1
     assert len(mixed.errors) == 1 and "legless.bvh" in mixed.errors[0][0]
     assert "left_shin" in mixed.errors[0][1] and "not retargeted" in mixed.errors[0][1]
+    # Onto the legless family (when it is the one chosen): its own clip is kept, the other listed.
+    mixed = onto_one_skeleton(Library(clips=[clip, odd]), "daz-37", use_cache=False)
+    assert [c.path for c in mixed.clips] == [odd.path] and mixed.errors[0][0] == clip.path
 
 
 # ============================================================ the shared libraries
