@@ -363,7 +363,7 @@ class Daemon:
         self.notifier.ready(self.status_line())
         return {"ok": not problems, **({"error": "; ".join(problems)} if problems else {})}
 
-    def apply(self, new: Config, *, force_song: bool = False) -> list[str]:
+    def apply(self, new: Config, *, force_song: bool = False, touched: tuple[str, ...] = ()) -> list[str]:
         """Make `new` the running config, reconfiguring only the parts whose sections changed.
 
         Returns
@@ -371,6 +371,9 @@ class Daemon:
         list of str
             What could not be applied (a song that does not load: the old one plays on and its
             [song] and [audio] settings stay in the running config).
+
+        A part owning a `touched` section is reconfigured even when nothing changed (``ctl set``
+        of the same take after fixing the file), except the song, which would start over.
         """
         old, self.config = self.config, new
         changed = new.changed_sections(old)
@@ -379,6 +382,7 @@ class Daemon:
         if "display" in changed:
             self.stats.set_fps(new["display.fps"])
         names = {name for section in changed for name in SECTION_PARTS.get(section, ())}
+        names |= {name for section in touched for name in SECTION_PARTS.get(section, ()) if name != "playlist"}
         if force_song:
             names.add("playlist")
         problems: list[str] = []
@@ -395,7 +399,7 @@ class Daemon:
             new = self.config.with_values({key: value})
         except ConfigError as exc:
             return {"ok": False, "error": str(exc)}
-        problems = self.apply(new)
+        problems = self.apply(new, touched=(key.partition(".")[0],))
         if problems:
             return {"ok": False, "error": "; ".join(problems)}
         return {"ok": True, "key": key, "value": new[key]}

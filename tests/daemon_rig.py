@@ -1,4 +1,4 @@
-"""A real ``dancebox run`` process for fault injection, shared by tests/hil/test_daemon_faults.py and
+"""A real ``dancebox run`` process for fault injection, shared by tests/hil/test_fault_table.py and
 bench/bench_faults.py: its config file, state directory, control socket and sd_notify socket.
 
 The daemon runs as systemd runs it (Type=notify, a watchdog, $STATE_DIRECTORY), with the null
@@ -49,8 +49,19 @@ class Notifications:
             if "WATCHDOG=1" in data:
                 self.watchdog.append(now)
 
-    def longest_watchdog_gap(self, since: float = 0.0) -> float:
-        times = [since] + [t for t in self.watchdog if t >= since] + [time.monotonic()]
+    def wait_ready(self, timeout: float = 20.0) -> float:
+        """Arrival time of the first READY=1, waiting for it."""
+        deadline = time.monotonic() + timeout
+        while not self.ready:
+            assert time.monotonic() < deadline, f"no READY=1 within {timeout} s"
+            time.sleep(0.02)
+        return self.ready[0]
+
+    def longest_watchdog_gap(self) -> float:
+        """Longest silence of the watchdog from the first READY=1 to now (0 before READY)."""
+        if not self.ready:
+            return 0.0
+        times = [self.ready[0]] + [t for t in self.watchdog if t >= self.ready[0]] + [time.monotonic()]
         return max(b - a for a, b in zip(times, times[1:]))
 
     def close(self) -> None:

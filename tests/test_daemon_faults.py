@@ -1,6 +1,6 @@
 """Each fault of the fault table, in-process on a virtual clock: the loop goes on, status names
 the cause, and the daemon recovers by itself once the cause is fixed (the real process is in
-tests/hil/test_daemon_faults.py)."""
+tests/hil/test_fault_table.py)."""
 
 from __future__ import annotations
 
@@ -171,7 +171,7 @@ def test_a_sensor_url_that_cannot_be_used_is_shown_and_retried(db, tmp_path):
         status = daemon.status()
         assert "vendor_id must be 1 to 4 hex digits" in status["sensor_error"] and status["halted"] is None
         take.write_text('{"format": "dancebox-sensor-take", "version": 1, "transport": "hid"}\n')
-        daemon.sensors.links[0].retry_at = 0.0  # the 2 s retry, without waiting for it
+        daemon.sensors.links[0].retry_at = 0.0  # the retry, without waiting for it
         daemon.step()
         assert daemon.status()["sensor_error"] is None and daemon.links[0].reader is not None
     finally:

@@ -23,7 +23,7 @@ from .base import Part, describe
 log = logging.getLogger("dancebox.daemon")
 
 RESYNC_S = 0.5     # a sensor clock further than this from the song clock is re-anchored
-REOPEN_S = 2.0     # a sensor URL that could not be opened is tried again this often
+REOPEN_S = 1.0     # a sensor URL that could not be opened (a take being fixed) is tried again this often
 MAX_G = 16.0       # the widest range of a supported device (WitMotion, MPU-6050 at +-16 g)
 QUEUE_SIZE = 10000
 

@@ -38,7 +38,7 @@ def test_faults_at_start_halt_with_the_cause_and_each_fix_is_picked_up(tmp_path,
     try:
         _, status = daemon.wait_status(lambda s: s["halted"] is not None)
         assert "recent_count: expected a finite number, got inf" in status["halted"]
-        assert daemon.notify.ready, "READY=1 is sent while halted (no crash loop)"
+        assert daemon.notify.wait_ready(), "READY=1 is sent while halted (no crash loop)"
 
         daemon.rewrite_config(config(current), hup=False)  # the fix alone is enough: the file is watched
         _, status = daemon.wait_status(lambda s: "checksum mismatch" in (s["halted"] or ""))
@@ -56,7 +56,7 @@ def test_faults_at_start_halt_with_the_cause_and_each_fix_is_picked_up(tmp_path,
         os.replace(tmp_path / "made.wav", song)
         took, status = daemon.wait_status(lambda s: s["halted"] is None and s["playing"])
         assert took < 5 and status["song"] == "synthetic"
-        assert daemon.notify.longest_watchdog_gap(daemon.started + 3) < 2.0
+        assert daemon.notify.longest_watchdog_gap() < 2.0
     finally:
         assert daemon.stop() == 0
 
@@ -70,7 +70,7 @@ def dancing(tmp_path_factory, good_db):
     daemon = DaemonProcess(folder, config(current))
     daemon.wait_status(lambda s: s["playing"])
     yield daemon
-    gap = daemon.notify.longest_watchdog_gap(daemon.started + 3)
+    gap = daemon.notify.longest_watchdog_gap()
     assert daemon.stop() == 0
     assert gap < 2.0, f"the watchdog went quiet for {gap:.1f} s"
 
@@ -122,7 +122,7 @@ def test_an_unusable_take_is_named_and_its_fix_is_read_within_two_seconds(dancin
     assert "baud" in dancing.status()["sensor_error"]
     line_take(take, [b"0.0,0.0,1.0\n"] * 3000)
     took, status = dancing.wait_status(lambda s: s["sensor_error"] is None and s["sensor_present"], timeout=10)
-    assert took < 3.0  # retried every 2 s, then connected
+    assert took < 3.0  # retried every second, then connected
     dancing.ctl("set", key="sensor.url", value="none")
 
 
