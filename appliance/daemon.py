@@ -235,7 +235,7 @@ class Daemon:
         next_tick = time.monotonic()
         try:
             while not self._stop.is_set():
-                self.step()
+                self._guarded("frame", self.step)  # the last line of defence: the loop never ends on a fault
                 now = time.monotonic()
                 if end is not None and now >= end:
                     break
@@ -259,7 +259,7 @@ class Daemon:
         self._guarded("sensors", self._drain_sensors)
         previous = self.playlist.last_frame
         frame = None if self.config_error else self.playlist.guard("tick", self.playlist.tick, began)
-        self.screen.guard("draw", self.screen.draw, self._scene(frame))
+        self.screen.guard("draw", self._draw, frame)
         if frame is not None and frame is not previous:  # a fresh pose, not a held one
             self.outputs.guard("write", self.outputs.write, frame)
         self._note_part_messages()
@@ -453,6 +453,9 @@ class Daemon:
         return {"ok": False, "error": f"unknown command {cmd!r}"}
 
     # ------------------------------------------------------------------ the screen's scene
+    def _draw(self, frame) -> None:
+        self.screen.draw(self._scene(frame))
+
     def _scene(self, frame):
         from .display import Scene
 

@@ -3,8 +3,10 @@
 Under ``Type=notify`` systemd sets ``$NOTIFY_SOCKET``; the daemon says ``READY=1`` once it runs,
 ``WATCHDOG=1`` from its main loop (so a hung loop, not only a dead process, gets restarted) and
 ``STATUS=...`` with what an operator wants to see in ``systemctl status``. Without systemd every
-call is a no-op. systemd-python's ``sd_notify`` is used when installed; otherwise a datagram is
-sent to the socket directly (the protocol is one datagram of ``KEY=VALUE`` lines).
+call is a no-op. A datagram is sent to the socket directly (the protocol is one datagram of
+``KEY=VALUE`` lines) from a non-blocking socket: when the receiver's queue is full (a stalled
+manager, a test that stopped reading) the message is dropped, and the main loop never waits on it
+(libsystemd's ``sd_notify`` blocks in that case, so it is used only when asked for).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ class Notifier:
     environ : mapping, optional
         Where ``NOTIFY_SOCKET`` and ``WATCHDOG_USEC`` are read; ``os.environ`` by default.
     use_libsystemd : bool
-        Try systemd-python first (True) or always use the plain datagram (False).
+        Use systemd-python's blocking ``sd_notify`` (True) instead of the non-blocking datagram.
 
     Attributes
     ----------
@@ -39,7 +41,7 @@ class Notifier:
         Messages sent so far.
     """
 
-    def __init__(self, environ: Mapping[str, str] | None = None, *, use_libsystemd: bool = True):
+    def __init__(self, environ: Mapping[str, str] | None = None, *, use_libsystemd: bool = False):
         env = os.environ if environ is None else environ
         self.address = env.get("NOTIFY_SOCKET") or None
         self.enabled = self.address is not None
@@ -78,8 +80,8 @@ class Notifier:
         if address.startswith("@"):
             address = "\0" + address[1:]  # abstract namespace
         if self._socket is None:
-            self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-        self._socket.sendto(payload, address)
+            self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC | socket.SOCK_NONBLOCK)
+        self._socket.sendto(payload, address)  # BlockingIOError (an OSError) when the queue is full
         return True
 
     def ready(self, status: str | None = None) -> bool:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import time
 
 import pytest
 
@@ -51,11 +52,21 @@ def test_through_libsystemd(notify_socket, monkeypatch):
     path, sock = notify_socket
     monkeypatch.setenv("NOTIFY_SOCKET", path)
     monkeypatch.delenv("WATCHDOG_USEC", raising=False)
-    n = Notifier()
+    n = Notifier(use_libsystemd=True)
     assert n._sd_notify is not None
     assert n.ready()
     assert received(sock) == ["READY=1"]
     assert n.watchdog(now=10.0) and received(sock) == ["WATCHDOG=1"]
+
+
+def test_a_receiver_that_stopped_reading_never_blocks_the_loop(notify_socket):
+    path, sock = notify_socket  # nobody reads it: its queue fills after a few datagrams
+    n = Notifier({"NOTIFY_SOCKET": path})
+    began = time.monotonic()
+    results = [n.notify(f"STATUS=frame {k}") for k in range(200)]
+    assert time.monotonic() - began < 1.0
+    assert results[0] and not all(results)  # the first ones went, the rest were dropped
+    n.close()
 
 
 def test_abstract_socket_address():

@@ -246,7 +246,8 @@ def daemon(songs, tmp_path):
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(run_dir / "notify.sock"))
     notify.settimeout(20)
-    env = dict(os.environ, NOTIFY_SOCKET=str(run_dir / "notify.sock"))
+    # The songs folder stands in for /var/lib/dancebox: the only place `ctl load` may name.
+    env = dict(os.environ, NOTIFY_SOCKET=str(run_dir / "notify.sock"), STATE_DIRECTORY=str(songs))
     log = tmp_path / "daemon.log"  # a file, not a pipe: a chatty daemon never blocks on it
     proc = subprocess.Popen([str(BOX_DANCEBOX), "run", "--config", str(config)], env=env,
                             stdout=subprocess.DEVNULL, stderr=open(log, "wb"))
