@@ -36,6 +36,7 @@ import numpy as np
 
 from . import config as config_mod
 from .config import Config, ConfigError
+from .frame_stats import FrameStats
 from .notify import Notifier, setup_logging
 from .parts import ControlPort, Outputs, Playlist, Screen, SensorHub, SensorLink, Session, open_session
 from .parts.base import describe
@@ -46,7 +47,6 @@ __all__ = ["Daemon", "FrameStats", "SensorLink", "Session", "open_session"]
 log = logging.getLogger("dancebox.daemon")
 
 STATUS_EVERY_S = 2.0
-BUDGET_LOG_EVERY_S = 10.0
 DEFAULT_STATE_DIR = "/var/lib/dancebox"
 
 # Which part a config section belongs to; [buttons] and [logging] are the daemon's own.
@@ -55,44 +55,6 @@ SECTION_PARTS: dict[str, tuple[str, ...]] = {
     "sensor": ("sensors",), "display": ("screen",), "outputs": ("outputs",), "control": ("control",),
     "buttons": (), "logging": (),
 }
-
-
-# ---------------------------------------------------------------------------------- timing
-class FrameStats:
-    """Frame times: fps over the last second, frames over budget (counted and logged, never hidden)."""
-
-    def __init__(self, fps: float):
-        self.set_fps(fps)
-        self.frames = 0
-        self.over_budget = 0
-        self.fps = 0.0
-        self.worst_s = 0.0
-        self._window_start = time.monotonic()
-        self._window_frames = 0
-        self._log_at = self._window_start + BUDGET_LOG_EVERY_S
-        self._log_over = 0
-        self._log_worst = 0.0
-
-    def set_fps(self, fps: float) -> None:
-        self.period = 1.0 / fps
-
-    def record(self, work_s: float, now: float) -> None:
-        self.frames += 1
-        self._window_frames += 1
-        self.worst_s = max(self.worst_s, work_s)
-        if work_s > self.period:
-            self.over_budget += 1
-            self._log_over += 1
-            self._log_worst = max(self._log_worst, work_s)
-        if now - self._window_start >= 1.0:
-            self.fps = self._window_frames / (now - self._window_start)
-            self._window_start, self._window_frames = now, 0
-        if now >= self._log_at:
-            if self._log_over:
-                log.warning("%d frames over the %.1f ms budget in the last %.0f s (worst %.1f ms, %d in all)",
-                            self._log_over, 1e3 * self.period, BUDGET_LOG_EVERY_S, 1e3 * self._log_worst,
-                            self.over_budget)
-            self._log_at, self._log_over, self._log_worst = now + BUDGET_LOG_EVERY_S, 0, 0.0
 
 
 # ---------------------------------------------------------------------------------- the daemon
@@ -131,7 +93,9 @@ class Daemon:
         self.playlist = Playlist(clock=clock, on_song=self._song_changed)
         self.sensors = SensorHub()
         self.screen = Screen()
-        self.control = ControlPort(self.status)
+        self.control = ControlPort(self.status, self.state_dir)
+        self._commands = {"set": self.set_value, "load": self.load, "reload": self.reload,
+                          "calibrate": self.calibrate}
         self.parts = {part.name: part for part in
                       (self.control, self.screen, self.playlist, self.outputs, self.sensors)}
         self._stop = threading.Event()
@@ -255,7 +219,7 @@ class Daemon:
         Every stage is guarded on its own, so a fault in one never skips the watchdog."""
         began = time.monotonic()
         self._guarded("reload", self._reload_if_asked)
-        self._guarded("control", self._serve_requests)
+        self._guarded("control", self.control.serve, self._commands)
         self._guarded("sensors", self._drain_sensors)
         previous = self.playlist.last_frame
         frame = None if self.config_error else self.playlist.guard("tick", self.playlist.tick, began)
@@ -271,10 +235,10 @@ class Daemon:
             self.notifier.status(self.status_line())
         self._guarded("status", self._publish_status)
 
-    def _guarded(self, what: str, call: Callable[[], Any]) -> None:
+    def _guarded(self, what: str, call: Callable[..., Any], *args: Any) -> None:
         """The daemon's own stages: a bug is logged once per distinct message and the loop goes on."""
         try:
-            call()
+            call(*args)
         except Exception as exc:
             message = f"{what}: {describe(exc)}"
             if message not in self.notes:
@@ -416,41 +380,6 @@ class Daemon:
 
     def calibrate(self) -> dict:
         return self.playlist.calibrate()
-
-    # ------------------------------------------------------------------ requests
-    def _serve_requests(self) -> None:
-        for request in self.control.pending():
-            message = request.message
-            try:
-                reply = self._handle(message)
-            except Exception as exc:  # a request must never take the loop down
-                log.exception("control request %r failed", message.get("cmd"))
-                reply = {"ok": False, "error": describe(exc)}
-            request.answer(reply)
-
-    def _handle(self, message: dict) -> dict:
-        from .control import remote_setting_problem
-
-        cmd = message["cmd"]
-        if cmd == "set":
-            if "key" not in message or "value" not in message:
-                return {"ok": False, "error": "set needs a key and a value"}
-            key = str(message["key"])
-            refused = remote_setting_problem(key, message["value"], self.state_dir)
-            if refused:
-                return {"ok": False, "error": refused}
-            return self.set_value(key, message["value"])
-        if cmd == "load":
-            path = message.get("path", "")
-            refused = remote_setting_problem("song.database", path, self.state_dir)
-            if refused:
-                return {"ok": False, "error": refused}
-            return self.load(str(path))
-        if cmd == "reload":
-            return self.reload()
-        if cmd == "calibrate":
-            return self.calibrate()
-        return {"ok": False, "error": f"unknown command {cmd!r}"}
 
     # ------------------------------------------------------------------ the screen's scene
     def _draw(self, frame) -> None:

@@ -9,7 +9,8 @@ SensorHub      sensor                      reader threads, song-time anchoring, 
                                            dropped samples, unusable URLs retried
 Screen         display                     display backend and its fallback, snapshots
 Outputs        outputs                     BVH recorder, OSC sender
-ControlPort    control                     the control socket server
+ControlPort    control                     the control socket server, requests checked
+                                           against what a remote may name
 =============  ==========================  =====================================================
 """
 

@@ -1,15 +1,20 @@
-"""The control socket part: the server thread and its faults (a path that cannot be bound).
+"""The control socket part: the server thread, the requests it hands over, and their faults.
 
-Requests are carried out by the daemon's loop; this part only opens the socket, hands the
-waiting requests over and closes it. Without a socket the box dances on (the reason in status).
+Requests are carried out on the daemon's loop, by the command table the daemon gives
+:meth:`ControlPort.serve`; this part checks each against what a remote may ask (paths confined
+to the state directory), and a request that throws is answered ``ok: false`` with the reason.
+Without a socket (a path that cannot be bound) the box dances on, the reason in status.
 """
 
 from __future__ import annotations
 
+import logging
 from typing import Any, Callable
 
 from ..config import Config
 from .base import Part, describe
+
+log = logging.getLogger("dancebox.daemon")
 
 
 class ControlPort(Part):
@@ -18,9 +23,10 @@ class ControlPort(Part):
     name = "control"
     sections = ("control",)
 
-    def __init__(self, status: Callable[[], dict]):
+    def __init__(self, status: Callable[[], dict], state_dir: str):
         super().__init__()
         self.server = None
+        self.state_dir = state_dir
         self._status = status
         self._opened_as: tuple | None = None
 
@@ -45,6 +51,35 @@ class ControlPort(Part):
 
     def pending(self) -> list:
         return self.server.pending() if self.server is not None else []
+
+    def serve(self, commands: dict[str, Callable[..., dict]]) -> None:
+        """Answer every waiting request with `commands` (``set(key, value)``, ``load(path)``, ...)."""
+        for request in self.pending():
+            message = request.message
+            try:
+                reply = self._handle(message, commands)
+            except Exception as exc:  # a request must never take the loop down
+                log.exception("control request %r failed", message.get("cmd"))
+                reply = {"ok": False, "error": describe(exc)}
+            request.answer(reply)
+
+    def _handle(self, message: dict, commands: dict[str, Callable[..., dict]]) -> dict:
+        from ..control import remote_setting_problem
+
+        cmd = message["cmd"]
+        if cmd not in commands:
+            return {"ok": False, "error": f"unknown command {cmd!r}"}
+        if cmd == "set":
+            if "key" not in message or "value" not in message:
+                return {"ok": False, "error": "set needs a key and a value"}
+            key = str(message["key"])
+            refused = remote_setting_problem(key, message["value"], self.state_dir)
+            return {"ok": False, "error": refused} if refused else commands["set"](key, message["value"])
+        if cmd == "load":
+            path = message.get("path", "")
+            refused = remote_setting_problem("song.database", path, self.state_dir)
+            return {"ok": False, "error": refused} if refused else commands["load"](str(path))
+        return commands[cmd]()
 
     def close(self) -> None:
         if self.server is not None:
