@@ -12,7 +12,7 @@ export DANCEBOX_DATA := $(abspath $(DATA))
 # deployment and its loopback tests; SDL2 for the HDMI (kmsdrm) and window backends; a compiler,
 # the Python headers and venv for a Debian python3 (systemd-python builds from source).
 DEBIAN_PACKAGES := libsystemd-dev pkg-config build-essential python3-dev python3-venv \
-	ffmpeg openssh-server openssh-client \
+	ffmpeg openssh-server openssh-client liblo-tools \
 	libportaudio2 libegl1 libegl-mesa0 libgles2 libgl1-mesa-dri libgbm1 libsdl2-2.0-0 \
 	libsndfile1 systemd shellcheck
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)

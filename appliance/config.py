@@ -220,6 +220,8 @@ SCHEMA: dict[str, dict[str, Option]] = {
         "osc_port": O(Integer(1, 65535), 9000, "OSC UDP port"),
         "osc_rate": O(Float(1.0, 240.0), 30.0, "OSC messages per second"),
         "osc_prefix": O(String(), "/dancebox", "OSC address prefix"),
+        "osc_format": O(String(("dancebox", "osceleton", "kinectv2", "flat", "vmc"), optional=False), "dancebox",
+                        "OSC message layout (appliance/osc_formats.py); vmc defaults to port 39539"),
     },
     "logging": {
         "level": O(String(("debug", "info", "warning", "error")), "info", "log level"),

@@ -748,8 +748,11 @@ class Daemon:
                 self.bvh = BvhRecorder(out["bvh_record"], self.session.db.skeleton(), self.config["display.fps"],
                                        seconds=out["bvh_seconds"], keep=out["bvh_keep"])
             if out["osc_host"]:
-                self.osc = OscSender(out["osc_host"], out["osc_port"], rate=out["osc_rate"],
-                                     prefix=out["osc_prefix"], joint_names=self.session.joint_names)
+                from .osc_formats import port_for
+                port = port_for(out["osc_format"], out["osc_port"], "outputs.osc_port" in self.config.given)
+                self.osc = OscSender(out["osc_host"], port, rate=out["osc_rate"], prefix=out["osc_prefix"],
+                                     fmt=out["osc_format"], skeleton=self.session.db.skeleton(),
+                                     figure_height=self.session.figure_height)
         except DanceboxError as exc:
             # An optional output that cannot start is switched off with a clear line, not a halt.
             self.notes.append(str(exc))

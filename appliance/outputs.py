@@ -146,16 +146,35 @@ class BvhRecorder:
 
 
 class OscSender:
-    """Sends poses over OSC/UDP at most `rate` times per second.
+    """Sends poses over OSC/UDP at most `rate` times per second, in one of the presets of
+    :mod:`appliance.osc_formats` (`fmt`; ``"dancebox"`` is the layout described above).
+
+    Parameters
+    ----------
+    host, port : str, int
+    rate : float
+        Most frames per second sent.
+    prefix : str
+        Address prefix of the ``dancebox`` and ``flat`` presets.
+    joint_names : list of str, optional
+        Needed by every preset but ``flat``; ``skeleton`` gives them too.
+    fmt : str
+        One of :data:`appliance.osc_formats.FORMATS`.
+    skeleton : Motion, optional
+        The database's rest skeleton (``db.skeleton()``): parents and offsets, for ``vmc`` and
+        the humanoid names of ``osceleton`` and ``kinectv2``.
+    figure_height : float, optional
+        The figure's height in database units (scales the Kinect and VMC presets to metres).
 
     Raises
     ------
     DanceboxError
-        python-osc is not installed or the host cannot be resolved.
+        python-osc is not installed, the host cannot be resolved, or the preset needs a skeleton.
     """
 
     def __init__(self, host: str, port: int, *, rate: float = 30.0, prefix: str = "/dancebox",
-                 joint_names: list[str] | None = None):
+                 joint_names: list[str] | None = None, fmt: str = "dancebox", skeleton=None,
+                 figure_height: float | None = None):
         try:
             from pythonosc import osc_bundle_builder, osc_message_builder
             from pythonosc.udp_client import UDPClient
@@ -171,14 +190,29 @@ class OscSender:
         self.address = (host, int(port))
         self.period = 1.0 / float(rate)
         self.prefix = prefix.rstrip("/")
-        self.joint_names = list(joint_names or [])
+        self.joint_names = list(joint_names or (skeleton.joint_names if skeleton is not None else []))
+        self.preset = self._preset(fmt, skeleton, figure_height)
         self._next_time = 0.0
         self._next_names = 0.0
         self.sent = 0
         self.errors = 0
 
+    def _preset(self, fmt: str, skeleton, figure_height: float | None):
+        from .osc_formats import FIGURE_M, Layout, make_preset
+
+        if skeleton is None and fmt in ("osceleton", "kinectv2", "vmc"):
+            raise DanceboxError(f"OSC format {fmt!r} needs the song's skeleton")
+        joints = len(self.joint_names)
+        parents = np.asarray(skeleton.parents if skeleton is not None else np.arange(joints) - 1)
+        offsets = np.asarray(skeleton.offsets if skeleton is not None else np.zeros((joints, 3)), np.float64)
+        scale = FIGURE_M / figure_height if figure_height and figure_height > 0 else 1.0
+        try:
+            return make_preset(fmt, Layout(self.joint_names, parents, offsets, scale, self.prefix))
+        except ValueError as exc:
+            raise DanceboxError(str(exc)) from None
+
     def _message(self, address: str, values: list[Any]):
-        builder = self._message_builder.OscMessageBuilder(address=self.prefix + address)
+        builder = self._message_builder.OscMessageBuilder(address=address)
         for value in values:
             builder.add_arg(value)
         return builder.build()
@@ -191,16 +225,14 @@ class OscSender:
         # A steady schedule while on time (no aliasing against the frame rate); far behind, restart it.
         late = now - self._next_time
         self._next_time = self._next_time + self.period if late < self.period else now + self.period
-        bundle = self._bundle_builder.OscBundleBuilder(self._bundle_builder.IMMEDIATELY)
-        bundle.add_content(self._message("/frame", [float(frame.t), float(frame.user_intensity),
-                                                    float(frame.motion_intensity), int(frame.segment)]))
-        bundle.add_content(self._message("/positions", np.asarray(frame.positions, np.float32).ravel().tolist()))
-        bundle.add_content(self._message("/rotations", np.asarray(frame.rotations, np.float32).ravel().tolist()))
-        if self.joint_names and now >= self._next_names:
+        with_names = now >= self._next_names
+        if with_names:
             self._next_names = now + 1.0
-            bundle.add_content(self._message("/joints", self.joint_names))
+        messages = [self._message(a, v) for a, v in self.preset.messages(frame, with_names)]
+        datagrams = self._bundles(messages) if self.preset.bundle else messages
         try:
-            self._client.send(bundle.build())
+            for datagram in datagrams:
+                self._client.send(datagram)
         except OSError as exc:  # no route, receiver's port closed: keep dancing, count it
             self.errors += 1
             if self.errors in (1, 100, 10000):
@@ -208,6 +240,26 @@ class OscSender:
             return False
         self.sent += 1
         return True
+
+    def _bundles(self, messages: list) -> list:
+        """One bundle, or several of at most the preset's ``split_bytes`` each, in order."""
+        limit = self.preset.split_bytes
+        groups: list[list] = [[]]
+        size = 16  # "#bundle\0" and the time tag
+        for message in messages:
+            length = 4 + message.size
+            if limit and groups[-1] and size + length > limit:
+                groups.append([])
+                size = 16
+            groups[-1].append(message)
+            size += length
+        out = []
+        for group in groups:
+            bundle = self._bundle_builder.OscBundleBuilder(self._bundle_builder.IMMEDIATELY)
+            for message in group:
+                bundle.add_content(message)
+            out.append(bundle.build())
+        return out
 
     def close(self) -> None:
         try:
