@@ -163,6 +163,17 @@ class EngineValue(Value):
         return raw
 
 
+class Weekly(Value):
+    """Times per weekday: "HH:MM" for every day, or a table ``{ mon = "10:00", ... }`` (schedule.py)."""
+
+    kind = 'a time "HH:MM" or a table of weekdays'
+
+    def parse(self, raw: Any) -> dict:
+        from .schedule import parse_weekly
+
+        return parse_weekly(raw)
+
+
 # ---------------------------------------------------------------------------------- the schema
 @dataclass(frozen=True)
 class Option:
@@ -225,6 +236,27 @@ SCHEMA: dict[str, dict[str, Option]] = {
     },
     "logging": {
         "level": O(String(("debug", "info", "warning", "error")), "info", "log level"),
+    },
+    # The installation's parts (appliance/installation.py): health, opening hours, OSC show control.
+    "health": {
+        "check_every_s": O(Float(0.5, 3600.0), 5.0, "how often undervoltage, temperature and memory are read"),
+        "memory_limit_mb": O(Float(0.0, 65536.0), 0.0, "restart cleanly between songs past this RSS (0: never)"),
+    },
+    "schedule": {
+        "on": O(Weekly(), {}, 'opening time, "HH:MM" or { mon = "10:00", ... } (empty: always open)'),
+        "off": O(Weekly(), {}, "closing time per weekday; not after 'on' crosses midnight"),
+        "attract_after_s": O(Float(0.0, 86400.0), 0.0, "nobody moved the remote this long: attract loop (0: off)"),
+        "attract_intensity": O(Float(0.0, 1.0), 0.15, "the user intensity of the attract loop"),
+        "screen_off": O(Boolean(), True, "dark screen outside the hours"),
+        "screen_off_command": O(String(), "", "run when the hours end, e.g. \"cec-ctl --to 0 --standby\""),
+        "screen_on_command": O(String(), "", "run when the hours begin, e.g. \"cec-ctl --to 0 --image-view-on\""),
+    },
+    "osc_input": {
+        "enabled": O(Boolean(), False, "OSC show control (start, stop, next, intensity, gain)"),
+        "bind": O(String(optional=False), "127.0.0.1", "address or interface name (eth0) to listen on"),
+        "port": O(Integer(1, 65535), 9001, "UDP port"),
+        "prefix": O(String(optional=False), "/dancebox", "address prefix"),
+        "allow_from": O(List(String(optional=False)), [], "sender addresses or networks (empty: any)"),
     },
 }
 SCHEMA["engine"] = {f.name: O(EngineValue(f.name), f.default, "see EngineSettings") for f in fields(EngineSettings)}
@@ -304,12 +336,14 @@ def _split_key(key: str) -> tuple[str, str]:
 
 def _cross_check(values: dict[str, dict[str, Any]]) -> list[str]:
     """Problems between keys (d_min above d_max ...), once every key is fine on its own."""
+    from .schedule import check as check_schedule
+
     engine = {k: v for k, v in values["engine"].items() if k != "seed"}
     try:
         EngineSettings.from_mapping(engine)
     except ConfigError as exc:
         return [f"engine: {p}" for p in exc.problems]
-    return []
+    return check_schedule(values["schedule"])
 
 
 def all_keys() -> list[str]:
@@ -397,7 +431,13 @@ def parse_config(text: str, path: str | None = None) -> Config:
                 config.given.add(key)
             except ValueError as exc:
                 problem(key, str(exc))
+    # (on/off already refused on their own: their pairing is not checked again)
+    times_refused = any(": schedule.o" in text or text.startswith("schedule.o") for _, text in problems)
     for message in _cross_check(config.values):
+        if message.startswith("schedule: "):
+            if not times_refused:
+                problem("schedule.off", message.removeprefix("schedule: "))
+            continue
         first = message.removeprefix("engine: ").split(" ", 1)[0]
         problem(f"engine.{first}" if first in SCHEMA["engine"] else "engine", message.removeprefix("engine: "))
     if problems:

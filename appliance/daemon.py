@@ -218,6 +218,8 @@ class Daemon:
         self._status: dict[str, Any] = {}
         self._status_at = 0.0
         self.waiting_for_start = False
+        from .installation import Installation
+        self.installation = Installation(self)  # schedule, health, OSC input: appliance/installation.py
 
     # ------------------------------------------------------------------ config
     def _read_config(self) -> tuple[Config, str | None]:
@@ -248,6 +250,7 @@ class Daemon:
             log.error("halted: %s", self.config_error)
         self._open_display()
         self._open_control()
+        self.installation.configure(self.config)
         self._load_songs()  # opens the outputs too, once a song is there
         self._open_sensors()
         self._publish_status()
@@ -263,7 +266,7 @@ class Daemon:
         for link in self.links:
             link.reader.stop()
         self.links = []
-        for part in (self.bvh, self.osc, self.control, self.session, self.display):
+        for part in (self.installation, self.bvh, self.osc, self.control, self.session, self.display):
             if part is not None:
                 try:
                     part.close()
@@ -310,6 +313,7 @@ class Daemon:
         self._serve_requests()
         self._retry_if_due(began)
         self._drain_sensors()
+        self.installation.tick()
         previous = self.last_frame
         frame = self._advance()
         self._draw(frame)
@@ -345,6 +349,8 @@ class Daemon:
         return self.last_frame
 
     def _song_ended(self) -> None:
+        if self.installation.song_ended():  # restarting: memory past the ceiling
+            return
         playlist = self.config["song.playlist"]
         if len(playlist) > 1:
             nxt = self.playlist_index + 1
@@ -486,6 +492,8 @@ class Daemon:
             self.session.engine.update_settings(**new.engine_settings().as_dict())
         if "outputs" in changed:
             self._open_outputs()
+        if changed & {"health", "schedule", "osc_input", "engine"}:
+            self.installation.configure(new)
         if "sensor" in changed:
             self._open_sensors()
         return problems
@@ -577,6 +585,7 @@ class Daemon:
     def _button(self, name: str) -> None:
         buttons = {v.lower(): k for k, v in self.config.section("buttons").items() if v}
         action = buttons.get(name.lower())
+        self.installation.saw_button()
         if action is None or self.session is None:
             return
         log.info("button %s: %s", name, action)
@@ -646,6 +655,8 @@ class Daemon:
             if samples:
                 batch.append(self._to_song_time(link, samples, position))
         self._update_presence()
+        if batch:
+            self.installation.saw_samples(np.concatenate(batch))
         if batch and self.session is not None and not self.waiting_for_start:
             samples = np.concatenate(batch)
             self.session.engine.push_samples(samples[np.argsort(samples[:, 0], kind="stable")])
@@ -724,6 +735,9 @@ class Daemon:
 
     def _scene(self, frame, Scene):
         session = self.session
+        if self.installation.blank():
+            return Scene(positions=np.zeros((0, 3), np.float32), parents=np.zeros(0, np.int32),
+                         figure_height=170.0, dark=True)
         if frame is None or session is None:
             return Scene(positions=np.zeros((0, 3), np.float32), parents=np.zeros(0, np.int32),
                          figure_height=170.0, status=self.status_line(), halted=self.halted)
@@ -788,13 +802,14 @@ class Daemon:
     def status_line(self) -> str:
         """One line for the display and ``STATUS=``: song, position, sensor, fps, or the halt."""
         if self.halted:
-            return f"halted: {self.halted.splitlines()[0]}"
+            return f"halted: {self.halted.splitlines()[0]}{self.installation.status_suffix()}"
         session = self.session
         if session is None:
             return "starting"
         where = "waiting for start" if self.waiting_for_start else \
             f"{session.player.position():5.1f}/{session.player.duration:.0f} s"
-        return f"{session.name} {where} | sensor {self.sensor_summary()} | {self.stats.fps:.0f} fps"
+        return (f"{session.name} {where} | sensor {self.sensor_summary()} | {self.stats.fps:.0f} fps"
+                f"{self.installation.status_suffix()}")
 
     def _publish_status(self) -> None:
         """Build the status dict once per frame; the control thread only reads the reference."""
@@ -823,6 +838,7 @@ class Daemon:
             "config": self.config_path,
             "uptime": round(time.monotonic() - self.started, 1),
             "rss_mb": _rss_mb(),
+            **self.installation.status(),  # health, schedule, osc_input
         }
 
     def status(self) -> dict:

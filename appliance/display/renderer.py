@@ -215,6 +215,11 @@ class Renderer:
         backend that must repeat a frame to read it back.
         """
         self._target_framebuffer = int(np.asarray(gl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING)).ravel()[0])
+        if scene.dark:  # the screen is "off": black, so a panel or projector shows nothing
+            gl.glViewport(0, 0, self.width, self.height)
+            gl.glClearColor(0.0, 0.0, 0.0, 1.0)
+            gl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
+            return
         height = scene.figure_height
         has_figure = scene.positions.shape[0] > 0
         if has_figure:

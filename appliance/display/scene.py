@@ -40,6 +40,8 @@ class Scene:
         the frame clock instead of assuming 30 frames per second.
     floor_y : float or None
         Optional floor height; by default the renderer tracks the lowest joint.
+    dark : bool
+        The screen is off (outside the opening hours): a black frame, nothing drawn.
     """
 
     positions: np.ndarray
@@ -52,6 +54,7 @@ class Scene:
     joint_names: tuple[str, ...] | list[str] | None = None
     time: float | None = None
     floor_y: float | None = None
+    dark: bool = False
 
     def checked(self) -> "Scene":
         """Return the scene with arrays in the dtypes the renderer uses; raise on bad shapes.
@@ -86,5 +89,5 @@ class Scene:
             return self
         return Scene(
             positions, parents, height, self.status, self.user_intensity, self.motion_intensity,
-            self.halted, self.joint_names, self.time, self.floor_y,
+            self.halted, self.joint_names, self.time, self.floor_y, self.dark,
         )
