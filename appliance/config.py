@@ -163,6 +163,21 @@ class EngineValue(Value):
         return raw
 
 
+class Matching(String):
+    """Text matching a regular expression (empty allowed: "not set")."""
+
+    def __init__(self, pattern: str, example: str):
+        super().__init__()
+        self.pattern, self.example = re.compile(pattern), example
+        self.kind = f"text like {example!r}"
+
+    def parse(self, raw: Any) -> str:
+        text = super().parse(raw)
+        if text and not self.pattern.fullmatch(text):
+            raise ValueError(f"expected {self.kind}, got {raw!r}")
+        return text
+
+
 class Weekly(Value):
     """Times per weekday: "HH:MM" for every day, or a table ``{ mon = "10:00", ... }`` (schedule.py)."""
 
@@ -206,6 +221,10 @@ SCHEMA: dict[str, dict[str, Option]] = {
         "snapshot_dir": O(Path(), "", "write PNG frames here (empty: none)"),
         "snapshot_every": O(Integer(0, 1_000_000), 0, "a PNG every N frames (0: none)"),
         "snapshot_keep": O(Integer(1, 1_000_000), 1000, "most PNG files kept; older ones are removed"),
+        # Read by install.sh into the kernel command line (appliance/bootcmd.py), and by the status.
+        "connector": O(Matching(r"[A-Za-z]+(-[A-Za-z])?-\d+", "HDMI-A-1"), "HDMI-A-1", "the KMS output (HDMI-A-2: second port)"),
+        "mode": O(Matching(r"\d+x\d+(@\d+(\.\d+)?)?", "1280x720@60"), "", "forced HDMI mode WxH@Hz (empty: the screen's)"),
+        "force_on": O(Boolean(), True, "with a mode: the output on even when no screen answers (video=...D)"),
     },
     "sensor": {
         "url": O(List(String(optional=False), max_length=8), ["hid://057e:0306"],

@@ -53,6 +53,7 @@ class Installation:
         from .health import Health
         from .osc_control import OscControl
         from .schedule import Schedule
+        from .screen import ScreenWatch
 
         self.daemon = daemon
         self.wall = wall or dt.datetime.now
@@ -60,6 +61,7 @@ class Installation:
         self.health = Health({}, started=daemon.started, over_budget=lambda: daemon.stats.over_budget)
         self.schedule = Schedule()
         self.osc = OscControl()
+        self.screen = ScreenWatch()
         self.restarts = int(os.environ.get(RESTARTS_ENV, "0") or 0)
         self.closed = False              # outside the schedule's hours
         self.stopped = False             # an operator's stop (OSC) holds until a start
@@ -75,6 +77,7 @@ class Installation:
         """(Re)configure every part from its section; a part that cannot start is off, with a note."""
         self.health.configure(config.section("health"))
         self.schedule.configure(config.section("schedule"))
+        self.screen.configure(config.section("display"))
         try:
             self.osc.configure(config.section("osc_input"))
             self.parts_error.pop("osc_input", None)
@@ -95,6 +98,16 @@ class Installation:
             self._schedule_at = now + SCHEDULE_EVERY_S
             self._follow_schedule()
         self._apply_intensity()
+        self._watch_screen(now)
+
+    def _watch_screen(self, now: float) -> None:
+        """The hdmi display found no screen at start: open it once one is switched on."""
+        d = self.daemon
+        if d.config["display.backend"] != "hdmi" or not d.display_error:
+            return
+        if self.screen.appeared(now):
+            log.info("a screen appeared on %s: opening the display", self.screen.status()["connector"])
+            d._open_display()
 
     def _follow_schedule(self) -> None:
         d = self.daemon
@@ -228,10 +241,11 @@ class Installation:
         health["restarts"] = self.restarts
         schedule = self.schedule.status(self.wall(), self.idle_s)
         schedule.update(closed=self.closed, stopped=self.stopped, intensity_override=self.override)
-        return {"health": health, "schedule": schedule, "osc_input": self.osc.status()}
+        return {"health": health, "schedule": schedule, "osc_input": self.osc.status(),
+                "screen": self.screen.status(self.daemon.display)}
 
     def close(self) -> None:
-        for part in (self.osc, self.schedule, self.health):
+        for part in (self.osc, self.schedule, self.screen, self.health):
             try:
                 part.close()
             except Exception as exc:  # closing must reach every part
