@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "appliance.engine.render",    # dancebox render
     "appliance.daemon",           # dancebox run
     "appliance.control",          # dancebox ctl ...
+    "appliance.bluetooth",        # dancebox pair
 )
 
 

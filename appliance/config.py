@@ -270,6 +270,11 @@ SCHEMA: dict[str, dict[str, Option]] = {
         "screen_off_command": O(String(), "", "run when the hours end, e.g. \"cec-ctl --to 0 --standby\""),
         "screen_on_command": O(String(), "", "run when the hours begin, e.g. \"cec-ctl --to 0 --image-view-on\""),
     },
+    "bluetooth": {
+        "reconnect": O(Boolean(), True, "ask BlueZ to connect the paired remotes while none is connected"),
+        "reconnect_every_s": O(Float(2.0, 3600.0), 15.0, "how often"),
+        "state_file": O(Path(), "/var/lib/dancebox/remotes.json", "the remotes dancebox pair stored"),
+    },
     "osc_input": {
         "enabled": O(Boolean(), False, "OSC show control (start, stop, next, intensity, gain)"),
         "bind": O(String(optional=False), "127.0.0.1", "address or interface name (eth0) to listen on"),

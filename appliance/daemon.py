@@ -492,7 +492,7 @@ class Daemon:
             self.session.engine.update_settings(**new.engine_settings().as_dict())
         if "outputs" in changed:
             self._open_outputs()
-        if changed & {"health", "schedule", "osc_input", "engine"}:
+        if changed & {"health", "schedule", "osc_input", "bluetooth", "display", "engine"}:
             self.installation.configure(new)
         if "sensor" in changed:
             self._open_sensors()

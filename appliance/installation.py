@@ -50,6 +50,7 @@ class Installation:
 
     def __init__(self, daemon, *, wall: Callable[[], dt.datetime] | None = None,
                  monotonic: Callable[[], float] | None = None):
+        from .bluetooth import RemoteKeeper
         from .health import Health
         from .osc_control import OscControl
         from .schedule import Schedule
@@ -62,6 +63,7 @@ class Installation:
         self.schedule = Schedule()
         self.osc = OscControl()
         self.screen = ScreenWatch()
+        self.remotes = RemoteKeeper()
         self.restarts = int(os.environ.get(RESTARTS_ENV, "0") or 0)
         self.closed = False              # outside the schedule's hours
         self.stopped = False             # an operator's stop (OSC) holds until a start
@@ -78,6 +80,7 @@ class Installation:
         self.health.configure(config.section("health"))
         self.schedule.configure(config.section("schedule"))
         self.screen.configure(config.section("display"))
+        self.remotes.configure(config.section("bluetooth"))
         try:
             self.osc.configure(config.section("osc_input"))
             self.parts_error.pop("osc_input", None)
@@ -99,6 +102,8 @@ class Installation:
             self._follow_schedule()
         self._apply_intensity()
         self._watch_screen(now)
+        if self.daemon.links:  # only with a sensor configured (sensor url "none": nothing to reconnect)
+            self.remotes.tick(now, self.daemon.sensor_present)
 
     def _watch_screen(self, now: float) -> None:
         """The hdmi display found no screen at start: open it once one is switched on."""
@@ -242,10 +247,10 @@ class Installation:
         schedule = self.schedule.status(self.wall(), self.idle_s)
         schedule.update(closed=self.closed, stopped=self.stopped, intensity_override=self.override)
         return {"health": health, "schedule": schedule, "osc_input": self.osc.status(),
-                "screen": self.screen.status(self.daemon.display)}
+                "screen": self.screen.status(self.daemon.display), "bluetooth": self.remotes.status()}
 
     def close(self) -> None:
-        for part in (self.osc, self.schedule, self.screen, self.health):
+        for part in (self.osc, self.schedule, self.screen, self.remotes, self.health):
             try:
                 part.close()
             except Exception as exc:  # closing must reach every part
