@@ -162,6 +162,7 @@ class Health:
         self.started = time.monotonic() if started is None else started
         self.over_budget = over_budget or (lambda: 0)
         self._lock = threading.Lock()
+        self._sampling = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._latest: dict[str, Any] = {}
@@ -190,6 +191,10 @@ class Health:
 
     def sample(self) -> dict[str, Any]:
         """Read everything now, log what changed; returns the health fields."""
+        with self._sampling:  # one reading at a time: an older one never lands after a newer one
+            return self._sample()
+
+    def _sample(self) -> dict[str, Any]:
         word, source = self.readers.throttled()
         rss = rss_mb()
         self.peak_rss_mb = max(self.peak_rss_mb, rss)
