@@ -260,6 +260,9 @@ SCHEMA: dict[str, dict[str, Option]] = {
     "health": {
         "check_every_s": O(Float(0.5, 3600.0), 5.0, "how often undervoltage, temperature and memory are read"),
         "memory_limit_mb": O(Float(0.0, 65536.0), 0.0, "restart cleanly between songs past this RSS (0: never)"),
+        "read_only_root": O(String(("auto", "yes", "no")), "auto",
+                            "expect the overlay root: auto = when the kernel command line asks for it"),
+        "data_dir": O(Path(), "/var/lib/dancebox", "songs and state: must stay writable under the overlay"),
     },
     "schedule": {
         "on": O(Weekly(), {}, 'opening time, "HH:MM" or { mon = "10:00", ... } (empty: always open)'),

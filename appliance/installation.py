@@ -73,6 +73,7 @@ class Installation:
         self._schedule_at = 0.0
         self.exec = os.execv             # replaced in tests
         self.parts_error: dict[str, str] = {}
+        self.storage: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ config
     def configure(self, config) -> None:
@@ -88,8 +89,18 @@ class Installation:
             self.parts_error["osc_input"] = str(exc)
             self.daemon.notes.append(str(exc))
             log.error("OSC input disabled: %s", exc)
+        self._check_storage(config.section("health"))
         self._applied = (None, None)  # engine settings may have been re-applied: apply again
         self._schedule_at = 0.0
+
+    def _check_storage(self, health: dict[str, Any]) -> None:
+        from .rootfs import check
+
+        self.storage = check(health["read_only_root"], data_dir=health["data_dir"])
+        for text in self.storage["problems"]:
+            log.error("storage: %s", text)
+        if self.storage["active"] and not self.storage["problems"]:
+            log.info("read-only root active; %s writable on %s", health["data_dir"], self.storage["data_mount"])
 
     # ------------------------------------------------------------------ per frame
     def tick(self) -> None:
@@ -232,7 +243,7 @@ class Installation:
 
     def status_suffix(self) -> str:
         """What the screen's status line adds: only when something is wrong or unusual."""
-        words = list(self.health.problems())
+        words = list(self.health.problems()) + [p.split(":")[0] for p in self.storage.get("problems", [])]
         if self.closed:
             words.append("closed")
         elif self.override is not None:
@@ -246,7 +257,7 @@ class Installation:
         health["restarts"] = self.restarts
         schedule = self.schedule.status(self.wall(), self.idle_s)
         schedule.update(closed=self.closed, stopped=self.stopped, intensity_override=self.override)
-        return {"health": health, "schedule": schedule, "osc_input": self.osc.status(),
+        return {"health": health, "schedule": schedule, "osc_input": self.osc.status(), "storage": self.storage,
                 "screen": self.screen.status(self.daemon.display), "bluetooth": self.remotes.status()}
 
     def close(self) -> None:

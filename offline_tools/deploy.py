@@ -458,9 +458,17 @@ def _parse_json(text: str) -> dict | None:
 
 
 def commit(target: SshTarget, uploads: Sequence[Upload]) -> None:
-    """Rename every upload to its final name: atomic per file, same filesystem."""
+    """Rename every upload to its final name: atomic per file, same filesystem.
+
+    The data is forced to disk before the rename and the folder after it (``sync FILE`` is an
+    fsync), so a power cut right after a deploy keeps the new file, or the old one: never a name
+    pointing at blocks that were never written.
+    """
+    folders = sorted({up.remote_final.rsplit("/", 1)[0] or "/" for up in uploads if "/" in up.remote_final})
     command = " && ".join(
-        f"mv -f -- {shlex.quote(up.remote_tmp)} {shlex.quote(up.remote_final)}" for up in uploads)
+        [f"sync -- {' '.join(shlex.quote(up.remote_tmp) for up in uploads)}"]
+        + [f"mv -f -- {shlex.quote(up.remote_tmp)} {shlex.quote(up.remote_final)}" for up in uploads]
+        + ([f"sync -- {' '.join(shlex.quote(f) for f in folders)}"] if folders else []))
     what = f"renaming the uploads into place on {target.host}"
     proc = run_remote(target, command, what=what)
     if proc.returncode != 0:
@@ -475,7 +483,7 @@ def point_current(target: SshTarget, remote_dir: str, final: str) -> None:
     q = shlex.quote(remote_dir)
     link_tmp = shlex.quote(f"{UPLOAD_PREFIX}link")
     command = (f"cd -- {q} && ln -sfn -- {shlex.quote(name)} {link_tmp} && "
-               f"mv -Tf -- {link_tmp} {CURRENT_LINK}")
+               f"mv -Tf -- {link_tmp} {CURRENT_LINK} && sync -- .")
     what = f"pointing {CURRENT_LINK} at {name} on {target.host}"
     proc = run_remote(target, command, what=what)
     if proc.returncode != 0:

@@ -130,6 +130,9 @@ def test_ctl_status_json_of_a_running_daemon_has_the_health_object(tmp_path):
         assert health["undervoltage"] in (True, False, None) and health["throttled"] in (True, False, None)
         assert isinstance(health["rss_mb"], float) and health["rss_mb"] > 10 and 0 < health["uptime_s"] < 30
         assert status["schedule"]["open"] is True and status["osc_input"]["listening"] is None
+        assert status["storage"]["configured"] is False and status["storage"]["active"] is False  # no overlay here
+        assert set(status["screen"]) >= {"connector", "mode", "connected"}
+        print(json.dumps({k: status[k] for k in ("health", "storage", "schedule", "screen")}, indent=1))
     finally:
         proc.terminate()
         proc.wait(10)

@@ -124,3 +124,51 @@ def test_a_screen_switched_on_later_makes_the_daemon_open_the_display(tmp_path, 
         assert daemon.halted is None and daemon.status()["playing"]
     finally:
         daemon.close()
+
+
+# ---------------------------------------------------------------------------------- read-only root
+from appliance.rootfs import check as check_rootfs  # noqa: E402
+
+OVERLAY_MOUNTS = """/dev/mmcblk0p2 /media/root-ro ext4 ro,relatime 0 0
+tmpfs-root /media/root-rw tmpfs rw,relatime 0 0
+overlayroot / overlay rw,relatime,lowerdir=/media/root-ro,upperdir=/media/root-rw/overlay,workdir=/media/root-rw/overlay-workdir/_ 0 0
+/dev/mmcblk0p1 /boot/firmware vfat ro,relatime 0 0
+{data}
+"""
+
+
+def proc_tree(root: Path, cmdline: str, mounts: str) -> str:
+    (root / "proc").mkdir(parents=True, exist_ok=True)
+    (root / "proc" / "cmdline").write_text(cmdline)
+    (root / "proc" / "mounts").write_text(mounts)
+    return str(root / "proc")
+
+
+def test_read_only_root_active_with_a_writable_data_partition(tmp_path):
+    data = tmp_path / "data"
+    data.mkdir()
+    proc = proc_tree(tmp_path, "quiet overlayroot=tmpfs:recurse=0\n",
+                     OVERLAY_MOUNTS.format(data=f"/dev/mmcblk0p3 {data} ext4 rw,noatime 0 0"))
+    state = check_rootfs("auto", data_dir=str(data), proc_root=proc)
+    assert state["configured"] and state["active"] and state["data_writable"]
+    assert state["data_mount"] == str(data) and state["problems"] == []
+
+
+def test_overlay_asked_for_but_not_in_force_is_said(tmp_path):
+    proc = proc_tree(tmp_path, "quiet overlayroot=tmpfs:recurse=0\n", "/dev/mmcblk0p2 / ext4 rw,noatime 0 0\n")
+    state = check_rootfs("auto", data_dir=str(tmp_path), proc_root=proc)
+    assert state["configured"] and not state["active"]
+    assert state["problems"][0].startswith("read-only root configured but NOT active: / is ext4")
+    assert check_rootfs("no", data_dir=str(tmp_path), proc_root=proc)["problems"] == []
+
+
+def test_songs_on_the_ram_overlay_are_a_problem(tmp_path):
+    proc = proc_tree(tmp_path, "overlayroot=tmpfs\n", OVERLAY_MOUNTS.format(data=""))
+    state = check_rootfs("auto", data_dir="/var/lib/dancebox", proc_root=proc)
+    assert state["active"] and "on the RAM overlay" in state["problems"][0]
+
+
+def test_a_writable_root_without_overlay_is_fine_unless_required(tmp_path):
+    proc = proc_tree(tmp_path, "quiet\n", "/dev/sda2 / ext4 rw 0 0\n")
+    assert check_rootfs("auto", data_dir=str(tmp_path), proc_root=proc)["problems"] == []
+    assert "NOT active" in check_rootfs("yes", data_dir=str(tmp_path), proc_root=proc)["problems"][0]
