@@ -4,6 +4,9 @@
 #     sudo deploy/install.sh            install, enable the service (started at next boot)
 #     sudo deploy/install.sh --start    ... and start it now
 #     deploy/install.sh --dry-run       print what would be done, change nothing
+#     sudo deploy/install.sh --read-only-root [--data-device=/dev/mmcblk0p3]
+#                                       ... and make / read-only under a RAM overlay (songs stay
+#                                       writable on their own partition); --writable-root undoes it
 #
 # What it does: Debian packages; a virtual environment in /opt/dancebox with dancebox and its
 # device extras (no librosa: databases are built on a workstation); the `dancebox` service user
@@ -29,12 +32,17 @@ APT_PACKAGES=(
 DRY_RUN=0
 START=0
 APT=1
+READ_ONLY_ROOT=""
+DATA_DEVICE=""
 for arg in "$@"; do
     case "$arg" in
         --dry-run) DRY_RUN=1 ;;
         --start) START=1 ;;
         --no-apt) APT=0 ;;
-        -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+        --read-only-root) READ_ONLY_ROOT=1 ;;
+        --writable-root) READ_ONLY_ROOT=0 ;;
+        --data-device=*) DATA_DEVICE=${arg#*=} ;;
+        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
         *) echo "install.sh: unknown option '$arg' (try --help)" >&2; exit 2 ;;
     esac
 done
@@ -93,6 +101,11 @@ run install -D -m 0644 "$REPO/deploy/99-dancebox-wiimote.rules" /etc/udev/rules.
 run udevadm control --reload
 # Apply it to a remote or adapter that is already connected.
 run udevadm trigger --action=change --subsystem-match=hidraw --subsystem-match=tty
+
+# Screen (console blanking, HDMI mode), BlueZ for Wii Remotes, the optional read-only root.
+# shellcheck disable=SC1091  # (shellcheck -x deploy/install.sh follows it)
+. "$REPO/deploy/install-gallery.sh"
+gallery_setup "$READ_ONLY_ROOT" "$DATA_DEVICE"
 
 run install -D -m 0644 "$REPO/deploy/dancebox.service" /etc/systemd/system/dancebox.service
 run systemctl daemon-reload
