@@ -165,7 +165,7 @@ class Installation:
             engine.set_sensor_present(False)  # every frame: the daemon sets presence when it changes
         if self._applied == (engine, wanted):
             return
-        neutral = wanted if wanted is not None else self.daemon.config["engine.neutral_intensity"]
+        neutral = wanted if wanted is not None else self.daemon.config.engine_settings().neutral_intensity
         engine.update_settings(neutral_intensity=float(neutral))
         if wanted is None:
             engine.set_sensor_present(self.daemon.sensor_present)

@@ -24,13 +24,13 @@ class Receiver:
 
     def __init__(self):
         from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
+        from pythonosc.osc_server import BlockingOSCUDPServer
 
         self.messages: list[tuple[str, list]] = []
         self._got = threading.Condition()
         dispatcher = Dispatcher()
         dispatcher.set_default_handler(self._handle)
-        self.server = ThreadingOSCUDPServer(("127.0.0.1", 0), dispatcher)
+        self.server = BlockingOSCUDPServer(("127.0.0.1", 0), dispatcher)  # one thread: in order
         self.port = self.server.server_address[1]
         self._thread = threading.Thread(target=self.server.serve_forever, daemon=True)
         self._thread.start()
@@ -219,3 +219,29 @@ def test_each_preset_reaches_liblo_oscdump(dancer, fmt, expect, tmp_path):
     finally:
         dump.terminate()
         dump.wait(5)
+
+
+def test_the_daemon_streams_the_configured_preset(tmp_path):
+    from appliance.audio import VirtualClock
+    from appliance.daemon import Daemon
+    from engine_fixtures import synthetic_database
+
+    db = synthetic_database(tmp_path / "song.dbx")
+    receiver = Receiver()
+    clock = VirtualClock()
+    daemon = Daemon(None, {"audio.backend": "null", "display.backend": "none", "sensor.url": ["none"],
+                           "control.socket": "", "song.database": str(db), "outputs.osc_host": "127.0.0.1",
+                           "outputs.osc_port": receiver.port, "outputs.osc_format": "vmc"}, clock=clock)
+    try:
+        daemon.start()
+        for _ in range(3):
+            clock.advance(0.5)
+            daemon.step()
+            time.sleep(0.05)
+        got = receiver.wait_for(3 + 5)
+        bones = [args for address, args in got if address == "/VMC/Ext/Bone/Pos"]
+        assert bones[0][0] == "Hips" and {b[0] for b in bones} >= {"j1", "j4"}  # unnamed joints keep their names
+        assert daemon.osc.address == ("127.0.0.1", receiver.port)
+    finally:
+        daemon.close()
+        receiver.close()
