@@ -168,6 +168,7 @@ class Health:
         self._latest: dict[str, Any] = {}
         self._problems: tuple[str, ...] = ()
         self.peak_rss_mb = 0.0
+        self.samples = 0               # readings taken so far (lets a reader see that one is new)
         self.configure(section)
         self.sample()
         self._thread = threading.Thread(target=self._loop, name="health", daemon=True)
@@ -205,6 +206,7 @@ class Health:
         with self._lock:
             self._latest = fields
             old, self._problems = self._problems, problems
+            self.samples += 1
         for text in problems:
             if text not in old:
                 log.warning("health: %s", text)

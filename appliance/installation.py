@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 MOVE_G = 0.15          # |a| this far from 1 g is a visitor moving the remote (a still one reads 1 g +- 0.03)
 SCHEDULE_EVERY_S = 1.0
+STATUS_EVERY_S = 1.0   # the parts' status reads files (sysfs, remotes.json): once a second, not per frame
 RESTARTS_ENV = "DANCEBOX_RESTARTS"
 
 
@@ -74,6 +75,9 @@ class Installation:
         self.exec = os.execv             # replaced in tests
         self.parts_error: dict[str, str] = {}
         self.storage: dict[str, Any] = {}
+        self._status: dict[str, Any] | None = None
+        self._status_key: tuple = ()
+        self._status_at = 0.0
 
     # ------------------------------------------------------------------ config
     def configure(self, config) -> None:
@@ -253,6 +257,16 @@ class Installation:
         return (" | " + ", ".join(words)) if words else ""
 
     def status(self) -> dict[str, Any]:
+        """The parts' status, rebuilt once a second or as soon as something in it changed."""
+        key = (self.health.samples, self.closed, self.stopped, self.override, self.attract, self.restarts,
+               id(self.daemon.display), self.osc.received + self.osc.rejected, self.remotes.attempts,
+               id(self.storage))
+        now = time.monotonic()
+        if self._status is None or key != self._status_key or now - self._status_at >= STATUS_EVERY_S:
+            self._status, self._status_key, self._status_at = self._build_status(), key, now
+        return self._status
+
+    def _build_status(self) -> dict[str, Any]:
         health = self.health.status()
         health["restarts"] = self.restarts
         schedule = self.schedule.status(self.wall(), self.idle_s)
