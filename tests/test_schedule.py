@@ -200,3 +200,23 @@ def test_an_operators_stop_is_not_undone_by_the_attract_loop(db):
         assert daemon.status()["playing"]
     finally:
         daemon.close()
+
+
+def test_outside_the_hours_the_offscreen_frame_is_black_and_comes_back(db):
+    from appliance.display import open_display
+    try:
+        open_display("offscreen", 64, 48).close()
+    except Exception as exc:  # no EGL here
+        pytest.skip(f"no offscreen display: {exc}")
+    clock = VirtualClock()
+    daemon = make(db, clock, at(0, "23:59"), **NIGHT,
+                  **{"display.backend": "offscreen", "display.width": 64, "display.height": 48})
+    try:
+        run_for(daemon, clock, 1.0)
+        lit = daemon.display.snapshot()
+        assert lit.max() > 40  # floor, dancer, status line
+        run_for(daemon, clock, 125.0, dt_s=1.0)  # past 00:01: closed
+        assert daemon.installation.blank()
+        assert daemon.display.snapshot().max() == 0
+    finally:
+        daemon.close()
