@@ -106,8 +106,14 @@ def main() -> int:
     first, last = table[0][1], table[-1][1]
     peak = max(r[1] for r in table)
     print(f"\n{args.hours:g} virtual hours in {wall:.0f} s wall ({steps} steps of {args.dt:g} s)")
-    print(f"RSS hour 1 {first:.1f} MB, last hour {last:.1f} MB, growth {last - first:+.1f} MB "
-          f"({(last - first) / max(len(table) - 1, 1):+.2f} MB/h), peak {peak:.1f} MB")
+    print(f"RSS hour 1 {first:.1f} MB, last hour {last:.1f} MB, growth {last - first:+.1f} MB, peak {peak:.1f} MB")
+    # The first hours warm up (allocator arenas, numpy's and the engine's caches); a leak shows
+    # as a slope after them: least squares over the rest, and their range.
+    rest = np.array([r[1] for r in table[2:]])
+    if len(rest) >= 2:
+        slope = np.polyfit(np.arange(len(rest)), rest, 1)[0]
+        print(f"after the first 2 hours: {rest.min():.1f} to {rest.max():.1f} MB, slope {slope:+.3f} MB/h "
+              f"({slope * 24 * 30:+.0f} MB over 30 days at that rate)")
     return 0
 
 
