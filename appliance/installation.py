@@ -132,12 +132,16 @@ class Installation:
     def _follow_schedule(self) -> None:
         d = self.daemon
         open_now = self.schedule.is_open(self.wall())
-        if not open_now and not self.closed:
-            self.closed = True
-            change = self.schedule.next_change(self.wall())
-            d._wait_for_start(f"closed by the schedule until {change:%a %H:%M}" if change else "closed")
-            self._screen_command(self.schedule.screen_off_command)
-        elif open_now and self.closed:
+        if not open_now:
+            if not self.closed:
+                self.closed = True
+                self._screen_command(self.schedule.screen_off_command)
+            # Also a song loaded or started while closed (ctl load, the remote's A) stops again.
+            if d.session is not None and not d.waiting_for_start:
+                change = self.schedule.next_change(self.wall())
+                d._wait_for_start(f"closed by the schedule until {change:%a %H:%M}" if change else "closed")
+            return
+        if self.closed:
             self.closed = False
             self._screen_command(self.schedule.screen_on_command)
             log.info("the schedule opens the show")

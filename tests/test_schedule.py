@@ -112,6 +112,9 @@ def test_a_box_booted_inside_a_slot_plays_at_once_and_stops_after_midnight(db):
         assert status["schedule"]["next_change"] == "2026-12-25T23:59"
         assert daemon.status_line().endswith("| closed")
         assert daemon._scene(daemon.last_frame, __import__("appliance.display", fromlist=["Scene"]).Scene).dark
+        daemon._button("A")  # the remote's start button while closed: stopped again within a second
+        run_for(daemon, clock, 1.5)
+        assert not daemon.status()["playing"]
     finally:
         daemon.close()
 
