@@ -138,8 +138,12 @@ class OscControl:
         self.section = dict(section)
         if not section.get("enabled"):
             return
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
+        try:
+            from pythonosc.dispatcher import Dispatcher
+            from pythonosc.osc_server import ThreadingOSCUDPServer
+        except ImportError:
+            raise DanceboxError("OSC input needs python-osc (the device extras: pip install "
+                                "'dancebox[device]'), or set [osc_input] enabled = false") from None
 
         self.prefix = section.get("prefix") or "/dancebox"
         self.allow = [ipaddress.ip_network(a, strict=False) for a in section.get("allow_from", [])]
