@@ -191,6 +191,32 @@ class EngineValue(Value):
         return raw
 
 
+class Matching(String):
+    """Text matching a regular expression (empty allowed: "not set")."""
+
+    def __init__(self, pattern: str, example: str):
+        super().__init__()
+        self.pattern, self.example = re.compile(pattern), example
+        self.kind = f"text like {example!r}"
+
+    def parse(self, raw: Any) -> str:
+        text = super().parse(raw)
+        if text and not self.pattern.fullmatch(text):
+            raise ValueError(f"expected {self.kind}, got {raw!r}")
+        return text
+
+
+class Weekly(Value):
+    """Times per weekday: "HH:MM" for every day, or a table ``{ mon = "10:00", ... }`` (schedule.py)."""
+
+    kind = 'a time "HH:MM" or a table of weekdays'
+
+    def parse(self, raw: Any) -> dict:
+        from .schedule import parse_weekly
+
+        return parse_weekly(raw)
+
+
 # ---------------------------------------------------------------------------------- the schema
 @dataclass(frozen=True)
 class Option:
@@ -223,6 +249,10 @@ SCHEMA: dict[str, dict[str, Option]] = {
         "snapshot_dir": O(Path(), "", "write PNG frames here (empty: none)"),
         "snapshot_every": O(Integer(0, 1_000_000), 0, "a PNG every N frames (0: none)"),
         "snapshot_keep": O(Integer(1, 1_000_000), 1000, "most PNG files kept; older ones are removed"),
+        # Read by install.sh into the kernel command line (appliance/bootcmd.py), and by the status.
+        "connector": O(Matching(r"[A-Za-z]+(-[A-Za-z])?-\d+", "HDMI-A-1"), "HDMI-A-1", "the KMS output (HDMI-A-2: second port)"),
+        "mode": O(Matching(r"\d+x\d+(@\d+(\.\d+)?)?", "1280x720@60"), "", "forced HDMI mode WxH@Hz (empty: the screen's)"),
+        "force_on": O(Boolean(), True, "with a mode: the output on even when no screen answers (video=...D)"),
     },
     "sensor": {
         "url": O(List(String(optional=False), max_length=8), ["hid://057e:0306"],
@@ -248,9 +278,40 @@ SCHEMA: dict[str, dict[str, Option]] = {
         "osc_port": O(Integer(1, 65535), 9000, "OSC UDP port"),
         "osc_rate": O(Float(1.0, 240.0), 30.0, "OSC messages per second"),
         "osc_prefix": O(String(), "/dancebox", "OSC address prefix"),
+        "osc_format": O(String(("dancebox", "osceleton", "kinectv2", "flat", "vmc"), optional=False), "dancebox",
+                        "OSC message layout (appliance/osc_formats.py); vmc defaults to port 39539"),
     },
     "logging": {
         "level": O(String(("debug", "info", "warning", "error")), "info", "log level"),
+    },
+    # The installation's parts (appliance/installation.py): health, opening hours, OSC show control.
+    "health": {
+        "check_every_s": O(Float(0.5, 3600.0), 5.0, "how often undervoltage, temperature and memory are read"),
+        "memory_limit_mb": O(Float(0.0, 65536.0), 0.0, "restart cleanly between songs past this RSS (0: never)"),
+        "read_only_root": O(String(("auto", "yes", "no")), "auto",
+                            "expect the overlay root: auto = when the kernel command line asks for it"),
+        "data_dir": O(Path(), "/var/lib/dancebox", "songs and state: must stay writable under the overlay"),
+    },
+    "schedule": {
+        "on": O(Weekly(), {}, 'opening time, "HH:MM" or { mon = "10:00", ... } (empty: always open)'),
+        "off": O(Weekly(), {}, "closing time per weekday; not after 'on' crosses midnight"),
+        "attract_after_s": O(Float(0.0, 86400.0), 0.0, "nobody moved the remote this long: attract loop (0: off)"),
+        "attract_intensity": O(Float(0.0, 1.0), 0.15, "the user intensity of the attract loop"),
+        "screen_off": O(Boolean(), True, "dark screen outside the hours"),
+        "screen_off_command": O(String(), "", "run when the hours end, e.g. \"cec-ctl --to 0 --standby\""),
+        "screen_on_command": O(String(), "", "run when the hours begin, e.g. \"cec-ctl --to 0 --image-view-on\""),
+    },
+    "bluetooth": {
+        "reconnect": O(Boolean(), True, "ask BlueZ to connect the paired remotes while none is connected"),
+        "reconnect_every_s": O(Float(2.0, 3600.0), 15.0, "how often"),
+        "state_file": O(Path(), "/var/lib/dancebox/remotes.json", "the remotes dancebox pair stored"),
+    },
+    "osc_input": {
+        "enabled": O(Boolean(), False, "OSC show control (start, stop, next, intensity, gain)"),
+        "bind": O(String(optional=False), "127.0.0.1", "address or interface name (eth0) to listen on"),
+        "port": O(Integer(1, 65535), 9001, "UDP port"),
+        "prefix": O(String(optional=False), "/dancebox", "address prefix"),
+        "allow_from": O(List(String(optional=False)), [], "sender addresses or networks (empty: any)"),
     },
 }
 SCHEMA["engine"] = {f.name: O(EngineValue(f.name), f.default, "see EngineSettings") for f in fields(EngineSettings)}
@@ -330,6 +391,8 @@ def _split_key(key: str) -> tuple[str, str]:
 
 def _cross_check(values: dict[str, dict[str, Any]]) -> list[str]:
     """Problems between keys (d_min above d_max ...), once every key is fine on its own."""
+    from .schedule import check as check_schedule
+
     engine = {k: v for k, v in values["engine"].items() if k != "seed"}
     try:
         EngineSettings.from_mapping(engine)
@@ -337,7 +400,7 @@ def _cross_check(values: dict[str, dict[str, Any]]) -> list[str]:
         return [f"engine: {p}" for p in exc.problems]
     except (TypeError, ValueError, OverflowError) as exc:  # values each passed alone: say what broke
         return [f"engine: {type(exc).__name__}: {exc}"]
-    return []
+    return check_schedule(values["schedule"])
 
 
 def all_keys() -> list[str]:
@@ -429,7 +492,13 @@ def parse_config(text: str, path: str | None = None) -> Config:
                 config.given.add(key)
             except (ValueError, TypeError, OverflowError, RecursionError) as exc:
                 problem(key, str(exc) or type(exc).__name__)
+    # (on/off already refused on their own: their pairing is not checked again)
+    times_refused = any(": schedule.o" in text or text.startswith("schedule.o") for _, text in problems)
     for message in _cross_check(config.values):
+        if message.startswith("schedule: "):
+            if not times_refused:
+                problem("schedule.off", message.removeprefix("schedule: "))
+            continue
         first = message.removeprefix("engine: ").split(" ", 1)[0]
         problem(f"engine.{first}" if first in SCHEMA["engine"] else "engine", message.removeprefix("engine: "))
     if problems:

@@ -55,6 +55,9 @@ SECTION_PARTS: dict[str, tuple[str, ...]] = {
     "sensor": ("sensors",), "display": ("screen",), "outputs": ("outputs",), "control": ("control",),
     "buttons": (), "logging": (),
 }
+# The installation's sections (schedule, health, OSC input, Bluetooth; appliance/installation.py),
+# and the ones it also reads: a change to any of them reconfigures it.
+INSTALLATION_SECTIONS = {"health", "schedule", "osc_input", "bluetooth", "display", "engine"}
 
 
 # ---------------------------------------------------------------------------------- the daemon
@@ -103,6 +106,10 @@ class Daemon:
         self._config_signature = file_signature(config_path) if config_path else None
         self._status: dict[str, Any] = {}
         self._status_at = 0.0
+        from .installation import Installation
+
+        self.installation = Installation(self)  # schedule, health, OSC input, Bluetooth
+        self.playlist.before_next_song = self.installation.song_ended
 
     # ------------------------------------------------------------------ views the tests and benches use
     @property
@@ -162,6 +169,7 @@ class Daemon:
         else:
             self.playlist.config = self.config  # known, not opened: a bad config dances nothing
         self._configure(self.sensors)
+        self._guarded("installation", self.installation.configure, self.config)
         self._publish_status()
         self.notifier.ready(self.status_line())
         log.info("ready: %s", self.status_line())
@@ -180,6 +188,7 @@ class Daemon:
 
     def close(self) -> None:
         self.notifier.stopping()
+        self._guarded("installation", self.installation.close)
         for part in (self.sensors, self.outputs, self.control, self.playlist, self.screen):
             part.guard("close", part.close)
         self.notifier.close()
@@ -221,6 +230,7 @@ class Daemon:
         self._guarded("reload", self._reload_if_asked)
         self._guarded("control", self.control.serve, self._commands)
         self._guarded("sensors", self._drain_sensors)
+        self._guarded("installation", self.installation.tick)
         previous = self.playlist.last_frame
         frame = None if self.config_error else self.playlist.guard("tick", self.playlist.tick, began)
         self.screen.guard("draw", self._draw, frame)
@@ -271,6 +281,8 @@ class Daemon:
         if presence is not None:
             self.playlist.guard("sensor presence", self.playlist.set_sensor_present, presence)
         if samples is not None:
+            self._guarded("installation", self.installation.saw_samples, samples)
+        if samples is not None:
             self.playlist.guard("sensor samples", self.playlist.push_samples, samples)
         for button in buttons:
             self._button(button)
@@ -278,6 +290,7 @@ class Daemon:
     def _button(self, name: str) -> None:
         buttons = {v.lower(): k for k, v in self.config.section("buttons").items() if v}
         action = buttons.get(name.lower())
+        self.installation.saw_button()
         if action is None or self.session is None:
             return
         log.info("button %s: %s", name, action)
@@ -355,6 +368,8 @@ class Daemon:
                 options = {"force": force_song} if name == "playlist" else {}
                 problems += self._configure(self.parts[name], **options)
         self.config = self.playlist.running(self.config)
+        if changed & INSTALLATION_SECTIONS:
+            self._guarded("installation", self.installation.configure, self.config)
         return problems
 
     def set_value(self, key: str, value: Any) -> dict:
@@ -389,6 +404,9 @@ class Daemon:
         from .display import Scene
 
         session = self.session
+        if self.installation.blank():  # outside the opening hours, with the screen off
+            return Scene(positions=np.zeros((0, 3), np.float32), parents=np.zeros(0, np.int32),
+                         figure_height=170.0, dark=True)
         if frame is None or session is None:
             return Scene(positions=np.zeros((0, 3), np.float32), parents=np.zeros(0, np.int32),
                          figure_height=170.0, status=self.status_line(), halted=self.halted)
@@ -407,7 +425,7 @@ class Daemon:
     def status_line(self) -> str:
         """One line for the display and ``STATUS=``: song, position, sensor, fps, or the halt."""
         if self.halted:
-            return f"halted: {self.halted.splitlines()[0]}"
+            return f"halted: {self.halted.splitlines()[0]}{self.installation.status_suffix()}"
         session = self.session
         if session is None:
             return "starting"
@@ -415,7 +433,7 @@ class Daemon:
             f"{session.player.position():5.1f}/{session.player.duration:.0f} s"
         line = f"{session.name} {where} | sensor {self.sensors.summary()} | {self.stats.fps:.0f} fps"
         faults = self.faults()
-        return line + (f" | {faults[0]}" if faults else "")
+        return line + (f" | {faults[0]}" if faults else "") + self.installation.status_suffix()
 
     def _publish_status(self) -> None:
         """Build the status dict once per frame (the union of the parts' status); the control
@@ -436,6 +454,7 @@ class Daemon:
             "uptime": round(time.monotonic() - self.started, 1),
             "rss_mb": _rss_mb(),
         })
+        status.update(self.installation.status())  # health, schedule, osc_input, storage, screen, bluetooth
         self._status = status
 
     def _state(self) -> str:

@@ -52,8 +52,13 @@ class Outputs(Part):
                 self.bvh = BvhRecorder(out["bvh_record"], session.db.skeleton(), self._config["display.fps"],
                                        seconds=out["bvh_seconds"], keep=out["bvh_keep"])
             if out["osc_host"]:
-                self.osc = OscSender(out["osc_host"], out["osc_port"], rate=out["osc_rate"],
-                                     prefix=out["osc_prefix"], joint_names=session.joint_names)
+                from ..osc_formats import port_for
+
+                # A preset's usual port (VMC: 39539) unless the config names one.
+                port = port_for(out["osc_format"], out["osc_port"], "outputs.osc_port" in self._config.given)
+                self.osc = OscSender(out["osc_host"], port, rate=out["osc_rate"], prefix=out["osc_prefix"],
+                                     joint_names=session.joint_names, fmt=out["osc_format"],
+                                     skeleton=session.db.skeleton(), figure_height=session.figure_height)
         except Exception as exc:
             # An optional output that cannot start is switched off with a clear line, not a halt.
             self.set_fault(f"output disabled: {describe(exc)}", exc)

@@ -156,6 +156,8 @@ class Playlist(Part):
         self._retry_at = 0.0
         self._engine_retry_at: float | None = None
         self._watched: dict[str, tuple | None] = {}
+        # Asked at a song's end before the next one starts; True: do not go on (a clean restart).
+        self.before_next_song: Callable[[], bool] | None = None
 
     # ------------------------------------------------------------------ config
     def configure(self, config: Config, *, force: bool = False) -> list[str]:
@@ -325,6 +327,8 @@ class Playlist(Part):
         return position + ENGINE_RETRY_S
 
     def _song_ended(self) -> None:
+        if self.before_next_song is not None and self.before_next_song():  # the daemon restarts itself
+            return
         playlist = self.config["song.playlist"]
         if len(playlist) > 1:
             nxt = self.index + 1
@@ -338,6 +342,12 @@ class Playlist(Part):
             self.play_from_top()
         else:
             self.wait_for_start("the song has ended")
+
+    def switch_to(self, index: int) -> bool:
+        """Play the playlist's song `index` (modulo its length) from the top; False if it failed."""
+        databases = self.databases()
+        self.index = index % len(databases)
+        return self.try_open(databases[self.index])
 
     def wait_for_start(self, why: str) -> None:
         log.info("%s: press %s to start again", why, self.config["buttons.start"])

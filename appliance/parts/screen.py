@@ -58,6 +58,11 @@ class Screen(Part):
         self.set_fault(message, exc)
         self.display = NullDisplay(width, height)
 
+    def reopen(self) -> None:
+        """Open the configured display again (a screen switched on after the box started)."""
+        d = self._section
+        self._open(d["backend"], d["width"], d["height"])
+
     def draw(self, scene) -> None:
         try:
             self.display.draw(scene)
