@@ -241,7 +241,7 @@ def test_the_daemon_streams_the_configured_preset(tmp_path):
         got = receiver.wait_for(3 + 5)
         bones = [args for address, args in got if address == "/VMC/Ext/Bone/Pos"]
         assert bones[0][0] == "Hips" and {b[0] for b in bones} >= {"j1", "j4"}  # unnamed joints keep their names
-        assert daemon.osc.address == ("127.0.0.1", receiver.port)
+        assert daemon.outputs.osc.address == ("127.0.0.1", receiver.port)
     finally:
         daemon.close()
         receiver.close()
