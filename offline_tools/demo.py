@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                              "--json"]))
     (out / "eval.json").write_text(json.dumps(scores, indent=2) + "\n")
     response = scores.get("response", {})
-    print(f"   beat alignment {scores['beat_alignment']:.3f} (random excerpts: "
+    print(f"   beat alignment {scores['beat_alignment']:.3f} (random real dance: "
           f"{scores['baseline_random']['beat_alignment']:.3f}, ratio {scores['alignment_vs_baseline']:.2f}, "
           f"sigma {scores['sigma_s']} s)")
     print(f"   largest joint jump {scores['joint_jump_ratio']:.2f} x the library's 99.9th percentile step")

@@ -13,9 +13,9 @@ Measures, each next to the same measure on the library itself so that numbers me
   minima of the mean (over joints) per-frame joint speed, smoothed by a Gaussian of 5 frames at
   60 fps (scaled to the dance's frame rate). Bailando sets sigma = 3 frames at 60 fps; here sigma is
   in seconds, 0.05 s by default (the same), and stated in the output.
-* The same score for a **baseline** of random, unaligned excerpts of the same library (the
-  database's candidates played from each music segment's start at their own rate), so the
-  alignment the engine adds is visible.
+* The same score for the baseline **random real dance**: the library's own clips (their frames
+  in the database) laid on the song at uniformly random offsets, 20 draws per clip, the clip whole
+  or a song-long excerpt of it, at their own rate; so the alignment the engine adds is visible.
 * **Largest joint jump**: the largest per-frame displacement of any joint, against the library's
   own 99.9th percentile of per-frame joint displacement (at the dance's frame rate).
 * **Foot skating**: mean horizontal foot speed while the foot is on the floor (low and slow),
@@ -40,7 +40,7 @@ from appliance.errors import AnalysisError
 
 SIGMA_S = 0.05
 SMOOTH_FRAMES_AT_60 = 5.0
-BASELINE_TRIALS = 8
+BASELINE_TRIALS = 20
 
 
 def register(subparsers: Any) -> None:
@@ -98,7 +98,7 @@ def evaluate(db, dance, *, start: float = 0.0, sigma: float = SIGMA_S, baseline:
     report["kinematic_beats"] = int(len(kinematic))
     report["beat_alignment"] = beat_alignment(inside, kinematic, sigma)
     if baseline == "random":
-        report["baseline_random"] = random_baseline(db, sigma, seed=seed)
+        report["baseline_random"] = random_baseline(db, sigma, seed=seed, span=(float(times[0]), float(times[-1])))
         base = report["baseline_random"]["beat_alignment"]
         report["alignment_vs_baseline"] = report["beat_alignment"] / base if base > 0 else None
     library = library_motion_stats(db, fps)
@@ -146,30 +146,53 @@ def beat_alignment(music_beats: np.ndarray, motion_beats: np.ndarray, sigma: flo
     return float(np.mean(np.exp(-nearest ** 2 / (2.0 * sigma ** 2))))
 
 
-def random_baseline(db, sigma: float, *, seed: int = 0, trials: int = BASELINE_TRIALS) -> dict:
-    """BAS of random library excerpts, each played from a music segment's start at its own rate."""
+def random_baseline(db, sigma: float, *, seed: int = 0, trials: int = BASELINE_TRIALS,
+                    span: tuple[float, float] | None = None) -> dict:
+    """BAS of **random real dance**: the library's own clips laid on the song at random offsets.
+
+    Each clip of the database (its frames in the pool, at their own rate) is laid ``trials`` times on
+    the song at a uniformly random offset: a clip shorter than the song whole, at an offset in
+    ``[0, song - clip]``; a longer one as a song-long excerpt from a uniformly random frame of it.
+    Each draw is scored against the music beats it covers; the baseline is the mean over all draws
+    weighted by those beats (so every beat of every draw counts once). The song is ``span``
+    (seconds; default the database's segments), the dance's own span in ``eval``.
+
+    Kinematic beats are computed once per clip, and each draw only shifts them: the same measure
+    as :func:`kinematic_beats`, up to the smoothing at an excerpt's two ends.
+    """
     rng = np.random.default_rng(seed)
     skeleton = db.skeleton()
-    scores, weights = [], []
-    candidates = db.num_candidates
     beats = np.asarray(db.beats, dtype=np.float64)
-    for m0, m1 in np.asarray(db.segments):
-        seg_beats = beats[(beats >= m0) & (beats <= m1)]
-        if len(seg_beats) == 0:
+    segments = np.asarray(db.segments, dtype=np.float64)
+    t0, t1 = span if span is not None else (float(segments[0, 0]), float(segments[-1, 1]))
+    song = max(t1 - t0, 0.0)
+    beats = beats[(beats >= t0) & (beats <= t1)]
+    total, weight, draws = 0.0, 0, 0
+    for lo, hi in _contiguous_spans(db):
+        if hi - lo < 8:
             continue
-        for c in rng.integers(0, candidates, size=trials):
-            lo, n = int(db.cand_start[c]), int(db.cand_frames[c])
-            n = min(n, int((m1 - m0) * db.fps) + 1)
-            if n < 8:
+        clip_s = (hi - lo) / db.fps
+        kin = kinematic_beats(_pool_motion(db, skeleton, lo, hi).world_positions(), db.fps)
+        for _ in range(trials):
+            if clip_s <= song:
+                at = t0 + rng.uniform(0.0, song - clip_s)     # the whole clip, somewhere on the song
+                window, shift = (at, at + clip_s), at
+            else:
+                skip = rng.uniform(0.0, clip_s - song)        # a song-long excerpt of the clip
+                window, shift = (t0, t1), t0 - skip
+            covered = beats[(beats >= window[0]) & (beats <= window[1])]
+            if len(covered) == 0:
                 continue
-            motion = _pool_motion(db, skeleton, lo, lo + n)
-            kin = kinematic_beats(motion.world_positions(), db.fps) + m0
-            scores.append(beat_alignment(seg_beats, kin, sigma))
-            weights.append(len(seg_beats))
-    if not scores:
+            motion = kin + shift
+            motion = motion[(motion >= window[0] - 0.5) & (motion <= window[1] + 0.5)]
+            total += beat_alignment(covered, motion, sigma) * len(covered)
+            weight += len(covered)
+            draws += 1
+    if weight == 0:
         return {"beat_alignment": 0.0, "excerpts": 0}
-    return {"beat_alignment": float(np.average(scores, weights=weights)), "excerpts": len(scores),
-            "how": "random candidates of any segment, own rate, from each segment's start"}
+    return {"beat_alignment": total / weight, "excerpts": draws,
+            "how": f"random real dance: each library clip laid on the song {trials} times at a uniformly "
+                   "random offset (whole, or a song-long excerpt), own rate"}
 
 
 def _pool_motion(db, skeleton, lo: int, hi: int):
@@ -182,7 +205,7 @@ def _pool_motion(db, skeleton, lo: int, hi: int):
 def library_motion_stats(db, fps: float, max_frames: int = 60000) -> dict:
     """Per-frame joint steps (at ``fps``) and foot skating of the database's own frames."""
     skeleton = db.skeleton()
-    spans = _contiguous_spans(db)
+    spans = _contiguous_spans(db, by_clip=False)
     steps, skating, weights = [], [], []
     height = _height(db)
     feet = foot_joints(skeleton)
@@ -204,17 +227,24 @@ def library_motion_stats(db, fps: float, max_frames: int = 60000) -> dict:
             "skating": float(np.average(skating, weights=weights)) if skating else 0.0, "height": height}
 
 
-def _contiguous_spans(db) -> list[tuple[int, int]]:
-    """Runs of pool frames that follow each other in a clip (union of the candidates' ranges)."""
+def _contiguous_spans(db, by_clip: bool = True) -> list[tuple[int, int]]:
+    """Runs of pool frames that follow each other in a clip (union of each clip's candidate ranges).
+
+    Two clips stored side by side touch in the pool; they are separate runs (the seam is no motion)
+    unless ``by_clip`` is false.
+    """
     starts = np.asarray(db.cand_start, dtype=np.int64)
     stops = starts + np.asarray(db.cand_frames, dtype=np.int64)
-    order = np.argsort(starts)
+    clips = np.asarray(db.cand_clip, dtype=np.int64)
+    order = np.lexsort((starts, clips))
     spans: list[list[int]] = []
-    for lo, hi in zip(starts[order], stops[order]):
-        if spans and lo <= spans[-1][1]:
+    last_clip = None
+    for lo, hi, clip in zip(starts[order], stops[order], clips[order]):
+        if spans and (clip == last_clip or not by_clip) and lo <= spans[-1][1]:
             spans[-1][1] = max(spans[-1][1], int(hi))
         else:
             spans.append([int(lo), int(hi)])
+        last_clip = clip
     return [(lo, hi) for lo, hi in spans]
 
 
@@ -322,7 +352,7 @@ def format_report(report: dict) -> str:
     lines = [f"{report.get('dance', 'dance')}: {report['frames']} frames at {report['fps']:g} fps"]
     base = report.get("baseline_random", {}).get("beat_alignment")
     lines.append(f"  beat alignment (Bailando, sigma {report['sigma_s']} s): {report['beat_alignment']:.3f}"
-                 + (f"  random excerpts: {base:.3f}  ratio {report['alignment_vs_baseline']:.2f}" if base else ""))
+                 + (f"  random real dance: {base:.3f}  ratio {report['alignment_vs_baseline']:.2f}" if base else ""))
     lines.append(f"  largest joint jump {report['joint_jump_max']:.4g} per frame; library p99.9 "
                  f"{report['library_joint_step_p999']:.4g} (ratio {report['joint_jump_ratio']:.2f}); "
                  f"{report['frames_over_library_p999']} frames above")
