@@ -189,3 +189,37 @@ def test_memory_stays_flat_over_a_long_run(synthetic_db):
     tracemalloc.stop()
     assert len(engine.decisions) == 32
     assert grown < 64 * 1024, f"memory grew by {grown} bytes"
+
+
+@pytest.mark.parametrize("changes", [
+    {"max_warp": 0.1}, {"max_warp": 0.4, "beat_snap_fraction": 0.3},
+    {"blend_s": 0.2, "window_min_s": 2.0}, {"range_low_pct": 30.0, "range_tau_s": 20.0, "switch_at": "beat"},
+])
+def test_a_live_settings_change_leaves_the_engine_as_a_fresh_one(synthetic_db, changes):
+    """update_settings re-derives all a fresh engine derives: same speed caps, costs, schedule, frames."""
+    live = DanceEngine(synthetic_db)
+    live.update_settings(**changes)
+    fresh = DanceEngine(synthetic_db, settings=EngineSettings().updated(**changes))
+    np.testing.assert_array_equal(live._d_cap, fresh._d_cap)
+    np.testing.assert_array_equal(live.selector._static, fresh.selector._static)
+    np.testing.assert_array_equal(live._schedule, fresh._schedule)
+    np.testing.assert_array_equal(live.user._prior, fresh.user._prior)
+    samples = calm_energetic_calm(6.0)
+    fed = 0
+    for k in range(int(6.0 * 30)):
+        t = k / 30.0
+        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
+        live.push_samples(samples[fed:upto])
+        fresh.push_samples(samples[fed:upto])
+        fed = upto
+        a, b = live.frame(t), fresh.frame(t)
+        np.testing.assert_array_equal(a.positions, b.positions)
+    assert list(live.decisions) == list(fresh.decisions)
+
+
+def test_a_live_max_warp_change_moves_the_speed_caps(salsa_db):
+    engine = DanceEngine(salsa_db)
+    before = engine._d_cap.copy()
+    engine.update_settings(max_warp=0.5)
+    assert (engine._d_cap <= before).all() and (engine._d_cap < before).any()
+    np.testing.assert_array_equal(engine._d_cap, DanceEngine(salsa_db, EngineSettings(max_warp=0.5))._d_cap)

@@ -238,6 +238,8 @@ def test_user_intensity_orders_calm_and_energetic_and_ignores_gravity_direction(
 
 
 def test_adaptive_range_lets_a_gentle_and_a_vigorous_user_span_the_control():
+    """A vigorous user spans the whole control; a user ten times gentler (whose liveliest is what
+    the device prior calls calm) still moves it by half, not over all of it: calm reads calm."""
     spans = []
     for scale in (0.1, 1.0):
         rng = np.random.default_rng(7)
@@ -249,8 +251,9 @@ def test_adaptive_range_lets_a_gentle_and_a_vigorous_user_span_the_control():
                 t += 4
                 levels.append(ui.window_intensity(t, 2.0))
         spans.append((min(levels[-4:]), max(levels[-4:])))
-    for low, high in spans:
-        assert low < 0.25 and high > 0.75
+    (gentle_low, gentle_high), (low, high) = spans
+    assert low < 0.25 and high > 0.75
+    assert gentle_low < 0.25 and 0.4 < gentle_high - gentle_low and gentle_high < high
 
 
 def test_user_intensity_is_neutral_without_sensor_or_samples():
@@ -439,3 +442,15 @@ def test_a_switch_whose_blend_would_swing_a_limb_faster_than_the_library_is_a_la
     choice = selector._shortlist(pool, cost, np.zeros(len(pool)), np.zeros(len(pool)), np.ones(len(pool)),
                                  shown, lambda c: np.asarray(synthetic_db.cand_start)[c], "switch")
     assert swing[list(pool).index(choice.candidate)] <= selector._speed_limit
+
+
+def test_the_device_prior_keeps_a_calm_visitor_low_and_an_energetic_one_high():
+    """The range starts from the device prior and keeps it: a minute and a half of calm reads calm."""
+    rng = np.random.default_rng(5)
+    calm = UserIntensity(EngineSettings())
+    calm.push(_take(rng, 90, 100, 0.15))
+    levels = [calm.window_intensity(t, 1.0) for t in np.arange(2.0, 90.0, 1.0)]
+    assert np.mean(levels[-30:]) < 0.35 and calm.meter(90.0) < 0.4
+    lively = UserIntensity(EngineSettings())
+    lively.push(_take(rng, 2, 100, 1.2))
+    assert lively.window_intensity(1.5, 1.0) > 0.8   # in the first bar already

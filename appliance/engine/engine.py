@@ -140,13 +140,11 @@ class DanceEngine:
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
-        self._kinematic, violent, fastest, limit = analyse_pool(db, self.settings.max_warp)
+        self._kinematic, _, self._fastest, self._limit = analyse_pool(db, self.settings.max_warp)
         self._use_motion_beats()
-        self.selector.set_violent_frames(violent)
-        self._d_cap = _speed_caps(db, fastest, limit, self.settings.max_warp)
+        self._use_speed_limits()
         rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))
-        self.selector.set_swing(db.parents, rest, limit * db.fps)
-        self.selector.set_speed_caps(self._d_cap)
+        self.selector.set_swing(db.parents, rest, self._limit * db.fps)
         self.selector.set_unscaled_effort(*unscaled_effort(db))
         self._effort_sum = self.selector.effort_sum
         self._line_steps = line_steps(db.pool_rotations, db.cand_start, db.cand_frames)
@@ -178,13 +176,21 @@ class DanceEngine:
         self._user_level = self.settings.neutral_intensity
 
     def update_settings(self, **changes: Any) -> None:
-        """Change settings live; validated like the config (raises ConfigError)."""
+        """Change settings live; validated like the config (raises ConfigError).
+
+        Everything a fresh engine derives from the settings is derived again, so the engine is then
+        as one started with them (tests/test_engine_behaviour.py compares the two frame by frame).
+        """
         new = self.settings.updated(**changes)
         old = self.settings
-        reschedule = new.switch_at != old.switch_at or new.margin_s != old.margin_s
+        # The schedule's gaps depend on blend_s and window_min_s too (see _build_schedule).
+        reschedule = ((new.switch_at, new.margin_s, new.blend_s, new.window_min_s)
+                      != (old.switch_at, old.margin_s, old.blend_s, old.window_min_s))
         self.settings = new
         self.selector.update_settings(new)
         self.user.update_settings(new)
+        if new.max_warp != old.max_warp:
+            self._use_speed_limits()   # the warp may play a piece faster: violent frames and d caps move
         if (new.warp_keys, new.beat_snap_fraction, new.max_warp) != (old.warp_keys, old.beat_snap_fraction, old.max_warp):
             self._use_motion_beats()
         if reschedule:
@@ -232,6 +238,13 @@ class DanceEngine:
             segment=playing.segment, candidate=playing.candidate,
             clip=self._clip_name(playing.candidate), d=self._d)
 
+    def _use_speed_limits(self) -> None:
+        """Violent frames and per-candidate d caps for the current ``max_warp``."""
+        warp = self.settings.max_warp
+        self.selector.set_violent_frames(violent_frames(self.db, self._fastest, self._limit, warp))
+        self._d_cap = _speed_caps(self.db, self._fastest, self._limit, warp)
+        self.selector.set_speed_caps(self._d_cap)
+
     def _use_motion_beats(self) -> None:
         self._keyframes = (self._kinematic if self.settings.warp_keys == "kinematic"
                            else np.sort(np.asarray(self.db.pool_keyframes, dtype=np.float64)))
@@ -250,6 +263,12 @@ class DanceEngine:
         else:
             points = np.zeros(0)
         gap = max(s.blend_s, s.window_min_s * 0.5, 0.25)
+        if len(points) and len(beats):
+            # The song's first bar gets a decision too, on its first beat once the sensor has been
+            # heard for a moment: a visitor energetic from the first second is seen in that bar.
+            first, later = beats[beats >= gap], points[points >= gap]
+            if len(first) and (len(later) == 0 or first[0] < later[0]):
+                points = np.concatenate([first[:1], points])
         for index, (m0, m1) in enumerate(self._segments):
             end_decision = max(m1 - s.margin_s, m0 + 1e-6)
             inside = points[(points > m0 + gap) & (points < end_decision - gap)]
@@ -602,17 +621,21 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
         elif smooth[m] < smooth[kept[-1]]:
             kept[-1] = int(m)
     beats = _stop_times(smooth, _clear_stops(smooth, np.array(kept, dtype=np.int64)))
+    # The limit is the library's 99.9th percentile of per-frame joint displacement (any joint).
+    limit = float(np.percentile(np.concatenate(samples), 99.9)) if samples else np.inf
+    return beats, violent_frames(db, fastest, limit, max_warp), fastest, float(limit)
+
+
+def violent_frames(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:
+    """Pool frames ``(P,)`` bool whose fastest joint step ``fastest (P,)``, played up to ``max_warp``
+    faster by the warp, exceeds ``limit``."""
     # Steps across the boundary of two clips stored side by side are not motion: leave them out.
     starts = np.asarray(db.cand_start, dtype=np.int64)
-    inside = np.zeros(len(rotations) + 1, dtype=np.int64)
+    inside = np.zeros(len(fastest) + 1, dtype=np.int64)
     np.add.at(inside, starts + 1, 1)
     np.add.at(inside, starts + np.asarray(db.cand_frames, dtype=np.int64), -1)
     covered = np.cumsum(inside)[:-1] > 0
-    # The limit is the library's 99.9th percentile of per-frame joint displacement (any joint).
-    limit = float(np.percentile(np.concatenate(samples), 99.9)) if samples else np.inf
-    # The warp may play a piece up to max_warp faster: leave that much room under the limit.
-    violent = covered & (fastest * (1.0 + max_warp) > limit)
-    return beats, violent, fastest, float(limit)
+    return covered & (fastest * (1.0 + max_warp) > limit)
 
 
 _STOP_DEPTH = 0.08   # a stop dips at least this share below the lower of its neighbouring peaks

@@ -10,10 +10,14 @@ control, and both are decided here:
   turning, blind to rotation-only motion); ``"keep"`` is the paper's raw sum.
 * **Range.** People differ by an order of magnitude in how hard they move. The window energy (a
   mean, not a sum, so the sample rate does not matter) is taken in decades (log10 g^2) and mapped
-  to [0, 1] between two running percentiles of the user's own recent windows. The percentiles come
-  from a fixed histogram whose weights decay with time constant ``range_tau_s``: memory stays flat
-  and a calm and an energetic person both span the whole control. A prior range seeds the histogram
-  so that the first seconds already make sense.
+  to [0, 1] between two running percentiles of the user's recent windows. The percentiles come
+  from a fixed histogram whose weights decay with time constant ``range_tau_s``: memory stays flat.
+  The histogram also always holds a **device prior**: the range of a hand-held accelerometer (calm
+  sway to energetic dancing), weighing half of the user's memory and never fading. So the first
+  second already reads a visitor on that scale (an energetic one gets energetic dance in the first
+  bar), and a visitor who stays calm is not stretched over the whole control: calm reads low on the
+  meter however long it lasts, while a person who moves harder or softer than the prior still
+  shifts the range towards their own.
 
 Without a sensor (or when no sample arrived for a while) the intensity is ``neutral_intensity``.
 """
@@ -27,13 +31,13 @@ from .settings import EngineSettings
 
 _BIN_LOW, _BIN_HIGH, _BINS = -5.0, 1.5, 130          # log10 of g^2: still noise .. hard shaking
 _BIN_STEP = (_BIN_HIGH - _BIN_LOW) / (_BINS - 1)
-# The prior range, for a hand-held accelerometer, of gravity-free energy per sample: a calm sway
-# of the hand reads about 0.05 g^2 (0.2 g rms), energetic dancing about 2 g^2 (1.4 g rms).
-# It weighs like this many seconds of the user's windows and fades with its own, shorter time
-# constant: a cold start only, the user's own range takes over within half a minute.
+# The device prior, for a hand-held accelerometer (every driver reports g), of gravity-free energy
+# per sample: a calm sway of the hand reads about 0.05 g^2 (0.2 g rms), energetic dancing about
+# 2 g^2 (1.4 g rms). It weighs this share of the user's memory (range_tau_s seconds of windows at
+# steady state) and does not fade.
 PRIOR_CALM_G2, PRIOR_ENERGETIC_G2 = 0.05, 2.0
 _PRIOR_LOW, _PRIOR_HIGH = math.log10(PRIOR_CALM_G2), math.log10(PRIOR_ENERGETIC_G2)
-_PRIOR_WEIGHT_S, _PRIOR_TAU_S = 8.0, 15.0
+_PRIOR_SHARE = 0.5
 _METER_TAU_S = 0.25
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
 _CAPACITY = 1 << 14                                  # samples of history (160 s at 100 Hz)
@@ -59,7 +63,6 @@ class UserIntensity:
         self._count = 0
         self._hist = np.zeros(_BINS)
         self._prior = np.zeros(_BINS)
-        self._learnt_s = 0.0
         self._centers = np.linspace(_BIN_LOW, _BIN_HIGH, _BINS)
         self._range: tuple[float, float] | None = None
         self._seed_prior()
@@ -163,7 +166,7 @@ class UserIntensity:
         return self._range
 
     def _percentile_range(self) -> tuple[float, float]:
-        cumulative = np.cumsum(self._hist + self._prior * math.exp(-self._learnt_s / _PRIOR_TAU_S))
+        cumulative = np.cumsum(self._hist + self._prior)
         total = cumulative[-1]
         wanted = (self.settings.range_low_pct / 100.0 * total, self.settings.range_high_pct / 100.0 * total)
         low, high = np.interp(wanted, cumulative, self._centers).tolist()
@@ -181,11 +184,11 @@ class UserIntensity:
     def update_settings(self, settings: EngineSettings) -> None:
         self.settings = settings
         self._range = None
+        self._seed_prior()   # its spread and weight follow the range settings
 
     def _learn(self, level: float, seconds: float) -> None:
         self._range = None
         self._hist *= math.exp(-seconds / self.settings.range_tau_s)
-        self._learnt_s += seconds
         index = min(max(int(math.ceil((level - _BIN_LOW) / _BIN_STEP)), 0), _BINS - 1)
         self._hist[index] += seconds
 
@@ -195,7 +198,8 @@ class UserIntensity:
         width = (_PRIOR_HIGH - _PRIOR_LOW) / share
         low = _PRIOR_LOW - self.settings.range_low_pct / 100.0 * width
         inside = (self._centers >= low) & (self._centers <= low + width)
-        self._prior[inside] = _PRIOR_WEIGHT_S / inside.sum()
+        self._prior[:] = 0.0
+        self._prior[inside] = _PRIOR_SHARE * self.settings.range_tau_s / inside.sum()
 
 
 def _decades(energy: float) -> float:
