@@ -205,7 +205,7 @@ def _pool_motion(db, skeleton, lo: int, hi: int):
 def library_motion_stats(db, fps: float, max_frames: int = 60000) -> dict:
     """Per-frame joint steps (at ``fps``) and foot skating of the database's own frames."""
     skeleton = db.skeleton()
-    spans = _contiguous_spans(db, by_clip=False)
+    spans = _contiguous_spans(db)
     steps, skating, weights = [], [], []
     height = _height(db)
     feet = foot_joints(skeleton)

@@ -223,3 +223,20 @@ def test_a_live_max_warp_change_moves_the_speed_caps(salsa_db):
     engine.update_settings(max_warp=0.5)
     assert (engine._d_cap <= before).all() and (engine._d_cap < before).any()
     np.testing.assert_array_equal(engine._d_cap, DanceEngine(salsa_db, EngineSettings(max_warp=0.5))._d_cap)
+
+
+def test_no_displayed_joint_outruns_the_library_even_when_the_pose_asked_for_swaps_a_leg(salsa_db):
+    """The last stage holds a frame back: a knee turned half round in one frame is shown gradually."""
+    from appliance.motion import quaternions as quat
+
+    engine, frames = run(salsa_db, 1.0)
+    last = frames[-1]
+    cap = 0.97 * engine._limit * salsa_db.fps / 60.0
+    knee = salsa_db.joint_names.index("rShin") if "rShin" in salsa_db.joint_names else len(salsa_db.parents) // 2
+    swapped = last.rotations.copy()
+    swapped[knee] = quat.qmul(quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.pi * 0.9), swapped[knee])
+    shown = [engine._govern(last.t + k / 60.0, swapped, last.root)[2] for k in range(1, 40)]
+    steps = np.linalg.norm(np.diff(np.concatenate([[last.positions], shown]), axis=0), axis=2).max(axis=1)
+    assert steps.max() <= cap * 1.0001 and engine.governed_frames > 3
+    wanted = engine.kinematics.positions(swapped, last.root)
+    assert np.abs(shown[-1] - wanted).max() < 1e-6   # and it catches up

@@ -56,6 +56,9 @@ _END, _INSIDE = 0, 1
 _REWIND_S = 0.5   # a clock going back further than this is a restart of the song
 _HOLD_S = 0.035   # a switch this soon after the last frame blends from that frame
 _NO_ALIGNMENT = RootAlignment.identity()   # immutable: one for every freshly prepared segment
+_GOVERNOR_SHARE = 0.97   # of the library's p99.9 joint speed: the most a displayed joint moves
+_GOVERN_GAP_S = 0.1      # frames further apart than this (a stall, a seek) are not held back
+_GOVERN_STEPS = 6        # bisection steps on how far towards the wanted pose a held frame goes
 
 
 @dataclass
@@ -156,6 +159,8 @@ class DanceEngine:
         self._loop, self._next = 0, 0
         self._last_t: float | None = None
         self._shown: tuple[np.ndarray, np.ndarray] | None = None
+        self._displayed: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.governed_frames = 0   # frames held back by the speed governor (_govern)
         self._d = self._d_target = 1.0
         self._user_level = self.settings.neutral_intensity
         self._aim = self.settings.neutral_intensity
@@ -229,14 +234,52 @@ class DanceEngine:
             # Only what is displayed gets its planted feet pinned (foot_contact.py): blends and
             # alignments go on from the engine's own pose, so the lock never feeds back into them.
             rotations, root = self.foot_lock.apply(t, rotations, root)
+        rotations, root, positions = self._govern(t, rotations, root)
         playing = self._playing
         if playing.blend is not None and playing.blend.done(t):
             playing.blend = None
         return PoseFrame(
-            t=t, rotations=rotations, root=root, positions=self.kinematics.positions(rotations, root),
+            t=t, rotations=rotations, root=root, positions=positions,
             user_intensity=self.user.meter(t), motion_intensity=playing.intensity,
             segment=playing.segment, candidate=playing.candidate,
             clip=self._clip_name(playing.candidate), d=self._d)
+
+    def _govern(self, t: float, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The displayed pose, held back so that no joint outruns the library's own p99.9 joint step.
+
+        Selection, blends and d are all chosen to stay under the library's speed, but they price
+        estimates (a blend's swing from rest lengths, d as a speed factor, a warp between anchors),
+        and the library's own frames exceed its 99.9th percentile in 0.1 % of them. What is shown
+        is the last word: when some joint would move further since the frame shown last than
+        ``_GOVERNOR_SHARE`` of the library's p99.9 speed allows in that time, the frame shows the
+        pose part of the way there (nlerp of every joint, by bisection on the share), and the
+        next frames catch up. Like the foot lock, it never feeds back into the engine's own pose.
+        """
+        positions = self.kinematics.positions(rotations, root)
+        last = self._displayed
+        self._displayed = None
+        if last is not None and 0.0 < t - last[0] <= _GOVERN_GAP_S and math.isfinite(self._limit):
+            _, last_rot, last_root, last_pos = last
+            cap = _GOVERNOR_SHARE * self._limit * self.db.fps * (t - last[0])
+            if float(np.max(np.einsum("jk,jk->j", positions - last_pos, positions - last_pos))) > cap * cap:
+                self.governed_frames += 1
+                rotations, root, positions = self._held_back(last_rot, last_root, last_pos, rotations, root, cap)
+        self._displayed = (t, rotations, root, positions)
+        return rotations, root, positions
+
+    def _held_back(self, last_rot, last_root, last_pos, rotations, root, cap):
+        low, best = 0.0, (last_rot, last_root, last_pos)
+        high = 1.0
+        for _ in range(_GOVERN_STEPS):
+            w = 0.5 * (low + high)
+            rot = _quat.nlerp(last_rot, rotations, w)
+            at = last_root + w * (root - last_root)
+            pos = self.kinematics.positions(rot, at)
+            if float(np.max(np.einsum("jk,jk->j", pos - last_pos, pos - last_pos))) <= cap * cap:
+                low, best = w, (rot, at, pos)
+            else:
+                high = w
+        return best
 
     def _use_speed_limits(self) -> None:
         """Violent frames and per-candidate d caps for the current ``max_warp``."""
@@ -595,6 +638,9 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     fastest = np.zeros(len(rotations))
     samples: list[np.ndarray] = []   # joint steps for the percentile, at most ~2M of them
     stride = max(1, int(len(rotations) * len(db.parents) // 2_000_000) + 1)
+    # Steps across the seam of two clips stored side by side are no motion: they would raise the
+    # percentile (by 70 % on the salsa library) and let real pops pass under it.
+    covered = _covered(db, len(rotations))
     previous = None
     for lo in range(0, len(rotations), chunk):
         hi = min(lo + chunk, len(rotations))
@@ -603,7 +649,8 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
         if previous is not None:
             positions = np.concatenate([previous, positions])
         steps = np.linalg.norm(np.diff(positions, axis=0), axis=2)
-        samples.append(steps[::stride].ravel().astype(np.float32))
+        motion = covered[hi - len(steps):hi]
+        samples.append(steps[motion][::stride].ravel().astype(np.float32))
         speed[lo + (0 if previous is not None else 1): hi] = steps.mean(axis=1)
         fastest[lo + (0 if previous is not None else 1): hi] = steps.max(axis=1)
         previous = positions[-1:]
@@ -629,13 +676,17 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
 def violent_frames(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:
     """Pool frames ``(P,)`` bool whose fastest joint step ``fastest (P,)``, played up to ``max_warp``
     faster by the warp, exceeds ``limit``."""
-    # Steps across the boundary of two clips stored side by side are not motion: leave them out.
+    return _covered(db, len(fastest)) & (fastest * (1.0 + max_warp) > limit)
+
+
+def _covered(db: SongDatabase, frames: int) -> np.ndarray:
+    """Pool frames ``(P,)`` bool whose step from the frame before lies inside a candidate (a clip's
+    motion, not the seam of two clips stored side by side)."""
     starts = np.asarray(db.cand_start, dtype=np.int64)
-    inside = np.zeros(len(fastest) + 1, dtype=np.int64)
+    inside = np.zeros(frames + 1, dtype=np.int64)
     np.add.at(inside, starts + 1, 1)
     np.add.at(inside, starts + np.asarray(db.cand_frames, dtype=np.int64), -1)
-    covered = np.cumsum(inside)[:-1] > 0
-    return covered & (fastest * (1.0 + max_warp) > limit)
+    return np.cumsum(inside)[:-1] > 0
 
 
 _STOP_DEPTH = 0.08   # a stop dips at least this share below the lower of its neighbouring peaks
