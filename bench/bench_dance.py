@@ -15,11 +15,13 @@ on a virtual clock and print:
 * **jumps**: frames (both takes) where some joint moves further than the library's own 99.9th
   percentile joint step;
 * **up / down**: bars from a step of the visitor until the dance's motion intensity (mean joint
-  angular speed, over a trailing beat) is half-way to its new level, worst of the takes;
+  angular speed, over a trailing beat) is half-way to its new level and still there a quarter bar later, worst of
+  the takes;
 * **start**: the energetic-first take's motion intensity over the first bar over the calm-first
   take's;
 * **r**: intensity-change correlation (``eval``'s, per decision window, lag 1), the lower take;
 * **meter**: the YOU meter's mean during the calm thirds (what the visitor sees as "calm");
+* **gov**: frames the engine's last stage held back to keep under the library's joint speed;
 * engine start seconds and decision / frame p99 (ms, wall) of the render.
 
 It writes, per long song and library, a picture of the motion intensity and the visitor's
@@ -198,6 +200,7 @@ def render(db, samples: np.ndarray, seconds: float, fps: float) -> dict:
         rotations[k], roots[k], meter[k] = frame.rotations, frame.root, frame.user_intensity
     dance = replace(db.skeleton(rotations, roots), frame_time=1.0 / fps)
     return {"dance": dance, "decisions": decisions, "meter": meter, "start_s": start_s,
+            "governed": engine.governed_frames,
             "frame_ms": np.array(frame_ms), "decision_ms": np.array(decision_ms)}
 
 
@@ -230,7 +233,11 @@ def response_bars(level: np.ndarray, fps: float, step_t: float, third: float, ba
         return None
     half = 0.5 * (old + new)
     later = (t >= step_t) & (t < step_t + third)
-    crossed = np.flatnonzero(later & ((level - half) * np.sign(new - old) >= 0.0))
+    beyond = (level - half) * np.sign(new - old) >= 0.0
+    # Reached when it is still there a quarter bar later: one spike of the dance's own is no response.
+    hold = max(int(round(0.25 * bar_s * fps)), 1)   # a quarter bar
+    held = beyond & np.concatenate([beyond[hold:], np.ones(hold, dtype=bool)])
+    crossed = np.flatnonzero(later & held)
     if len(crossed) == 0:
         return math.inf
     return float((t[crossed[0]] - step_t) / bar_s)
@@ -277,6 +284,7 @@ def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path 
         "start_ratio": round(float(raw[1][:first_bar].mean() / max(raw[0][:first_bar].mean(), 1e-9)), 2),
         "r": None if any(v is None for v in rs) else round(min(rs), 2),
         "meter_calm": round(float(calm_first["meter"][calm].mean()), 2),
+        "governed": int(sum(r["governed"] for r in runs)),
         "start_s": round(max(r["start_s"] for r in runs), 3),
         "decision_ms_p99": round(float(np.percentile(np.concatenate([r["decision_ms"] for r in runs]), 99)), 3),
         "frame_ms_p99": round(float(np.percentile(np.concatenate([r["frame_ms"] for r in runs]), 99)), 3),
@@ -378,7 +386,7 @@ def main() -> int:
 def _header() -> str:
     return (f"{'song':44s} {'beats':7s} {'sec':>5s} {'lib':6s} {'BAS':>5s} {'base':>5s} {'ratio':>5s} "
             f"{'jumps':>5s} {'up':>5s} {'down':>5s} {'start':>5s} {'r':>5s} {'meter':>5s} "
-            f"{'start_s':>7s} {'dec99':>6s} {'frm99':>6s}")
+            f"{'gov':>4s} {'start_s':>7s} {'dec99':>6s} {'frm99':>6s}")
 
 
 def _fmt(value, width: int) -> str:
@@ -389,7 +397,7 @@ def _line(row: dict) -> str:
     return (f"{row['song'][:44]:44s} {row['beats']:7s} {row['seconds']:5.0f} {row['library']:6s} {row['bas']:5.3f} "
             f"{row['baseline']:5.3f} {_fmt(row['ratio'], 5)} {row['jumps']:5d} {_fmt(row['up_bars'], 5)} "
             f"{_fmt(row['down_bars'], 5)} {_fmt(row['start_ratio'], 5)} {_fmt(row['r'], 5)} {row['meter_calm']:5.2f} "
-            f"{row['start_s']:7.3f} {row['decision_ms_p99']:6.3f} {row['frame_ms_p99']:6.3f}")
+            f"{row['governed']:4d} {row['start_s']:7.3f} {row['decision_ms_p99']:6.3f} {row['frame_ms_p99']:6.3f}")
 
 
 def _summary(rows: list[dict]) -> str:

@@ -53,6 +53,10 @@ ROOT_SPEED = 1.0     # heights per second: fastest the body is moved to follow i
 # percentile leg-joint step, so whatever the lock does it never makes a jump the capture does not.
 ROOT_SHARE = 0.12
 LEG_SHARE = 0.18
+# The body's shift only while the legs move: at GATE_SHARE of that step speed and more the whole
+# budget, down to GATE_FLOOR of it while they stand still (the stops are the dance's beats).
+GATE_SHARE = 0.25
+GATE_FLOOR = 0.1
 STEP_PERCENTILE = 99.9
 DEFAULT_STEP_SPEED = 2.0  # heights per second: the library step's stand-in when there is no library
 ROOT_TAU_S = 0.04    # seconds: the body's shift follows its feet with this lag
@@ -178,6 +182,8 @@ class FootLock:
         self._state = [_Contact() for _ in self.legs]
         self._last_t: float | None = None
         self._root_shift = (0.0, 0.0)   # x, z added to the root: the body follows its planted feet
+        self._last_chain: list | None = None   # the legs' joints last frame, before the shift
+        self._gate = 1.0
 
     @classmethod
     def for_database(cls, db, sample_frames: int = 20000) -> "FootLock":
@@ -234,6 +240,8 @@ class FootLock:
         self._state = [_Contact() for _ in self.legs]
         self._last_t = None
         self._root_shift = (0.0, 0.0)
+        self._last_chain = None
+        self._gate = 1.0
 
     @property
     def planted(self) -> list[bool]:
@@ -258,6 +266,7 @@ class FootLock:
         before = self._root_shift
         world_q, world_p = self._forward(local, [root[0] + before[0], root[1], root[2] + before[1]])
         contacts = [world_p[self._slot[leg.contact]] for leg in self.legs]
+        self._gate = self._stillness_gate(world_p, before, dt)
         wanted = [self._update(state, t, dt, p) for state, p in zip(self._state, contacts)]
         for state, w in zip(self._state, wanted):
             if state.planted:
@@ -277,6 +286,23 @@ class FootLock:
             self._reach(leg, world_q, world_p, w, out)
         shifted = np.array([root[0] + self._root_shift[0], root[1], root[2] + self._root_shift[1]])
         return (rotations if out is None else out), shifted
+
+    def _stillness_gate(self, world_p: list, shift: tuple, dt: float | None) -> float:
+        """Share of the body shift's step budget usable this frame: the legs' own speed over
+        ``GATE_SHARE`` of the library's step speed, within [``GATE_FLOOR``, 1].
+
+        The moments the body stops are the dance's beats (the time warp put them on the music's):
+        a shift that goes on carrying the whole body while the animation stands still fills them
+        in, and the viewer (and the beat alignment measure) sees no stop. So the body shift moves
+        with the motion: fully while the legs move, hardly at all while they stand. The legs' own
+        correction is not gated (it moves one leg, and a slow slide must still be caught).
+        """
+        raw = [(p[0] - shift[0], p[1], p[2] - shift[1]) for p in world_p]
+        last, self._last_chain = self._last_chain, raw
+        if dt is None or dt <= 0.0 or last is None:
+            return 1.0
+        moved = sum(math.dist(a, b) for a, b in zip(raw, last)) / max(len(raw), 1)
+        return min(max(moved / (GATE_SHARE * self.step_speed * dt), GATE_FLOOR), 1.0)
 
     def _shift_root(self, dt: float | None) -> None:
         """Move the whole body on the floor with its planted feet.
@@ -302,7 +328,7 @@ class FootLock:
         dx = (tx / total * keep - rx) * follow
         dz = (tz / total * keep - rz) * follow
         step = math.hypot(dx, dz)
-        limit = min(ROOT_SPEED * self.height, ROOT_SHARE * self.step_speed) * dt
+        limit = min(ROOT_SPEED * self.height, ROOT_SHARE * self.step_speed) * dt * self._gate
         if step > limit:
             dx, dz = dx * limit / step, dz * limit / step
         rx, rz = rx + dx, rz + dz
