@@ -39,6 +39,7 @@ PRIOR_CALM_G2, PRIOR_ENERGETIC_G2 = 0.05, 2.0
 _PRIOR_LOW, _PRIOR_HIGH = math.log10(PRIOR_CALM_G2), math.log10(PRIOR_ENERGETIC_G2)
 _PRIOR_SHARE = 0.5
 _METER_TAU_S = 0.25
+_CHUNK_S = 0.25                                     # eq. 2's window is averaged in decades per this much
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
 _CAPACITY = 1 << 14                                  # samples of history (160 s at 100 Hz)
 
@@ -126,11 +127,23 @@ class UserIntensity:
 
     # ------------------------------------------------------------------ output
     def window(self, t_end: float, length: float) -> float | None:
-        """Eq. 2 over ``[t_end - length, t_end)`` as a mean energy (g^2); None when no samples."""
+        """Eq. 2 over ``[t_end - length, t_end)`` as an energy (g^2); None when no samples.
+
+        The mean energy of each quarter second, averaged in decades (a geometric mean): a plain
+        mean over a window that is half energetic, half calm reads nearly as energetic as the
+        energetic half (energy spans decades), so a visitor who calms down would be seen a whole
+        window later than one who livens up. In decades both steps show half-way at once.
+        """
         length = max(length, self.settings.window_min_s)
         times = self._times[:self._count]
         lo, hi = np.searchsorted(times, [t_end - length, t_end])
-        return float(self._energy[lo:hi].sum()) / (hi - lo) if hi > lo else None
+        if hi <= lo:
+            return None
+        chunks = max(int(round(length / _CHUNK_S)), 1)
+        edges = np.linspace(lo, hi, min(chunks, hi - lo) + 1).astype(np.int64)
+        sums = np.add.reduceat(self._energy[lo:hi], edges[:-1] - lo)
+        means = np.maximum(sums / np.diff(edges), 10.0 ** _BIN_LOW)
+        return float(10.0 ** np.mean(np.log10(means)))
 
     def window_intensity(self, t_end: float, length: float) -> float:
         """Window energy mapped to [0, 1] (neutral without a sensor); updates the adaptive range."""
