@@ -305,8 +305,15 @@ def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[d
     if len(edges) < 5:
         raise AnalysisError("eval --sensor: fewer than 4 decision windows in the dance; render longer")
     user = UserIntensity(settings)
-    user.push(samples[samples[:, 0] < end])
-    level = np.array([user.window_intensity(b, b - a) for a, b in zip(edges[:-1], edges[1:])])
+    # Fed as the engine is, window by window: its history holds a couple of minutes, so a whole
+    # long take pushed at once would leave the early windows without samples (read as neutral).
+    level, fed = [], 0
+    for a, b in zip(edges[:-1], edges[1:]):
+        upto = int(np.searchsorted(samples[:, 0], b, side="left"))
+        user.push(samples[fed:upto])
+        fed = max(fed, upto)
+        level.append(user.window_intensity(b, b - a))
+    level = np.array(level)
     from .motion_analysis import joint_weights
 
     # The dance's intensity as the database measures its candidates: eq. 1's Weight Effort.
