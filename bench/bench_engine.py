@@ -8,7 +8,8 @@ functions. Printed, with PASS/FAIL:
 
 * per decision (selection + preparing the next segment): p99 under 1 ms;
 * per displayed frame, pose synthesis: p99 under 1 ms (43 joints) / 2 ms (100 joints);
-* beat alignment (Bailando, sigma 0.05 s) at least 2x that of random library excerpts;
+* beat alignment (Bailando, sigma 0.05 s) at least 2x that of random real dance (the library's
+  clips laid on the song at random offsets, see ``evaluate.random_baseline``);
 * no joint jump above the library's 99.9th percentile of per-frame joint displacement;
 * intensity-change correlation (user vs dance, per decision) at least 0.7.
 
