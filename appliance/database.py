@@ -45,8 +45,8 @@ trans_cost             (T,) f4     junction difference (posture + velocity), low
 trans_fallback         (T,) u1     1 where no candidate was under the threshold: nearest kept
 =====================  ==========  ==========================================================
 
-Header keys: ``format``, ``version``, ``song`` (``name``, ``sha256``, ``duration``, ``tempo``,
-``meter``), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
+Header keys: ``format``, ``version``, ``song`` (``name``, ``path`` where the build read it, ``sha256``,
+``duration``, ``tempo``, ``meter``), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
 ``fps`` (frame rate of the pool), ``clips`` (list of ``name``, ``sha256``, ``fps``), ``builder``
 (settings used), ``arrays`` (the table: dtype, shape, offset).
 """

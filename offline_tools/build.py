@@ -149,7 +149,9 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     clock = time.perf_counter()
     arrays, clip_table = _assemble(music, segments, energy, candidates, transitions, clips, root_scale)
     header = {
-        "song": {"name": Path(music.path).name, "sha256": music.sha256, "duration": float(music.duration),
+        # path: where the song was read, so that a render on this workstation finds its audio.
+        "song": {"name": Path(music.path).name, "path": str(Path(music.path).resolve()),
+                 "sha256": music.sha256, "duration": float(music.duration),
                  "tempo": float(music.tempo), "meter": int(music.meter)},
         "skeleton": {"family": family, "joint_names": list(reference.joint_names),
                      "rotation_orders": list(reference.rotation_orders), "figure_height": float(height)},

@@ -61,6 +61,17 @@ class OffscreenDisplay(Display):
         self._framebuffer.bind()
         return self._renderer.read_pixels()
 
+    def snapshot_rgba(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The last frame as GL stores it, np.ndarray [shape=(height, width, 4), dtype=uint8], bottom row first.
+
+        For :class:`~appliance.display.video.VideoWriter` with ``rgba_bottom_up=True``; ``out`` is
+        reused when given (no allocation per frame).
+        """
+        self._check_usable("snapshot_rgba")
+        self._context.make_current()
+        self._framebuffer.bind()
+        return self._renderer.read_rgba(out)
+
     def finish(self) -> None:
         """Wait until every frame drawn so far is rendered (for timing measurements)."""
         self._check_usable("finish")

@@ -246,6 +246,19 @@ class Renderer:
                          pixels.ctypes.data_as(ctypes.c_void_p))
         return pixels[::-1, :, :3]
 
+    def read_rgba(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Read the bound framebuffer as GL holds it: np.ndarray [shape=(H, W, 4), dtype=uint8], bottom row first.
+
+        The video path hands these bytes to ffmpeg as they are (it flips and drops alpha while it
+        converts to YUV anyway): picking RGB out of RGBA in numpy costs more than drawing the floor.
+        """
+        if out is None:
+            out = np.empty((self.height, self.width, 4), dtype=np.uint8)
+        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
+                         out.ctypes.data_as(ctypes.c_void_p))
+        return out
+
     def release(self) -> None:
         """Free GL objects (the context must still be current)."""
         gl.glDeleteBuffers(8, [self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo,

@@ -34,6 +34,12 @@ class VideoWriter:
         Seconds into the audio file at which the first frame plays.
     quality : int
         x264 CRF (lower is better and larger; 18-28 is sensible).
+    rgba_bottom_up : bool
+        Frames are ``(height, width, 4)`` RGBA with the bottom row first, as GL reads them
+        (:meth:`OffscreenDisplay.snapshot_rgba`): ffmpeg flips them and drops the alpha in the same
+        pass that converts to YUV, which is cheaper than doing it in numpy.
+    preset : str
+        x264 speed preset; ``veryfast`` encodes a 960x540 frame in a few milliseconds.
 
     Examples
     --------
@@ -43,7 +49,8 @@ class VideoWriter:
     """
 
     def __init__(self, path, width: int, height: int, fps: float, audio=None,
-                 audio_offset: float = 0.0, quality: int = 20):
+                 audio_offset: float = 0.0, quality: int = 20, rgba_bottom_up: bool = False,
+                 preset: str = "veryfast"):
         ffmpeg = shutil.which("ffmpeg")
         if ffmpeg is None:
             raise DisplayError("video: ffmpeg not found on PATH; install Debian's ffmpeg package")
@@ -56,15 +63,18 @@ class VideoWriter:
         self.path = os.fspath(path)
         self.width, self.height = int(width), int(height)
         self.frames = 0
+        self._channels = 4 if rgba_bottom_up else 3
         command = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y",
-                   "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-r", f"{fps:g}",
-                   "-i", "pipe:0"]
+                   "-f", "rawvideo", "-pix_fmt", "rgba" if rgba_bottom_up else "rgb24",
+                   "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "pipe:0"]
         if audio is not None:
             command += ["-ss", f"{audio_offset:.3f}", "-i", os.fspath(audio)]
         command += ["-map", "0:v:0"]
+        if rgba_bottom_up:
+            command += ["-vf", "vflip"]
         if audio is not None:
             command += ["-map", "1:a:0", "-c:a", "aac", "-b:a", "192k", "-shortest"]
-        command += ["-c:v", "libx264", "-preset", "veryfast", "-crf", str(int(quality)),
+        command += ["-c:v", "libx264", "-preset", preset, "-crf", str(int(quality)),
                     "-pix_fmt", "yuv420p", "-movflags", "+faststart", self.path]
         self._log = tempfile.TemporaryFile()
         try:
@@ -75,11 +85,13 @@ class VideoWriter:
             raise DisplayError(f"video: cannot start ffmpeg ({exc})") from exc
 
     def write(self, frame: np.ndarray) -> None:
-        """Append one frame, np.ndarray [shape=(height, width, 3), dtype=uint8]."""
+        """Append one frame, np.ndarray [shape=(height, width, 3), dtype=uint8] (``(.., 4)`` RGBA bottom
+        row first with ``rgba_bottom_up``)."""
         frame = np.asarray(frame)
-        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
+        if frame.shape != (self.height, self.width, self._channels) or frame.dtype != np.uint8:
             raise DisplayError(
-                f"video: expected a ({self.height}, {self.width}, 3) uint8 frame, got {frame.shape} {frame.dtype}"
+                f"video: expected a ({self.height}, {self.width}, {self._channels}) uint8 frame, "
+                f"got {frame.shape} {frame.dtype}"
             )
         try:
             self._process.stdin.write(np.ascontiguousarray(frame).data)

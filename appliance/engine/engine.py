@@ -45,6 +45,7 @@ from ..motion import quaternions as quat
 from . import _quat
 from .blending import Blend, RootAlignment
 from .displacement import SegmentLine, displace_pose, line_steps, target_d
+from .facing import FacingSteer
 from .foot_contact import FootLock
 from .selection import Choice, Selector, Window
 from .settings import EngineSettings
@@ -131,6 +132,7 @@ class DanceEngine:
         self.user = UserIntensity(self.settings)
         self.kinematics = ForwardKinematics(db.parents, db.offsets)
         self.foot_lock = FootLock.for_database(db)  # planted feet stay planted (foot_contact.py)
+        self.facing = FacingSteer.for_engine(db, self.foot_lock)  # faces the viewer at joins (facing.py)
         self.decisions: deque[dict[str, Any]] = deque(maxlen=DECISION_LOG_LENGTH)
         self.on_decision: Callable[[dict[str, Any]], None] | None = None
         self.last_decision_seconds = 0.0
@@ -414,7 +416,8 @@ class DanceEngine:
         self._aim = float(self.selector.intensity[choice.candidate])
         if self._shown is None:
             rotations, root = self._raw_pose(incoming, t)
-            incoming.align = RootAlignment.centred(root)
+            incoming.align = self.facing.at_join(RootAlignment.centred(root), incoming.start, incoming.frames,
+                                                 rotations, root)
             self._playing = incoming
         else:
             self._switch(incoming, t, shown=self._shown)
@@ -451,6 +454,9 @@ class DanceEngine:
         shown_rot, shown_root = playing.joining
         playing.joining = None
         playing.align = RootAlignment.matching(shown_rot[0], shown_root, raw_rot[0], raw_root)
+        ahead = min(int(playing.warp(t)), playing.frames - 1)   # a switch inside a segment plays its rest
+        playing.align = self.facing.at_join(playing.align, playing.start + ahead, playing.frames - ahead,
+                                            shown_rot, shown_root)
         aligned_rot, aligned_root = playing.align.apply(raw_rot, raw_root)
         playing.blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root, aligned_rot, aligned_root)
 

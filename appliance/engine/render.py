@@ -34,8 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="BVH file to write")
     p.add_argument("--log", help="write one JSON line per engine decision to this file")
     p.add_argument("--video", help="also render an MP4 (offscreen GL + ffmpeg)")
-    p.add_argument("--audio", help="song audio muxed into --video (default: the song path in the database, if any)")
-    p.add_argument("--fps", type=float, default=60.0, help="frames per second of the output (default 60)")
+    p.add_argument("--audio", help="song audio muxed into --video (default: the song the database was built "
+                                   "from, found where it was built or beside the database)")
+    p.add_argument("--fps", type=float, default=60.0, help="frames per second of the BVH (default 60)")
+    p.add_argument("--video-fps", type=float, default=30.0,
+                   help="frames per second of the video, at most --fps (default 30: twice as fast to render as 60)")
     p.add_argument("--seconds", type=float, help="render this long (default: the whole song)")
     p.add_argument("--start", type=float, default=0.0, help="song second to start at")
     p.add_argument("--sensor-offset", type=float, default=0.0,
@@ -43,7 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="tie-breaking seed (default 0)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override an engine setting, e.g. --set switch_at=segment (repeatable)")
-    p.add_argument("--size", default="960x540", help="video frame size WxH (default 960x540)")
+    p.add_argument("--size", default="640x360",
+                   help="video frame size WxH (default 640x360; 960x540 or 1280x720 take 2-3x longer)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(handler=run_render)
 
@@ -81,8 +86,14 @@ def run_render(args: argparse.Namespace) -> int:
     if not seconds > 0:
         raise ConfigError(f"--seconds/--start: nothing to render ({seconds:.3f} s from {args.start} s)")
     count = int(np.floor(seconds * args.fps)) + 1
+    warn_short_take(samples, args.start, seconds)
     video = open_video(args, db) if args.video else None
-    result = render_frames(engine, samples, args.start, args.fps, count, video=video)
+    bar = _progress_bar(count, args.video, args.json or args.no_progress)
+    try:
+        result = render_frames(engine, samples, args.start, args.fps, count, video=video, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
     motion = replace(db.skeleton(result["rotations"], result["root"]), frame_time=1.0 / args.fps)
     from ..motion import save_bvh
 
@@ -97,6 +108,7 @@ def run_render(args: argparse.Namespace) -> int:
         "sensor": args.sensor, "samples": 0 if samples is None else len(samples),
         "wall_seconds": round(result["wall"], 3),
         "realtime_factor": round(seconds / max(result["wall"], 1e-9), 1),
+        "video_frames": video.frames if video is not None else 0,
         "frame_ms_p50": round(float(np.percentile(result["frame_ms"], 50)), 4),
         "frame_ms_p99": round(float(np.percentile(result["frame_ms"], 99)), 4),
         "decision_ms_p99": round(float(np.percentile(result["decision_ms"], 99)), 4)
@@ -132,9 +144,40 @@ def song_duration(db) -> float:
     return float(duration) if duration else end
 
 
+def warn_short_take(samples: np.ndarray | None, start: float, seconds: float) -> None:
+    """Say so when the take ends before the render does: the rest dances at the neutral intensity."""
+    if samples is None:
+        return
+    end = start + seconds
+    last = float(samples[-1, 0])
+    if last < end - 1.0:
+        from .settings import EngineSettings
+
+        print(f"dancebox render: the take ends at {last:.1f} s of the song, the render at {end:.1f} s; "
+              f"after that the dance follows no visitor (the neutral intensity "
+              f"{EngineSettings().neutral_intensity:g}, as when the remote is put down); record a longer take, "
+              f"or start it later with --sensor-offset", file=sys.stderr)
+
+
+def _progress_bar(count: int, video: str | None, quiet: bool):
+    """A tqdm bar over the frames on stderr, when tqdm is installed and stderr is a terminal."""
+    if quiet or not sys.stderr.isatty():
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # a box without the workstation's extras: render silently
+        return None
+    return tqdm(total=count, desc="video" if video else "dance", unit="frame", file=sys.stderr, leave=False,
+                mininterval=0.5)
+
+
 def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, count: int,
-                  video=None) -> dict:
-    """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings."""
+                  video=None, progress=None) -> dict:
+    """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings.
+
+    ``video`` (a :class:`_VideoOut`) is handed each frame and draws those its own frame rate
+    needs; ``progress`` (a tqdm-like object) is advanced every frame.
+    """
     joints = len(engine.db.parents)
     rotations = np.empty((count, joints, 4))
     roots = np.empty((count, 3))
@@ -160,7 +203,9 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
         rotations[k] = frame.rotations
         roots[k] = frame.root
         if video is not None:
-            video.draw(frame)
+            video.offer(frame)
+        if progress is not None and k % 30 == 29:
+            progress.update(30)
     if video is not None:
         video.close()
     engine.on_decision = None
@@ -175,14 +220,29 @@ def write_log(path: str | os.PathLike, decisions: list[dict]) -> None:
 
 
 class _VideoOut:
-    """Offscreen display + ffmpeg writer, fed one PoseFrame at a time."""
+    """Offscreen display + ffmpeg writer, offered every PoseFrame and drawing those the video's rate needs.
 
-    def __init__(self, display, writer, db, figure_height: float):
+    Frames are read back as GL holds them (RGBA, bottom row first) into one reused buffer and
+    piped as they are; ffmpeg flips them and drops alpha in its YUV conversion.
+    """
+
+    def __init__(self, display, writer, db, figure_height: float, fps: float, start: float):
         self.display, self.writer, self.db = display, writer, db
         self.parents = np.asarray(db.parents)
         self.names = db.joint_names
         self.height = figure_height
         self.song = db.header.get("song", {}).get("name", "")
+        self.period = 1.0 / fps
+        self.next_t = start
+        self.frames = 0
+        self._pixels = None
+
+    def offer(self, frame) -> None:
+        """Draw ``frame`` if the video's clock has reached it (half an engine frame early at most)."""
+        if frame.t + 1e-6 < self.next_t:
+            return
+        self.draw(frame)
+        self.next_t += self.period
 
     def draw(self, frame) -> None:
         from ..display import Scene
@@ -192,11 +252,40 @@ class _VideoOut:
                                 status=status, user_intensity=frame.user_intensity,
                                 motion_intensity=frame.motion_intensity, joint_names=self.names,
                                 time=frame.t))
-        self.writer.write(self.display.snapshot())
+        self._pixels = self.display.snapshot_rgba(self._pixels)
+        self.writer.write(self._pixels)
+        self.frames += 1
 
     def close(self) -> None:
         self.writer.close()
         self.display.close()
+
+
+def song_audio(given: str | None, database: str, song: dict) -> str | None:
+    """The audio muxed into the video: ``--audio``, else the song the database was built from.
+
+    Looked for where the build read it (the header's ``song.path``), then beside the database
+    (where ``dancebox-deploy`` puts it). Not found: the video is silent, and the warning says
+    where it looked and how to give the file.
+    """
+    if given:
+        if not Path(given).is_file():
+            raise ConfigError(f"--audio {given}: no such file")
+        return given
+    from ..audio import find_song_file
+    from ..errors import AudioError
+
+    built_from = song.get("path")
+    if built_from and Path(built_from).is_file():
+        return str(built_from)
+    try:
+        return find_song_file(database, song)
+    except AudioError as exc:
+        where = f"{built_from}, where the database was built, nor " if built_from else ""
+        name = song.get("name") or "the song"
+        print(f"dancebox render: the video will be silent: {name} is neither at {where}beside the database "
+              f"({exc}); give the song with --audio PATH", file=sys.stderr)
+        return None
 
 
 def open_video(args: argparse.Namespace, db) -> _VideoOut:
@@ -209,21 +298,20 @@ def open_video(args: argparse.Namespace, db) -> _VideoOut:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise ConfigError(f"--size {args.size!r}: expected WIDTHxHEIGHT, e.g. 960x540") from None
-    audio = args.audio or db.header.get("song", {}).get("path")
-    if audio and not Path(audio).is_file():
-        if args.audio:
-            raise ConfigError(f"--audio {audio}: no such file")
-        print(f"dancebox render: song audio {audio} not found; the video will be silent", file=sys.stderr)
-        audio = None
+    audio = song_audio(args.audio, args.db, db.header.get("song", {}))
     figure_height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
     if not figure_height > 0:
         from ..motion import figure_height as measure
 
         figure_height = measure(db.skeleton())
+    video_fps = float(args.video_fps)
+    if not 0 < video_fps <= args.fps:
+        raise ConfigError(f"--video-fps: expected a number in (0, --fps = {args.fps:g}], got {video_fps:g}")
     display = open_display("offscreen", width, height)
     try:
-        writer = VideoWriter(args.video, width, height, args.fps, audio=audio, audio_offset=args.start)
+        writer = VideoWriter(args.video, width, height, video_fps, audio=audio, audio_offset=args.start,
+                             rgba_bottom_up=True, preset="superfast")
     except Exception:
         display.close()
         raise
-    return _VideoOut(display, writer, db, figure_height)
+    return _VideoOut(display, writer, db, figure_height, video_fps, args.start)

@@ -1,0 +1,266 @@
+"""The dancer faces the room: its heading is steered towards the viewer at transitions.
+
+Captured dance turns: a library clip may end facing sideways, and the root alignment of every
+switch (:mod:`.blending`) carries that heading on, so over a song the heading drifts and most
+frames show a profile or the back. Here, each time a segment joins on the one shown, its root is
+turned by a small extra yaw so that, *averaged over the frames it will play*, the body faces the
+viewer (world +Z, where the display's camera starts, see ``renderer.Renderer``). The turn is
+folded into the segment's :class:`~.blending.RootAlignment`; the engine's blend then fades it in
+over ``blend_s``, so the dancer turns on the spot rather than snapping.
+
+What the foot lock (:mod:`.foot_contact`) allows: the turn pivots about the planted foot, so that
+foot stays where it is; with both feet planted it pivots between them and is limited so that
+neither foot moves further than half the lock's leash; with no foot planted (a jump, a step) it
+pivots about the root. The turn is the one that minimises the segment's mean absolute angle from
+the viewer (a spinning segment has no meaningful mean heading); a segment already within
+``DEAD_BAND`` of the viewer on average is left alone (a dance sways), and no transition turns more
+than ``MAX_TURN``.
+
+The facing of a pose is measured from the body itself, not from the root's axes (whose rest
+orientation differs per skeleton): the horizontal normal of the line from the right to the left
+thigh plus the line from the right to the left upper arm. :func:`facing_yaw` is what the bench
+(``bench/bench_facing.py``) measures with, and :class:`CameraFollow` is the display camera's
+gentle follow of that facing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..motion import quaternions as quat
+from ..motion.skeleton import find_joint
+from .blending import RootAlignment
+from .foot_contact import LEASH
+
+DEAD_BAND = math.radians(15.0)   # heading error left alone
+MAX_TURN = math.radians(50.0)    # largest extra turn at one transition
+_STRIDE = 4                      # every 4th pool frame is enough to judge a segment's headings
+CAMERA_TURN_S = 6.0              # time constant of the camera turning after the dancer
+CAMERA_MAX_SPEED = math.radians(15.0)  # radians per second, fastest the camera swings
+
+
+def side_joints(skeleton) -> tuple[list[int], list[int]] | None:
+    """Left and right joints that span the body: thighs and upper arms (``None`` if none found).
+
+    The thigh is the parent of the shin (or of the foot's parent), the upper arm the parent of the
+    forearm (or of the hand's parent).
+    """
+    parents = np.asarray(skeleton.parents)
+    left, right = [], []
+    for side, out in (("left", left), ("right", right)):
+        for lower, end in (("shin", "foot"), ("forearm", "hand")):
+            try:
+                joint = find_joint(skeleton, f"{side}_{lower}")
+            except KeyError:
+                try:
+                    joint = int(parents[find_joint(skeleton, f"{side}_{end}")])
+                except KeyError:
+                    continue
+            if joint >= 0 and parents[joint] >= 0:
+                out.append(int(parents[joint]))
+    if not left or len(left) != len(right):
+        return None
+    return left, right
+
+
+def facing_yaw(positions: np.ndarray, left: list[int], right: list[int], up: int = 1) -> np.ndarray:
+    """Heading of the body, radians about the up axis, 0 facing +Z, from positions ``(..., J, 3)``.
+
+    Returns ``(...)``: ``atan2(f_x, f_z)`` of ``f = (left - right) x up`` summed over the pairs.
+    """
+    across = (positions[..., left, :] - positions[..., right, :]).sum(axis=-2)
+    # (left - right) x Y for Y up: (-a_z, 0, a_x), i.e. f_x = -a_z, f_z = a_x.
+    if up != 1:
+        raise ValueError("facing_yaw: only Y up is supported")
+    return np.arctan2(-across[..., 2], across[..., 0])
+
+
+def wrap(angle: float | np.ndarray) -> float | np.ndarray:
+    """Angle(s) wrapped to [-pi, pi)."""
+    return (np.asarray(angle) + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class _Chain:
+    """Forward kinematics of just the joints facing needs (root to thighs and upper arms)."""
+
+    def __init__(self, parents: np.ndarray, offsets: np.ndarray, wanted: list[int]):
+        needed: set[int] = set()
+        for joint in wanted:
+            while joint >= 0:
+                needed.add(int(joint))
+                joint = int(parents[joint])
+        self.joints = np.array(sorted(needed), dtype=np.int64)   # parents come first in a skeleton
+        slot = {int(j): k for k, j in enumerate(self.joints)}
+        self.parent_slot = [slot.get(int(parents[j]), -1) for j in self.joints]
+        self.offsets = np.asarray(offsets, dtype=np.float64)[self.joints]
+        self.slot = slot
+
+    def positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
+        """World positions ``(F, K, 3)`` of the chain for frames ``(F, J, 4)``, roots ``(F, 3)``."""
+        sub = np.asarray(rotations[:, self.joints], dtype=np.float64)
+        world_q = np.empty_like(sub)
+        world_p = np.empty(sub.shape[:2] + (3,))
+        for k, p in enumerate(self.parent_slot):
+            if p < 0:
+                world_q[:, k], world_p[:, k] = sub[:, k], roots
+            else:
+                world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
+                world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], self.offsets[k])
+        return world_p
+
+
+class FacingSteer:
+    """Extra yaw at each transition that keeps the dancer facing the viewer on average.
+
+    Parameters
+    ----------
+    db : SongDatabase
+        Its pool gives each frame's facing (computed once, in chunks).
+    height : float
+        Figure height: the unit of the foot lock's leash.
+    contacts : list of int
+        The foot lock's contact joints (one per leg, in its order).
+    viewer_yaw : float
+        Direction (radians about Y, 0 = +Z) the dancer should face.
+    """
+
+    def __init__(self, db, height: float, contacts: list[int] = (), viewer_yaw: float = 0.0, chunk: int = 8192):
+        self.viewer_yaw = float(viewer_yaw)
+        self.height = float(height)
+        sides = side_joints(db.skeleton())
+        self.enabled = sides is not None
+        self.turns: list[float] = []   # extra yaw of each transition, radians (for tests and benches)
+        self.foot_lock = None
+        if not self.enabled:
+            return
+        self.left, self.right = sides
+        self.contacts = list(contacts)
+        self._chain = _Chain(np.asarray(db.parents), np.asarray(db.offsets), self.left + self.right + self.contacts)
+        slots = self._chain.slot
+        self._left_slots = [slots[j] for j in self.left]
+        self._right_slots = [slots[j] for j in self.right]
+        self._contact_slots = [slots[j] for j in self.contacts]
+        rotations, roots = db.pool_rotations, db.pool_root
+        self.pool_facing = np.empty(len(rotations), dtype=np.float32)
+        for lo in range(0, len(rotations), chunk):
+            hi = min(lo + chunk, len(rotations))
+            chain = self._chain.positions(rotations[lo:hi], np.asarray(roots[lo:hi], dtype=np.float64))
+            self.pool_facing[lo:hi] = facing_yaw(chain, self._left_slots, self._right_slots)
+
+    @classmethod
+    def for_engine(cls, db, foot_lock) -> "FacingSteer":
+        """The steer for ``db``, with the legs and figure height of the engine's foot lock."""
+        steer = cls(db, foot_lock.height, [leg.contact for leg in foot_lock.legs])
+        steer.foot_lock = foot_lock
+        return steer
+
+    def at_join(self, align: RootAlignment, start: int, frames: int, shown_rot: np.ndarray,
+                shown_root: np.ndarray) -> RootAlignment:
+        """:meth:`steer` for a segment joining on the pose ``shown_rot (J, 4)``, ``shown_root (3,)``.
+
+        Which feet are planted is read from the engine's foot lock (none when it is off or absent).
+        """
+        if not self.enabled:
+            return align
+        chain = self._chain.positions(np.asarray(shown_rot)[None], np.asarray(shown_root, dtype=np.float64)[None])[0]
+        planted = list(self.foot_lock.planted) if self.foot_lock is not None else []
+        return self.steer(align, start, frames, chain[self._contact_slots], planted)
+
+    def mean_facing(self, start: int, frames: int) -> float:
+        """Circular mean heading of pool frames ``[start, start + frames)``."""
+        angles = self.pool_facing[start:start + max(frames, 1)].astype(np.float64)
+        return math.atan2(float(np.sin(angles).sum()), float(np.cos(angles).sum()))
+
+    def steer(self, align: RootAlignment, start: int, frames: int, feet: np.ndarray,
+              planted: list[bool]) -> RootAlignment:
+        """``align`` with the extra turn that faces segment ``[start, start + frames)`` to the viewer.
+
+        Parameters
+        ----------
+        align : RootAlignment
+            The alignment that joins the segment on the pose shown (heading and floor position).
+        feet : np.ndarray [shape=(L, 3)]
+            World positions of the feet's contact joints in the pose shown (engine space).
+        planted : list of bool
+            Which of those feet the foot lock holds planted now.
+        """
+        if not self.enabled or frames < 1:
+            return align
+        played = self.pool_facing[start:start + frames:_STRIDE].astype(np.float64) + _yaw(align.turn) - self.viewer_yaw
+        if float(np.abs(wrap(played)).mean()) <= DEAD_BAND:
+            return align
+        held = [np.asarray(f, dtype=np.float64) for f, p in zip(feet, planted) if p]
+        limit = MAX_TURN
+        if len(held) >= 2:
+            half = 0.5 * math.hypot(held[0][0] - held[1][0], held[0][2] - held[1][2])
+            if half > 1e-9:  # neither foot may move more than half the leash
+                limit = min(limit, 0.5 * LEASH * self.height / half)
+            pivot = 0.5 * (held[0] + held[1])
+        elif held:
+            pivot = held[0]
+        else:
+            pivot = align.target
+        turn = best_turn(played, limit)
+        if turn == 0.0:
+            return align
+        self.turns.append(turn)
+        return turned(align, turn, pivot)
+
+
+def best_turn(headings: np.ndarray, limit: float, steps: int = 24) -> float:
+    """The turn within ``[-limit, limit]`` that minimises the mean |heading + turn| (wrapped).
+
+    ``headings (N,)`` are radians from the viewer. A segment that spins has no meaningful mean
+    heading; the mean absolute angle is what a viewer sees (and what the bench measures), so it is
+    minimised directly, over a grid of ``2 * steps + 1`` turns.
+    """
+    if limit <= 0.0 or not len(headings):
+        return 0.0
+    turns = np.linspace(-limit, limit, 2 * steps + 1)
+    cost = np.abs(wrap(headings[None, :] + turns[:, None])).mean(axis=1)
+    best = int(np.argmin(cost))
+    # Ties (and near ties) go to the smallest turn: no turn that buys nothing.
+    near = np.flatnonzero(cost <= cost[best] + math.radians(1.0))
+    return float(turns[near[np.argmin(np.abs(turns[near]))]])
+
+
+def turned(align: RootAlignment, angle: float, pivot: np.ndarray) -> RootAlignment:
+    """``align`` followed by a turn of ``angle`` radians about the vertical line through ``pivot``.
+
+    ``root'' = R (root' - P) + P`` with ``root' = align(root)``: the turn composes with the
+    alignment's, and its target moves to ``R (target - P) + P``.
+    """
+    extra = np.array([math.cos(0.5 * angle), 0.0, math.sin(0.5 * angle), 0.0])
+    p = np.array([float(pivot[0]), 0.0, float(pivot[2])])
+    c, s = math.cos(angle), math.sin(angle)
+    d = np.asarray(align.target, dtype=np.float64) - p
+    target = p + np.array([c * d[0] + s * d[2], d[1], -s * d[0] + c * d[2]])
+    return RootAlignment(quat.qmul(extra, np.asarray(align.turn, dtype=np.float64)), align.pivot, target)
+
+
+def _yaw(q: np.ndarray) -> float:
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))
+
+
+class CameraFollow:
+    """The display camera's azimuth turning gently after the dancer's facing.
+
+    A first-order lag of ``CAMERA_TURN_S`` seconds, never faster than ``CAMERA_MAX_SPEED``: the
+    dancer's lasting heading is followed, its sways and spins are not.
+    """
+
+    def __init__(self, azimuth: float = 0.0):
+        self.azimuth = float(azimuth)
+
+    def update(self, facing: float | None, dt: float) -> float:
+        """Move towards ``facing`` (radians) over ``dt`` seconds; returns the azimuth."""
+        if facing is None or not math.isfinite(facing) or dt <= 0.0:
+            return self.azimuth
+        error = float(wrap(facing - self.azimuth))
+        step = error * (1.0 - math.exp(-dt / CAMERA_TURN_S))
+        bound = CAMERA_MAX_SPEED * dt
+        self.azimuth = float(wrap(self.azimuth + max(-bound, min(bound, step))))
+        return self.azimuth
