@@ -9,7 +9,7 @@ side by side for the engine without and with the facing steer (:mod:`appliance.e
 
 * ``fixed``: mean |facing - camera| with the camera where it starts (in front, +Z);
 * ``follow``: the same against the display's camera as it follows the dancer gently
-  (:class:`~appliance.engine.facing.CameraFollow`), which is what a viewer of the video sees;
+  (:class:`~appliance.display.camera.CameraFollow`), which is what a viewer of the video sees;
 * ``front%``: share of frames within 45 degrees of the camera (follow);
 
 and PASS when ``follow`` is under 45 degrees on every pair (and ``fixed`` too, so that the steer,
@@ -74,7 +74,8 @@ def build(song: Path, library: Path, out: Path) -> bool:
 def measure(db_path: Path, steer: bool) -> dict:
     from appliance.database import SongDatabase
     from appliance.engine import DanceEngine
-    from appliance.engine.facing import CameraFollow, facing_yaw, side_joints, wrap
+    from appliance.display.camera import CameraFollow
+    from appliance.engine.facing import facing_yaw, side_joints, wrap
 
     db = SongDatabase.load(db_path)
     engine = DanceEngine(db)

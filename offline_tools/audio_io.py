@@ -72,6 +72,7 @@ def load_audio(path: str | os.PathLike, *, sr: int = 22050) -> DecodedAudio:
     if sr <= 0:
         raise AnalysisError(f"{path}: sample rate must be positive, got sr={sr}")
     data = _read_bytes(path)
+    _refuse_non_audio(path, data)
     digest = hashlib.sha256(data).hexdigest()
     try:
         samples, source_rate, channels = _decode_soundfile(data)
@@ -103,11 +104,56 @@ def _read_bytes(path: str) -> bytes:
     return data
 
 
+# How the audio formats we read begin (RIFF/WAVE, AIFF, FLAC, Ogg, an ID3 tag, an MPEG frame sync).
+_AUDIO_MAGIC = (b"RIFF", b"RF64", b"FORM", b"fLaC", b"OggS", b"ID3", b"caff", b".snd", b"wvpk", b"MAC ")
+
+
+def _refuse_non_audio(path: str, data: bytes) -> None:
+    """A file that is plainly text (a renamed .txt, an HTML error page) is refused before any decoder
+    runs, so the user reads one line instead of a decoder's resync notes."""
+    head = data[:512]
+    if head.startswith(_AUDIO_MAGIC) or (len(head) > 1 and head[0] == 0xFF and head[1] & 0xE0 == 0xE0):
+        return
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return  # binary: let the decoders judge (m4a, wma, a headerless mp3 stream...)
+    if text and all(c.isprintable() or c in "\r\n\t" for c in text):
+        first = text.strip().splitlines()[0][:40] if text.strip() else ""
+        raise AnalysisError(f"{path}: is a text file (it starts {first!r}), not audio; expected a "
+                            f"{SUPPORTED_FORMATS} song")
+
+
 def _decode_soundfile(data: bytes) -> tuple[np.ndarray, int, int]:
     import soundfile
 
-    frames, rate = soundfile.read(io.BytesIO(data), dtype="float32", always_2d=True)
+    # libsndfile's mp3 decoder prints resync notes straight to the process's stderr: keep them out
+    # of the user's terminal (a failure is reported in one line below).
+    with _quiet_stderr():
+        frames, rate = soundfile.read(io.BytesIO(data), dtype="float32", always_2d=True)
     return frames.mean(axis=1), int(rate), int(frames.shape[1])
+
+
+class _quiet_stderr:
+    """Send file descriptor 2 to /dev/null for the duration (C libraries write there directly)."""
+
+    def __enter__(self):
+        import sys
+
+        try:
+            sys.stderr.flush()
+            self._saved = os.dup(2)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 2)
+            os.close(null)
+        except OSError:  # no real descriptor 2 (embedded use): nothing to hide
+            self._saved = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._saved is not None:
+            os.dup2(self._saved, 2)
+            os.close(self._saved)
 
 
 def _decode_audioread(path: str, sf_error: Exception) -> tuple[np.ndarray, int, int]:
@@ -121,14 +167,22 @@ def _decode_audioread(path: str, sf_error: Exception) -> tuple[np.ndarray, int, 
             warnings.simplefilter("ignore")
             frames, rate = librosa.load(path, sr=None, mono=False)
     except Exception as ar_error:
+        name = os.path.basename(path)
+        fallback = ("no decoder installed (install Debian's ffmpeg)" if type(ar_error).__name__ == "NoBackendError"
+                    else _short(ar_error, name))
         raise AnalysisError(
-            f"{path}: cannot decode as audio (soundfile: {_short(sf_error)}; "
-            f"audioread/ffmpeg: {_short(ar_error)}); expected a {SUPPORTED_FORMATS} file"
-        ) from ar_error
+            f"{path}: cannot decode as audio (libsndfile: {_short(sf_error, name)}; "
+            f"ffmpeg: {fallback}); expected a {SUPPORTED_FORMATS} file"
+        ) from None
     frames = np.atleast_2d(frames)
     return frames.mean(axis=0), int(rate), int(frames.shape[0])
 
 
-def _short(error: Exception) -> str:
+def _short(error: Exception, name: str = "") -> str:
+    import re
+
     text = str(error).strip().splitlines()
-    return (text[0] if text else type(error).__name__)[:160]
+    line = text[0] if text else type(error).__name__
+    # soundfile reads from memory here: its message names a BytesIO object, not the file.
+    line = re.sub(r"(Error opening )?<_io\.BytesIO object at 0x[0-9a-fA-F]+>:?\s*", "", line) or line
+    return line[:160]

@@ -433,6 +433,7 @@ def register(subparsers: Any) -> None:
                     help="cut longer music phrases at downbeats (default %(default)s)")
     _add_motion_options(db)
     db.add_argument("--json", action="store_true", help="print one JSON summary")
+    db.epilog = FALLBACKS_HELP
     db.set_defaults(handler=_cmd_db)
 
 
@@ -440,7 +441,9 @@ def _add_motion_options(parser: Any) -> None:
     parser.add_argument("--fps", type=float, default=MotionSettings.fps,
                         help="analysis and database frame rate (default %(default)s)")
     parser.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes for the library")
-    parser.add_argument("--no-cache", action="store_true", help="do not read or write the analysis cache")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="do not read or write the per-file analysis cache (in $DANCEBOX_CACHE, else "
+                             "$XDG_CACHE_HOME/dancebox, else ~/.cache/dancebox; delete that folder to clear it)")
 
 
 def _progress_enabled() -> bool:
@@ -497,7 +500,28 @@ def _cmd_music(args: Any) -> int:
     return 0
 
 
+FALLBACKS_HELP = ("Fallbacks: a candidate whose end joins no candidate of the next segment under "
+                  "--transition-threshold keeps its nearest one anyway, so the dance can always go on; "
+                  "those joins are the fallbacks. The engine avoids them while better ones exist; many of "
+                  "them mean a small or uniform library, and a higher --transition-threshold (or more "
+                  "clips) gives the engine smoother choices.")
+
+
+def check_output_path(out: str | os.PathLike, option: str = "--out") -> None:
+    """Refuse, before any work, an output whose folder is missing or not writable, or that is a folder."""
+    path = Path(out)
+    folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise AnalysisError(f"{option} {out}: is a folder; give a file name, e.g. {path / 'song.dbx'}")
+    if not folder.is_dir():
+        raise AnalysisError(f"{option} {out}: the folder {folder} does not exist; create it first "
+                            f"(mkdir -p {folder})")
+    if not os.access(folder, os.W_OK):
+        raise AnalysisError(f"{option} {out}: cannot write into {folder} (permission denied)")
+
+
 def _cmd_db(args: Any) -> int:
+    check_output_path(args.out)
     settings = BuildSettings(
         motion=MotionSettings(fps=args.fps),
         candidates=replace(CandidateSettings(), threshold=args.threshold, max_per_segment=args.max_candidates),
@@ -514,6 +538,11 @@ def _cmd_db(args: Any) -> int:
         print(f"{s['out']}: {s['music_segments']} segments, {s['candidates_per_segment_mean']:.0f} candidates per "
               f"segment, {s['transitions']} transitions ({s['transition_fallbacks']} fallbacks), "
               f"{s['pool_frames']} frames, {s['timings']['total']:.1f} s")
+        if s["transition_fallbacks"]:
+            share = s["transition_fallbacks"] / max(s["transitions"], 1)
+            print(f"  {s['transition_fallbacks']} fallbacks ({100 * share:.1f}% of the transitions): candidates "
+                  f"with no join under --transition-threshold {args.transition_threshold:g} keep their nearest "
+                  f"one, so the dance can always go on (see dancebox-build db --help)")
         for error in result.summary["library_errors"]:
             print(f"warning: skipped {error['path']}: {error['error']}", file=sys.stderr)
     return 0

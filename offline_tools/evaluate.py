@@ -68,6 +68,7 @@ def _command(args: argparse.Namespace) -> int:
         raise AnalysisError(f"{args.dance}: {len(dance.parents)} joints, but {args.db} has "
                             f"{len(db.parents)}: was it rendered from another database?")
     log = read_log(args.log) if args.log else None
+    check_identity(db, args.db, args.dance, log)
     samples = None
     if args.sensor and args.sensor != "none":
         from appliance.engine.render import load_sensor
@@ -297,6 +298,42 @@ def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[d
     return result
 
 
+def rendered_from(dance: str, log: list[dict] | None) -> tuple[dict | None, str]:
+    """The identity a render recorded (beside the BVH, or in its decision log) and where it was read."""
+    from appliance.engine.render import identity_path
+
+    beside = identity_path(dance)
+    if beside.is_file():
+        try:
+            return json.loads(beside.read_text(encoding="utf-8")), str(beside)
+        except (OSError, ValueError):
+            pass  # unreadable: fall back on the log, else score without the check
+    if log and isinstance(log[0].get("rendered"), dict):
+        return log[0]["rendered"], "the decision log"
+    return None, ""
+
+
+def check_identity(db, db_path: str, dance: str, log: list[dict] | None) -> None:
+    """Refuse to score a dance against a database of another song (or another build of it).
+
+    ``dancebox render`` records the database's and the song's checksums beside the BVH
+    (``dance.render.json``) and in the log; a dance without them (an older render, a BVH from
+    elsewhere) is scored unchecked.
+    """
+    identity, where = rendered_from(dance, log)
+    if identity is None:
+        return
+    song = db.header.get("song", {})
+    if identity.get("song_sha256") and song.get("sha256") and identity["song_sha256"] != song["sha256"]:
+        raise AnalysisError(f"{dance} was rendered to the song {identity.get('song')!r} ({identity.get('db')}), "
+                            f"but {db_path} is for {song.get('name')!r}: scoring it here would measure the wrong "
+                            f"beats; pass --db {identity.get('db')} (as recorded in {where})")
+    if identity.get("db_sha256") and identity["db_sha256"] != db.sha256:
+        raise AnalysisError(f"{dance} was rendered from another build of {song.get('name')!r} "
+                            f"({identity.get('db')}, sha256 {str(identity['db_sha256'])[:12]}...), not from {db_path} "
+                            f"({db.sha256[:12]}...): pass --db {identity.get('db')}, or render again from {db_path}")
+
+
 def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
     keep = np.isfinite(a) & np.isfinite(b)
     a, b = a[keep], b[keep]
@@ -318,21 +355,42 @@ def read_log(path: str) -> list[dict]:
     return records
 
 
+def _verdict(ok: bool | None) -> str:
+    return "" if ok is None else ("  good" if ok else "  check")
+
+
 def format_report(report: dict) -> str:
-    lines = [f"{report.get('dance', 'dance')}: {report['frames']} frames at {report['fps']:g} fps"]
+    """The report for a person: each figure with what it is compared with and what is good."""
+    lines = [f"{report.get('dance', 'dance')}: {report['frames']} frames at {round(report['fps'], 2):g} fps "
+             f"({report['seconds']:.1f} s)"]
     base = report.get("baseline_random", {}).get("beat_alignment")
-    lines.append(f"  beat alignment (Bailando, sigma {report['sigma_s']} s): {report['beat_alignment']:.3f}"
-                 + (f"  random excerpts: {base:.3f}  ratio {report['alignment_vs_baseline']:.2f}" if base else ""))
-    lines.append(f"  largest joint jump {report['joint_jump_max']:.4g} per frame; library p99.9 "
-                 f"{report['library_joint_step_p999']:.4g} (ratio {report['joint_jump_ratio']:.2f}); "
-                 f"{report['frames_over_library_p999']} frames above")
+    ratio = report.get("alignment_vs_baseline")
+    lines.append(f"  on the beat:     {report['beat_alignment']:.2f} of 1 (beat alignment score, Bailando, "
+                 f"sigma {report['sigma_s']:g} s: how close the body's stops come to the music's beats)")
+    if base:
+        lines.append(f"                   random library excerpts score {base:.2f}; the dance is {ratio:.1f}x that "
+                     f"(higher is better; above 1.3x is dancing to this song){_verdict(ratio > 1.3)}")
+    jump_ratio = report.get("joint_jump_ratio")
+    lines.append(f"  jumps:           largest joint step {report['joint_jump_max']:.3g} per frame, "
+                 f"{jump_ratio:.2f}x the library's own 99.9th percentile ({report['library_joint_step_p999']:.3g}); "
+                 f"{report['frames_over_library_p999']} frames above it (1.0x or less and few frames: no pops)"
+                 + _verdict(jump_ratio <= 1.0 if jump_ratio is not None else None))
     if "foot_skating" in report:
-        lines.append(f"  foot skating {report['foot_skating']:.3f} heights/s; library "
-                     f"{report['library_foot_skating']:.3f}")
+        skate_ratio = report.get("foot_skating_ratio")
+        lines.append(f"  foot skating:    planted feet slide {report['foot_skating']:.3f} heights/s; the library "
+                     f"{report['library_foot_skating']:.3f} (lower is better; near the library's is natural)"
+                     + _verdict(skate_ratio <= 1.5 if skate_ratio is not None else None))
     if "response" in report:
         r = report["response"]
-        lines.append(f"  intensity response over {r['windows']} windows ({r['windows_from']}): "
-                     f"pearson lag1 {r['pearson_lag1']}, lag0 {r['pearson_lag0']}")
+        lag1, lag0 = r.get("pearson_lag1"), r.get("pearson_lag0")
+
+        def fig(v):
+            return "n/a" if v is None else f"{v:+.2f}"
+
+        lines.append(f"  follows you:     correlation {fig(lag1)} between the change of your intensity and the "
+                     f"dance's one window later ({fig(lag0)} in the same window), over {r['windows']} "
+                     f"{r['windows_from']} windows (-1..1; 0.7 or more: the dance clearly follows)"
+                     + _verdict(lag1 >= 0.7 if lag1 is not None else None))
     return "\n".join(lines)
 
 

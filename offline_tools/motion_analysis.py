@@ -35,7 +35,7 @@ A reference pose (T-pose) held at the start or end of a file is cut first
 The analysis of each file, together with the motion itself prepared for the database (Y up, at the
 analysis rate), is cached on disk keyed by the file's SHA-256 and a hash of the settings: a rebuild
 for a new song does not parse or analyse the library again. Cache folder: ``$DANCEBOX_CACHE`` or
-``~/.cache/dancebox``; ``DANCEBOX_CACHE=off`` (or ``use_cache=False``, ``--no-cache``) disables it.
+``$XDG_CACHE_HOME/dancebox`` (``~/.cache/dancebox`` when unset); ``DANCEBOX_CACHE=off`` (or ``use_cache=False``, ``--no-cache``) disables it.
 Entries are ``.npz`` files read with ``allow_pickle=False``.
 """
 
@@ -427,11 +427,21 @@ class AnalysedClip:
 
 
 def cache_dir() -> Path | None:
-    """The cache folder, or None when ``DANCEBOX_CACHE`` is ``off``/``0``/``none``/``false``."""
+    """The cache folder, or None when ``DANCEBOX_CACHE`` is ``off``/``0``/``none``/``false``.
+
+    ``DANCEBOX_CACHE`` when set to a folder, else ``$XDG_CACHE_HOME/dancebox`` (the XDG base
+    directory rule), else ``~/.cache/dancebox``. Deleting the folder clears it; nothing else
+    lives there but re-computable analyses (and the numba compile lock).
+    """
     value = os.environ.get("DANCEBOX_CACHE", "").strip()
     if value.lower() in ("off", "0", "none", "false", "no"):
         return None
-    return Path(value).expanduser() if value else Path.home() / ".cache" / "dancebox"
+    if value:
+        return Path(value).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+    # XDG: a relative path is invalid and is to be ignored.
+    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".cache"
+    return base / "dancebox"
 
 
 def file_digest(path: str | os.PathLike) -> str:

@@ -21,12 +21,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 
-from appliance.errors import AnalysisError, BvhError, SensorError
+from appliance.errors import AnalysisError
 from appliance.motion import figure_height, find_joint, load_bvh, to_y_up
 from appliance.sensors import recording, wiimote, witmotion
 from appliance.sensors.recording import Record
@@ -46,16 +48,27 @@ class ClipSpec:
     end: float | None = None
 
 
+_SECONDS = r"(\d*\.?\d*)\s*s?"
+
+
 def parse_clip_spec(text: str) -> ClipSpec:
-    """`FILE` or `FILE:START-END` (seconds; either side may be empty)."""
-    m = re.fullmatch(r"(.+?):(\d*\.?\d*)-(\d*\.?\d*)", text)
-    if not m:
+    """`FILE` or `FILE:START-END` (seconds, an ``s`` after a number allowed; either side may be empty)."""
+    if os.path.exists(text):
         return ClipSpec(text)
-    start = float(m.group(2)) if m.group(2) else None
-    end = float(m.group(3)) if m.group(3) else None
+    path, colon, span = text.rpartition(":")
+    if not colon:
+        return ClipSpec(text)
+    m = re.fullmatch(_SECONDS + r"-" + _SECONDS, span.strip())
+    if not m:
+        if os.path.exists(path) or re.search(r"\d", span):
+            raise AnalysisError(f"--bvh {text}: cannot read the range {span!r}: expected FILE:START-END in "
+                                f"seconds, e.g. {path or 'clip.bvh'}:10-20 (or 10s-20s, :10- from 10 s on)")
+        return ClipSpec(text)
+    start = float(m.group(1)) if m.group(1) else None
+    end = float(m.group(2)) if m.group(2) else None
     if start is not None and end is not None and end <= start:
         raise AnalysisError(f"--bvh {text}: the end ({end} s) must come after the start ({start} s)")
-    return ClipSpec(m.group(1), start, end)
+    return ClipSpec(path, start, end)
 
 
 def _resolve_joint(motion, joint: str) -> int:
@@ -64,8 +77,13 @@ def _resolve_joint(motion, joint: str) -> int:
     try:
         return find_joint(motion, joint)
     except KeyError:
+        from appliance.motion.skeleton import ROLES
+
         raise AnalysisError(f"joint {joint!r} is neither a joint of {motion.name or 'the clip'} nor "
-                            f"a role; joints: {', '.join(motion.joint_names[:40])}") from None
+                            f"a role; roles: {', '.join(ROLES)}; joints: "
+                            f"{', '.join(motion.joint_names[:40])}"
+                            + (f" (and {len(motion.joint_names) - 40} more)" if len(motion.joint_names) > 40 else "")
+                            ) from None
 
 
 def _smooth(x: np.ndarray, sigma_frames: float) -> np.ndarray:
@@ -110,17 +128,28 @@ def specific_force(motion, joint: int, *, smooth_s: float = 0.04) -> np.ndarray:
     return np.einsum("fba,fb->fa", r, f_world) / GRAVITY
 
 
-def clip_force(spec: ClipSpec, joint: str, *, smooth_s: float = 0.04) -> tuple[np.ndarray, float]:
-    """(F,3) specific force in g of one clip (sliced to its START-END), and its frame time."""
+def clip_force(spec: ClipSpec, joint: str, *, smooth_s: float = 0.04,
+               notes: list[str] | None = None) -> tuple[np.ndarray, float]:
+    """(F,3) specific force in g of one clip (sliced to its START-END), and its frame time.
+
+    ``notes`` (when given) receives what a user should know: the joint a role resolved to, and a
+    range that runs past the clip's end (it is cut there).
+    """
     motion = to_y_up(load_bvh(spec.path))
     fps = 1.0 / motion.frame_time
+    duration = motion.num_frames / fps
     a = 0 if spec.start is None else int(round(spec.start * fps))
     b = motion.num_frames if spec.end is None else int(round(spec.end * fps))
     a, b = max(0, a), min(motion.num_frames, b)
     if b - a < 2:
         raise AnalysisError(f"--bvh {spec.path}: {spec.start}-{spec.end} s leaves {b - a} frames "
-                            f"of a {motion.num_frames / fps:.1f} s clip")
+                            f"of a {duration:.1f} s clip")
+    if notes is not None and spec.end is not None and spec.end > duration + 0.5 / fps:
+        notes.append(f"warning: --bvh {spec.path}: the range ends at {spec.end:g} s but the clip is "
+                     f"{duration:.1f} s long; cut at {duration:.1f} s")
     j = _resolve_joint(motion, joint)
+    if notes is not None and motion.joint_names[j] != joint:
+        notes.append(f"{os.path.basename(spec.path)}: --joint {joint} is the joint {motion.joint_names[j]}")
     # Differentiate over the whole clip, then cut: the slice edges get true accelerations.
     force = specific_force(motion, j, smooth_s=smooth_s)[a:b]
     return force, motion.frame_time
@@ -135,11 +164,11 @@ def resample(force: np.ndarray, frame_time: float, rate: float) -> np.ndarray:
 
 
 def simulate_force(clips: list[ClipSpec], joint: str, rate: float, *,
-                   smooth_s: float = 0.04) -> np.ndarray:
-    """Concatenated specific force of all clips at `rate` Hz: (N,3) g."""
+                   smooth_s: float = 0.04, notes: list[str] | None = None) -> np.ndarray:
+    """Concatenated specific force of all clips at `rate` Hz: (N,3) g (``notes``: see :func:`clip_force`)."""
     parts = []
     for spec in clips:
-        force, frame_time = clip_force(spec, joint, smooth_s=smooth_s)
+        force, frame_time = clip_force(spec, joint, smooth_s=smooth_s, notes=notes)
         parts.append(resample(force, frame_time, rate))
     return np.concatenate(parts, axis=0)
 
@@ -323,7 +352,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="What an accelerometer at JOINT would have read during the clips, written "
                     "as a recorded take (docs/recording-format.md).")
     p.add_argument("--bvh", action="append", required=True, metavar="FILE[:START-END]",
-                   help="clip (seconds range optional); repeat to concatenate clips")
+                   help="clip, with an optional range in seconds (clip.bvh:10-20, clip.bvh:10s-20s); "
+                        "repeat to concatenate clips")
     p.add_argument("--joint", required=True,
                    help="joint name, or a role such as right_hand, left_foot, hips, head")
     p.add_argument("--as", dest="device", choices=DEVICES, required=True)
@@ -348,10 +378,10 @@ def _command(args: argparse.Namespace) -> int:
     if not 1 <= rate <= 1000:
         raise AnalysisError(f"--rate {rate}: expected 1-1000 Hz")
     clips = [parse_clip_spec(text) for text in args.bvh]
-    try:
-        g = simulate_force(clips, args.joint, rate, smooth_s=args.smooth)
-    except (BvhError, SensorError):
-        raise
+    notes: list[str] = []
+    g = simulate_force(clips, args.joint, rate, smooth_s=args.smooth, notes=notes)
+    for note in notes:
+        print(note, file=sys.stderr)
     header, records = make_take(
         g, args.device, rate, gaps=[_span(s, "--gap") for s in args.gap],
         presses=[_press(s) for s in args.press], status_at=args.status_at,
@@ -363,6 +393,7 @@ def _command(args: argparse.Namespace) -> int:
                "seconds": round(len(g) / rate, 3), "records": len(records),
                "g_min": round(float(norm.min()), 3), "g_median": round(float(np.median(norm)), 3),
                "g_max": round(float(norm.max()), 3)}
+    summary["notes"] = notes
     if args.json:
         print(json.dumps(summary))
     else:

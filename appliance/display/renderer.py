@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import DisplayError
 from . import figure, font
+from .camera import CameraFollow
 from ._gl import gles2
 from .floor import GRID_LINE_WIDTH, FloorMesh
 from .overlay import FLOATS_PER_VERTEX, build_overlay
@@ -176,6 +177,7 @@ class Renderer:
     def __init__(self, width: int, height: int, camera_azimuth: float = 0.0):
         self.width, self.height = int(width), int(height)
         self.azimuth = math.radians(camera_azimuth)
+        self._camera_turn = CameraFollow(self.azimuth)  # used when scenes carry the dancer's facing
         self._mesh = figure.capsule_mesh()
         attributes = ["a_position", "a_normal", "a_color"]
         self._body_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT, attributes)
@@ -220,7 +222,10 @@ class Renderer:
         if has_figure:
             self._layout_for(scene)
         if has_figure and advance:
-            self._follow(scene, self._frame_interval(scene.time))
+            dt = self._frame_interval(scene.time)
+            self._follow(scene, dt)
+            if scene.facing is not None:
+                self.azimuth = self._camera_turn.update(float(scene.facing), dt)
         elif self._target is None:
             self._target, self._floor_y, self._framing = np.zeros(3, np.float32), 0.0, height
         eye, view_proj = self._camera(self._framing or height)

@@ -40,6 +40,9 @@ class Scene:
         the frame clock instead of assuming 30 frames per second.
     floor_y : float or None
         Optional floor height; by default the renderer tracks the lowest joint.
+    facing : float or None
+        Optional heading of the dancer's front, radians about Y (0 = +Z, towards the camera's
+        start); when given, the camera turns gently after it (:mod:`.camera`).
     """
 
     positions: np.ndarray
@@ -52,6 +55,7 @@ class Scene:
     joint_names: tuple[str, ...] | list[str] | None = None
     time: float | None = None
     floor_y: float | None = None
+    facing: float | None = None
 
     def checked(self) -> "Scene":
         """Return the scene with arrays in the dtypes the renderer uses; raise on bad shapes.
@@ -86,5 +90,5 @@ class Scene:
             return self
         return Scene(
             positions, parents, height, self.status, self.user_intensity, self.motion_intensity,
-            self.halted, self.joint_names, self.time, self.floor_y,
+            self.halted, self.joint_names, self.time, self.floor_y, self.facing,
         )

@@ -218,6 +218,7 @@ class DanceEngine:
         t = max(t, self._last_t)
         self._run_events(t)
         self._ramp_d(t)
+        self.facing.drift(self._playing, t, t - self._last_t, self._shown)   # towards the viewer (facing.py)
         rotations, root = self._pose(self._playing, t)
         self._shown = (rotations, root)
         self._last_t = t

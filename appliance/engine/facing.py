@@ -19,8 +19,12 @@ than ``MAX_TURN``.
 The facing of a pose is measured from the body itself, not from the root's axes (whose rest
 orientation differs per skeleton): the horizontal normal of the line from the right to the left
 thigh plus the line from the right to the left upper arm. :func:`facing_yaw` is what the bench
-(``bench/bench_facing.py``) measures with, and :class:`CameraFollow` is the display camera's
-gentle follow of that facing.
+(``bench/bench_facing.py``) measures with, and what ``dancebox render`` hands the display, whose
+camera follows it gently (:class:`appliance.display.camera.CameraFollow`).
+
+Between joins the alignment also turns slowly (:meth:`FacingSteer.drift`, at most ``DRIFT_SPEED``)
+while the segment ahead is off the viewer, pivoting about the one planted foot, and not at all
+while both feet are planted.
 """
 
 from __future__ import annotations
@@ -35,10 +39,10 @@ from .blending import RootAlignment
 from .foot_contact import LEASH
 
 DEAD_BAND = math.radians(15.0)   # heading error left alone
-MAX_TURN = math.radians(50.0)    # largest extra turn at one transition
+MAX_TURN = math.radians(90.0)    # largest extra turn at one transition
+DRIFT_SPEED = math.radians(45.0)  # radians per second, the slow turn between joins
+DRIFT_LOOK_S = 1.5               # seconds of the segment ahead the slow turn looks at
 _STRIDE = 4                      # every 4th pool frame is enough to judge a segment's headings
-CAMERA_TURN_S = 6.0              # time constant of the camera turning after the dancer
-CAMERA_MAX_SPEED = math.radians(15.0)  # radians per second, fastest the camera swings
 
 
 def side_joints(skeleton) -> tuple[list[int], list[int]] | None:
@@ -142,6 +146,7 @@ class FacingSteer:
         self._left_slots = [slots[j] for j in self.left]
         self._right_slots = [slots[j] for j in self.right]
         self._contact_slots = [slots[j] for j in self.contacts]
+        self._look = max(int(DRIFT_LOOK_S * db.fps), 1)
         rotations, roots = db.pool_rotations, db.pool_root
         self.pool_facing = np.empty(len(rotations), dtype=np.float32)
         for lo in range(0, len(rotations), chunk):
@@ -167,6 +172,36 @@ class FacingSteer:
         chain = self._chain.positions(np.asarray(shown_rot)[None], np.asarray(shown_root, dtype=np.float64)[None])[0]
         planted = list(self.foot_lock.planted) if self.foot_lock is not None else []
         return self.steer(align, start, frames, chain[self._contact_slots], planted)
+
+    def drift(self, playing, t: float, dt: float, shown: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Between joins: turn ``playing``'s alignment slowly towards the viewer, in place.
+
+        At most ``DRIFT_SPEED``, only while the next ``DRIFT_LOOK_S`` of the segment are further
+        than ``DEAD_BAND`` from the viewer on average, pivoting about the one planted foot (about
+        the root when none is); never while both feet are planted, which would drag them.
+        ``playing`` is the engine's playing segment (``start``, ``frames``, ``warp``, ``align``);
+        ``shown`` the engine's last pose, whose feet give the pivot.
+        """
+        if not self.enabled or not 0.0 < dt < 0.25 or playing.joining is not None:
+            return
+        planted = list(self.foot_lock.planted) if self.foot_lock is not None else []
+        if sum(planted) >= 2:
+            return
+        first = playing.start + min(int(playing.warp(t)), playing.frames - 1)
+        last = min(first + self._look, playing.start + playing.frames)
+        headings = self.pool_facing[first:last:_STRIDE].astype(np.float64) + _yaw(playing.align.turn) - self.viewer_yaw
+        off = np.abs(wrap(headings))
+        if not len(off) or float(off.mean()) <= DEAD_BAND:
+            return
+        # The slope of the mean |heading + turn| at no turn: turn against it.
+        slope = float(np.sign(wrap(headings)).mean())
+        if abs(slope) < 0.2:
+            return
+        pivot = playing.align.target
+        if any(planted) and shown is not None:
+            chain = self._chain.positions(np.asarray(shown[0])[None], np.asarray(shown[1], dtype=np.float64)[None])[0]
+            pivot = chain[self._contact_slots[planted.index(True)]]
+        playing.align = turned(playing.align, -math.copysign(DRIFT_SPEED * dt, slope), pivot)
 
     def mean_facing(self, start: int, frames: int) -> float:
         """Circular mean heading of pool frames ``[start, start + frames)``."""
@@ -243,24 +278,3 @@ def turned(align: RootAlignment, angle: float, pivot: np.ndarray) -> RootAlignme
 def _yaw(q: np.ndarray) -> float:
     w, x, y, z = (float(v) for v in q)
     return math.atan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))
-
-
-class CameraFollow:
-    """The display camera's azimuth turning gently after the dancer's facing.
-
-    A first-order lag of ``CAMERA_TURN_S`` seconds, never faster than ``CAMERA_MAX_SPEED``: the
-    dancer's lasting heading is followed, its sways and spins are not.
-    """
-
-    def __init__(self, azimuth: float = 0.0):
-        self.azimuth = float(azimuth)
-
-    def update(self, facing: float | None, dt: float) -> float:
-        """Move towards ``facing`` (radians) over ``dt`` seconds; returns the azimuth."""
-        if facing is None or not math.isfinite(facing) or dt <= 0.0:
-            return self.azimuth
-        error = float(wrap(facing - self.azimuth))
-        step = error * (1.0 - math.exp(-dt / CAMERA_TURN_S))
-        bound = CAMERA_MAX_SPEED * dt
-        self.azimuth = float(wrap(self.azimuth + max(-bound, min(bound, step))))
-        return self.azimuth

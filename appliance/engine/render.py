@@ -76,6 +76,8 @@ def run_render(args: argparse.Namespace) -> int:
 
     if not args.fps > 0 or args.fps > 1000:
         raise ConfigError(f"--fps: expected a number in (0, 1000], got {args.fps}")
+    for option, value in (("--out", args.out), ("--video", args.video), ("--log", args.log)):
+        check_output_folder(option, value)
     settings = EngineSettings.from_mapping(parse_overrides(args.set), where="--set")
     db = SongDatabase.load(args.db)
     samples = load_sensor(args.sensor, args.sensor_offset)
@@ -88,7 +90,7 @@ def run_render(args: argparse.Namespace) -> int:
     count = int(np.floor(seconds * args.fps)) + 1
     warn_short_take(samples, args.start, seconds)
     video = open_video(args, db) if args.video else None
-    bar = _progress_bar(count, args.video, args.json or args.no_progress)
+    bar = _progress_bar(count, args.fps, args.video, args.json or args.no_progress)
     try:
         result = render_frames(engine, samples, args.start, args.fps, count, video=video, progress=bar)
     finally:
@@ -98,9 +100,11 @@ def run_render(args: argparse.Namespace) -> int:
     from ..motion import save_bvh
 
     save_bvh(motion, args.out)
+    identity = render_identity(db, args)
+    write_identity(args.out, identity)
     if args.log:
-        if result["decisions"]:  # eval re-measures the user with the same settings
-            result["decisions"][0] = dict(result["decisions"][0], settings=settings.as_dict())
+        if result["decisions"]:  # eval re-measures the user with the same settings, on the same database
+            result["decisions"][0] = dict(result["decisions"][0], settings=settings.as_dict(), rendered=identity)
         write_log(args.log, result["decisions"])
     summary = {
         "ok": True, "out": args.out, "log": args.log, "video": args.video, "frames": count,
@@ -120,6 +124,17 @@ def run_render(args: argparse.Namespace) -> int:
         print(f"{args.out}: {count} frames ({seconds:.1f} s at {args.fps:g} fps), "
               f"{summary['decisions']} decisions, {summary['realtime_factor']}x real time")
     return 0
+
+
+def check_output_folder(option: str, value: str | None) -> None:
+    """Refuse, before the render, an output file whose folder does not exist."""
+    if not value:
+        return
+    folder = Path(value).parent
+    if Path(value).is_dir():
+        raise ConfigError(f"{option} {value}: is a folder; give a file name")
+    if not folder.is_dir():
+        raise ConfigError(f"{option} {value}: the folder {folder} does not exist; create it first (mkdir -p {folder})")
 
 
 def load_sensor(source: str, offset: float = 0.0) -> np.ndarray | None:
@@ -159,16 +174,44 @@ def warn_short_take(samples: np.ndarray | None, start: float, seconds: float) ->
               f"or start it later with --sensor-offset", file=sys.stderr)
 
 
-def _progress_bar(count: int, video: str | None, quiet: bool):
-    """A tqdm bar over the frames on stderr, when tqdm is installed and stderr is a terminal."""
+class _Progress:
+    """One line on stderr, rewritten in place: share done, frames, x real time and time left.
+
+    (tqdm is the workstation's; the box's own commands draw this line themselves.)
+    """
+
+    def __init__(self, total: int, fps: float, label: str, stream=None):
+        self.total, self.fps, self.label = total, fps, label
+        self.stream = stream or sys.stderr
+        self.done = 0
+        self.began = self.shown = time.perf_counter()
+
+    def update(self, count: int) -> None:
+        self.done = min(self.done + count, self.total)
+        now = time.perf_counter()
+        if now - self.shown < 0.5 and self.done < self.total:
+            return
+        self.shown = now
+        wall = max(now - self.began, 1e-9)
+        speed = self.done / self.fps / wall
+        left = (self.total - self.done) / max(self.done / wall, 1e-9)
+        width = 30
+        filled = int(width * self.done / max(self.total, 1))
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                          f"{100 * self.done / max(self.total, 1):3.0f}%  {self.done}/{self.total} frames  "
+                          f"{speed:.1f}x real time  {left:4.0f} s left ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.write("\r" + " " * 100 + "\r")
+        self.stream.flush()
+
+
+def _progress_bar(count: int, fps: float, video: str | None, quiet: bool) -> _Progress | None:
+    """A progress line over the frames on stderr, when stderr is a terminal."""
     if quiet or not sys.stderr.isatty():
         return None
-    try:
-        from tqdm import tqdm
-    except ImportError:  # a box without the workstation's extras: render silently
-        return None
-    return tqdm(total=count, desc="video" if video else "dance", unit="frame", file=sys.stderr, leave=False,
-                mininterval=0.5)
+    return _Progress(count, fps, "dancebox render: video" if video else "dancebox render")
 
 
 def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, count: int,
@@ -176,7 +219,7 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
     """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings.
 
     ``video`` (a :class:`_VideoOut`) is handed each frame and draws those its own frame rate
-    needs; ``progress`` (a tqdm-like object) is advanced every frame.
+    needs; ``progress`` (an object with ``update(frames)``) is advanced as frames are done.
     """
     joints = len(engine.db.parents)
     rotations = np.empty((count, joints, 4))
@@ -213,6 +256,25 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
             "decision_ms": np.array(decision_ms), "wall": time.perf_counter() - began}
 
 
+def render_identity(db, args: argparse.Namespace) -> dict:
+    """What a render was made from: the database file and song (checksums), and where it started."""
+    song = db.header.get("song", {})
+    return {"db": os.path.abspath(args.db), "db_sha256": db.sha256, "song": song.get("name"),
+            "song_sha256": song.get("sha256"), "start": args.start, "fps": args.fps}
+
+
+def identity_path(dance: str | os.PathLike) -> Path:
+    """The file beside a rendered BVH that records its identity: ``dance.bvh`` -> ``dance.render.json``."""
+    return Path(dance).with_suffix(".render.json")
+
+
+def write_identity(dance: str | os.PathLike, identity: dict) -> None:
+    # Beside the BVH (a BVH has no place for it): eval reads it to refuse scoring against another database.
+    with open(identity_path(dance), "w", encoding="utf-8") as handle:
+        json.dump(identity, handle)
+        handle.write("\n")
+
+
 def write_log(path: str | os.PathLike, decisions: list[dict]) -> None:
     with open(path, "w", encoding="utf-8") as handle:
         for record in decisions:
@@ -234,6 +296,10 @@ class _VideoOut:
         self.song = db.header.get("song", {}).get("name", "")
         self.period = 1.0 / fps
         self.next_t = start
+        from .facing import side_joints
+
+        # The dancer's facing goes with each frame: the camera turns gently after it.
+        self.sides = side_joints(db.skeleton())
         self.frames = 0
         self._pixels = None
 
@@ -251,10 +317,17 @@ class _VideoOut:
         self.display.draw(Scene(positions=frame.positions, parents=self.parents, figure_height=self.height,
                                 status=status, user_intensity=frame.user_intensity,
                                 motion_intensity=frame.motion_intensity, joint_names=self.names,
-                                time=frame.t))
+                                time=frame.t, facing=self._facing(frame.positions)))
         self._pixels = self.display.snapshot_rgba(self._pixels)
         self.writer.write(self._pixels)
         self.frames += 1
+
+    def _facing(self, positions: np.ndarray) -> float | None:
+        if self.sides is None:
+            return None
+        from .facing import facing_yaw
+
+        return float(facing_yaw(positions, *self.sides))
 
     def close(self) -> None:
         self.writer.close()
