@@ -165,11 +165,12 @@ def _decode_audioread(path: str, sf_error: Exception) -> tuple[np.ndarray, int, 
         with warnings.catch_warnings():
             # librosa warns that it fell back to audioread; we already know, and say so on failure.
             warnings.simplefilter("ignore")
-            frames, rate = librosa.load(path, sr=None, mono=False)
+            with _quiet_stderr():  # librosa tries libsndfile again first, with the same notes
+                frames, rate = librosa.load(path, sr=None, mono=False)
     except Exception as ar_error:
         name = os.path.basename(path)
-        fallback = ("no decoder installed (install Debian's ffmpeg)" if type(ar_error).__name__ == "NoBackendError"
-                    else _short(ar_error, name))
+        fallback = ("no decoder recognises it (audioread tried ffmpeg and its other backends)"
+                    if type(ar_error).__name__ == "NoBackendError" else _short(ar_error, name))
         raise AnalysisError(
             f"{path}: cannot decode as audio (libsndfile: {_short(sf_error, name)}; "
             f"ffmpeg: {fallback}); expected a {SUPPORTED_FORMATS} file"
