@@ -325,7 +325,7 @@ def _jsonable(value: Any) -> Any:
 
 def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | os.PathLike,
                    settings: BuildSettings = BuildSettings(), *, skeleton: str | None = None, jobs: int = 1,
-                   use_cache: bool = True, report_dir: str | os.PathLike | None = None,
+                   use_cache: bool = True, report_dir: str | os.PathLike | None = None, report_clip: str | None = None,
                    progress: bool = False) -> BuildResult:
     """The whole offline method for one song (see the module docstring).
 
@@ -347,6 +347,10 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
     library = load_library(library_dirs, settings.motion, jobs=jobs, use_cache=use_cache,
                            progress=_file_bar("motion library", progress))
     family, clips = select_family(library, skeleton)  # before the song: a mixed library fails fast
+    if report_dir is not None and report_clip:
+        from .report import pick_clip
+
+        pick_clip(clips, report_clip)  # a misspelt clip fails before the music analysis, not after
     timings["library"] = time.perf_counter() - started
 
     clock = time.perf_counter()
@@ -359,7 +363,7 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
         clock = time.perf_counter()
         from .report import write_report
 
-        result.summary["report"] = write_report(report_dir, music, result)
+        result.summary["report"] = write_report(report_dir, music, result, clip_name=report_clip)
         result.timings["report"] = time.perf_counter() - clock
     result.timings["total"] = time.perf_counter() - started
     result.summary["timings"] = {k: round(v, 3) for k, v in result.timings.items()}
@@ -423,6 +427,8 @@ def register(subparsers: Any) -> None:
     db.add_argument("--out", required=True, metavar="SONG.dbx", help="database file to write")
     db.add_argument("--skeleton", metavar="FAMILY", help="skeleton family to use when the library mixes several")
     db.add_argument("--report", metavar="DIR", help="write PNG plots of the analysis into DIR")
+    db.add_argument("--report-clip", metavar="NAME", help="the clip weight_effort.png shows (default: the one "
+                                                          "the song uses most)")
     db.add_argument("--threshold", type=float, default=CandidateSettings.threshold,
                     help="minimum rhythm correlation of a candidate (default %(default)s)")
     db.add_argument("--max-candidates", type=int, default=CandidateSettings.max_per_segment,
@@ -476,7 +482,7 @@ def _cmd_library(args: Any) -> int:
     else:
         for f in files:
             span = "-" if f["intensity_min"] is None else f"{f['intensity_min']:.2f}..{f['intensity_max']:.2f}"
-            print(f"{f['path']}: {f['frames']} frames at {f['fps']:g} fps ({f['duration']:.1f} s), "
+            print(f"{f['path']}: {f['frames']} frames at {f['fps']:.4g} fps ({f['duration']:.1f} s), "
                   f"{f['joints']} joints, {f['skeleton']}, intensity {span} rad/s")
         for e in errors:
             print(f"{e['path']}: error: {e['error']}")
@@ -530,7 +536,8 @@ def _cmd_db(args: Any) -> int:
     if settings.max_segment_seconds < 2.0:
         raise AnalysisError(f"--max-segment-seconds must be at least 2, got {settings.max_segment_seconds}")
     result = build_database(args.music, args.library, args.out, settings, skeleton=args.skeleton, jobs=args.jobs,
-                            use_cache=not args.no_cache, report_dir=args.report, progress=_progress_enabled())
+                            use_cache=not args.no_cache, report_dir=args.report, report_clip=args.report_clip,
+                            progress=_progress_enabled())
     s = result.summary
     if args.json:
         print(json.dumps(s))
