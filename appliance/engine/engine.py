@@ -231,7 +231,7 @@ class DanceEngine:
             playing.blend = None
         return PoseFrame(
             t=t, rotations=rotations, root=root, positions=self.kinematics.positions(rotations, root),
-            user_intensity=self.user.meter(t), motion_intensity=playing.intensity,
+            user_intensity=self.user.meter(t), motion_intensity=min(max(playing.intensity, 0.0), 1.0),
             segment=playing.segment, candidate=playing.candidate,
             clip=self._clip_name(playing.candidate), d=self._d)
 

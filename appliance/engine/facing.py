@@ -42,6 +42,7 @@ DEAD_BAND = math.radians(15.0)   # heading error left alone
 MAX_TURN = math.radians(90.0)    # largest extra turn at one transition
 DRIFT_SPEED = math.radians(45.0)  # radians per second, the slow turn between joins
 DRIFT_LOOK_S = 1.5               # seconds of the segment ahead the slow turn looks at
+PIVOT_S = 0.2                    # seconds a planted foot's position is reused as the pivot
 _STRIDE = 4                      # every 4th pool frame is enough to judge a segment's headings
 
 
@@ -137,6 +138,7 @@ class FacingSteer:
         self.enabled = sides is not None
         self.turns: list[float] = []   # extra yaw of each transition, radians (for tests and benches)
         self.foot_lock = None
+        self._pivot: tuple[int, float, np.ndarray] | None = None   # (foot, time, position) of the last pivot
         if not self.enabled:
             return
         self.left, self.right = sides
@@ -199,8 +201,13 @@ class FacingSteer:
             return
         pivot = playing.align.target
         if any(planted) and shown is not None:
-            chain = self._chain.positions(np.asarray(shown[0])[None], np.asarray(shown[1], dtype=np.float64)[None])[0]
-            pivot = chain[self._contact_slots[planted.index(True)]]
+            foot = planted.index(True)
+            # A planted foot stays put: its position is worked out again every PIVOT_S only.
+            if self._pivot is None or self._pivot[0] != foot or not 0.0 <= t - self._pivot[1] < PIVOT_S:
+                chain = self._chain.positions(np.asarray(shown[0])[None],
+                                              np.asarray(shown[1], dtype=np.float64)[None])[0]
+                self._pivot = (foot, t, chain[self._contact_slots[foot]])
+            pivot = self._pivot[2]
         playing.align = turned(playing.align, -math.copysign(DRIFT_SPEED * dt, slope), pivot)
 
     def mean_facing(self, start: int, frames: int) -> float:
