@@ -154,7 +154,9 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     for entry, clip in zip(clip_table, clips):  # which skeleton each clip was captured on
         entry["family"], entry["retargeted"] = clip.family, clip.family != family
     header = {
-        "song": {"name": Path(music.path).name, "sha256": music.sha256, "duration": float(music.duration),
+        # path: where the song was read, so that a render on this workstation finds its audio.
+        "song": {"name": Path(music.path).name, "path": str(Path(music.path).resolve()),
+                 "sha256": music.sha256, "duration": float(music.duration),
                  "tempo": float(music.tempo), "meter": int(music.meter),
                  "beats_source": getattr(music, "beats_source", "tracked")},
         "skeleton": {"family": family, "joint_names": list(reference.joint_names),
@@ -344,7 +346,7 @@ def _jsonable(value: Any) -> Any:
 
 def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | os.PathLike,
                    settings: BuildSettings = BuildSettings(), *, skeleton: str | None = None, jobs: int = 1,
-                   use_cache: bool = True, report_dir: str | os.PathLike | None = None,
+                   use_cache: bool = True, report_dir: str | os.PathLike | None = None, report_clip: str | None = None,
                    progress: bool = False, given_beats: Any = None) -> BuildResult:
     """The whole offline method for one song (see the module docstring).
 
@@ -376,6 +378,10 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
                               progress=_file_bar("retargeting", progress))
     family, clips = mixed.family, mixed.clips
     timings["retarget"] = time.perf_counter() - clock
+    if report_dir is not None and report_clip:
+        from .report import pick_clip
+
+        pick_clip(clips, report_clip)  # a misspelt clip fails before the music analysis, not after
 
     clock = time.perf_counter()
     music = analyse_music(song, progress=_stage_bar("music analysis", progress), given_beats=given_beats)
@@ -388,7 +394,7 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
         clock = time.perf_counter()
         from .report import write_report
 
-        result.summary["report"] = write_report(report_dir, music, result)
+        result.summary["report"] = write_report(report_dir, music, result, clip_name=report_clip)
         if mixed.examples:
             from .retarget import plot_side_by_side
 
@@ -460,6 +466,8 @@ def register(subparsers: Any) -> None:
                     help="the skeleton the database plays, every other family retargeted onto it: a family name "
                          "or a prefix, any letter case (default: the family with the most motion)")
     db.add_argument("--report", metavar="DIR", help="write PNG plots of the analysis into DIR")
+    db.add_argument("--report-clip", metavar="NAME", help="the clip weight_effort.png shows (default: the one "
+                                                          "the song uses most)")
     db.add_argument("--threshold", type=float, default=CandidateSettings.threshold,
                     help="minimum rhythm correlation of a candidate (default %(default)s)")
     db.add_argument("--max-candidates", type=int, default=CandidateSettings.max_per_segment,
@@ -471,6 +479,7 @@ def register(subparsers: Any) -> None:
     _add_motion_options(db)
     _add_beat_options(db)
     db.add_argument("--json", action="store_true", help="print one JSON summary")
+    db.epilog = FALLBACKS_HELP
     db.set_defaults(handler=_cmd_db)
 
 
@@ -478,7 +487,9 @@ def _add_motion_options(parser: Any) -> None:
     parser.add_argument("--fps", type=float, default=MotionSettings.fps,
                         help="analysis and database frame rate (default %(default)s)")
     parser.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes for the library")
-    parser.add_argument("--no-cache", action="store_true", help="do not read or write the analysis cache")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="do not read or write the per-file analysis cache (in $DANCEBOX_CACHE, else "
+                             "$XDG_CACHE_HOME/dancebox, else ~/.cache/dancebox; delete that folder to clear it)")
 
 
 def _add_beat_options(parser: Any) -> None:
@@ -535,7 +546,7 @@ def _cmd_library(args: Any) -> int:
     else:
         for f in files:
             span = "-" if f["intensity_min"] is None else f"{f['intensity_min']:.2f}..{f['intensity_max']:.2f}"
-            print(f"{f['path']}: {f['frames']} frames at {f['fps']:g} fps ({f['duration']:.1f} s), "
+            print(f"{f['path']}: {f['frames']} frames at {f['fps']:.4g} fps ({f['duration']:.1f} s), "
                   f"{f['joints']} joints, {f['skeleton']}, intensity {span} rad/s")
         for e in errors:
             print(f"error: {e['error']}" + ("" if e["where"] in e["error"] else f" (at {e['where']})"))
@@ -577,7 +588,28 @@ def _excitement_word(energy: float) -> str:
     return ""
 
 
+FALLBACKS_HELP = ("Fallbacks: a candidate whose end joins no candidate of the next segment under "
+                  "--transition-threshold keeps its nearest one anyway, so the dance can always go on; "
+                  "those joins are the fallbacks. The engine avoids them while better ones exist; many of "
+                  "them mean a small or uniform library, and a higher --transition-threshold (or more "
+                  "clips) gives the engine smoother choices.")
+
+
+def check_output_path(out: str | os.PathLike, option: str = "--out") -> None:
+    """Refuse, before any work, an output whose folder is missing or not writable, or that is a folder."""
+    path = Path(out)
+    folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise AnalysisError(f"{option} {out}: is a folder; give a file name, e.g. {path / 'song.dbx'}")
+    if not folder.is_dir():
+        raise AnalysisError(f"{option} {out}: the folder {folder} does not exist; create it first "
+                            f"(mkdir -p {folder})")
+    if not os.access(folder, os.W_OK):
+        raise AnalysisError(f"{option} {out}: cannot write into {folder} (permission denied)")
+
+
 def _cmd_db(args: Any) -> int:
+    check_output_path(args.out)
     settings = BuildSettings(
         motion=MotionSettings(fps=args.fps),
         candidates=replace(CandidateSettings(), threshold=args.threshold, max_per_segment=args.max_candidates),
@@ -587,8 +619,8 @@ def _cmd_db(args: Any) -> int:
         raise AnalysisError(f"--max-segment-seconds must be at least 2, got {settings.max_segment_seconds}")
     given = _given_beats(args)  # a bad beat file fails before the library is read
     result = build_database(args.music, args.library, args.out, settings, skeleton=args.skeleton, jobs=args.jobs,
-                            use_cache=not args.no_cache, report_dir=args.report, progress=_progress_enabled(),
-                            given_beats=given)
+                            use_cache=not args.no_cache, report_dir=args.report, report_clip=args.report_clip,
+                            progress=_progress_enabled(), given_beats=given)
     s = result.summary
     if args.json:
         print(json.dumps(s))
@@ -600,6 +632,11 @@ def _cmd_db(args: Any) -> int:
         for name, mix in s["skeleton_mix"].items():
             how = f"retargeted onto {s['skeleton']}" if mix["retargeted"] else "the database's skeleton"
             print(f"  {name}: {mix['clips']} clips, {mix['seconds'] / 60:.1f} min, {mix['candidates']} candidates, {how}")
+        if s["transition_fallbacks"]:
+            share = s["transition_fallbacks"] / max(s["transitions"], 1)
+            print(f"  {s['transition_fallbacks']} fallbacks ({100 * share:.1f}% of the transitions): candidates "
+                  f"with no join under --transition-threshold {args.transition_threshold:g} keep their nearest "
+                  f"one, so the dance can always go on (see dancebox-build db --help)")
         for error in result.summary["library_errors"]:
             print(f"warning: skipped {error['path']}: {error['error']}", file=sys.stderr)
     return 0

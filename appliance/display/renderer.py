@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import DisplayError
 from . import figure, font
+from .camera import CameraFollow
 from ._gl import gles2
 from .floor import GRID_LINE_WIDTH, FloorMesh
 from .overlay import FLOATS_PER_VERTEX, build_overlay
@@ -176,6 +177,7 @@ class Renderer:
     def __init__(self, width: int, height: int, camera_azimuth: float = 0.0):
         self.width, self.height = int(width), int(height)
         self.azimuth = math.radians(camera_azimuth)
+        self._camera_turn = CameraFollow(self.azimuth)  # used when scenes carry the dancer's facing
         self._mesh = figure.capsule_mesh()
         attributes = ["a_position", "a_normal", "a_color"]
         self._body_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT, attributes)
@@ -225,7 +227,10 @@ class Renderer:
         if has_figure:
             self._layout_for(scene)
         if has_figure and advance:
-            self._follow(scene, self._frame_interval(scene.time))
+            dt = self._frame_interval(scene.time)
+            self._follow(scene, dt)
+            if scene.facing is not None:
+                self.azimuth = self._camera_turn.update(float(scene.facing), dt)
         elif self._target is None:
             self._target, self._floor_y, self._framing = np.zeros(3, np.float32), 0.0, height
         eye, view_proj = self._camera(self._framing or height)
@@ -250,6 +255,19 @@ class Renderer:
         _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
                          pixels.ctypes.data_as(ctypes.c_void_p))
         return pixels[::-1, :, :3]
+
+    def read_rgba(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Read the bound framebuffer as GL holds it: np.ndarray [shape=(H, W, 4), dtype=uint8], bottom row first.
+
+        The video path hands these bytes to ffmpeg as they are (it flips and drops alpha while it
+        converts to YUV anyway): picking RGB out of RGBA in numpy costs more than drawing the floor.
+        """
+        if out is None:
+            out = np.empty((self.height, self.width, 4), dtype=np.uint8)
+        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
+                         out.ctypes.data_as(ctypes.c_void_p))
+        return out
 
     def release(self) -> None:
         """Free GL objects (the context must still be current)."""

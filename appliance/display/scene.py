@@ -42,6 +42,9 @@ class Scene:
         Optional floor height; by default the renderer tracks the lowest joint.
     dark : bool
         The screen is off (outside the opening hours): a black frame, nothing drawn.
+    facing : float or None
+        Optional heading of the dancer's front, radians about Y (0 = +Z, towards the camera's
+        start); when given, the camera turns gently after it (:mod:`.camera`).
     """
 
     positions: np.ndarray
@@ -55,6 +58,7 @@ class Scene:
     time: float | None = None
     floor_y: float | None = None
     dark: bool = False
+    facing: float | None = None
 
     def checked(self) -> "Scene":
         """Return the scene with arrays in the dtypes the renderer uses; raise on bad shapes.
@@ -89,5 +93,5 @@ class Scene:
             return self
         return Scene(
             positions, parents, height, self.status, self.user_intensity, self.motion_intensity,
-            self.halted, self.joint_names, self.time, self.floor_y, self.dark,
+            self.halted, self.joint_names, self.time, self.floor_y, self.dark, self.facing,
         )

@@ -34,8 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="BVH file to write")
     p.add_argument("--log", help="write one JSON line per engine decision to this file")
     p.add_argument("--video", help="also render an MP4 (offscreen GL + ffmpeg)")
-    p.add_argument("--audio", help="song audio muxed into --video (default: the song path in the database, if any)")
-    p.add_argument("--fps", type=float, default=60.0, help="frames per second of the output (default 60)")
+    p.add_argument("--audio", help="song audio muxed into --video (default: the song the database was built "
+                                   "from, found where it was built or beside the database)")
+    p.add_argument("--fps", type=float, default=60.0, help="frames per second of the BVH (default 60)")
+    p.add_argument("--video-fps", type=float, default=30.0,
+                   help="frames per second of the video, at most --fps (default 30: twice as fast to render as 60)")
     p.add_argument("--seconds", type=float, help="render this long (default: the whole song)")
     p.add_argument("--start", type=float, default=0.0, help="song second to start at")
     p.add_argument("--sensor-offset", type=float, default=0.0,
@@ -43,7 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="tie-breaking seed (default 0)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override an engine setting, e.g. --set switch_at=segment (repeatable)")
-    p.add_argument("--size", default="960x540", help="video frame size WxH (default 960x540)")
+    p.add_argument("--size", default="640x360",
+                   help="video frame size WxH (default 640x360; 960x540 or 1280x720 take 2-3x longer)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(handler=run_render)
 
@@ -71,6 +76,8 @@ def run_render(args: argparse.Namespace) -> int:
 
     if not args.fps > 0 or args.fps > 1000:
         raise ConfigError(f"--fps: expected a number in (0, 1000], got {args.fps}")
+    for option, value in (("--out", args.out), ("--video", args.video), ("--log", args.log)):
+        check_output_folder(option, value)
     settings = EngineSettings.from_mapping(parse_overrides(args.set), where="--set")
     db = SongDatabase.load(args.db)
     samples = load_sensor(args.sensor, args.sensor_offset)
@@ -81,15 +88,23 @@ def run_render(args: argparse.Namespace) -> int:
     if not seconds > 0:
         raise ConfigError(f"--seconds/--start: nothing to render ({seconds:.3f} s from {args.start} s)")
     count = int(np.floor(seconds * args.fps)) + 1
+    warn_short_take(samples, args.start, seconds)
     video = open_video(args, db) if args.video else None
-    result = render_frames(engine, samples, args.start, args.fps, count, video=video)
+    bar = _progress_bar(count, args.fps, args.video, args.json or args.no_progress)
+    try:
+        result = render_frames(engine, samples, args.start, args.fps, count, video=video, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
     motion = replace(db.skeleton(result["rotations"], result["root"]), frame_time=1.0 / args.fps)
     from ..motion import save_bvh
 
     save_bvh(motion, args.out)
+    identity = render_identity(db, args)
+    write_identity(args.out, identity)
     if args.log:
-        if result["decisions"]:  # eval re-measures the user with the same settings
-            result["decisions"][0] = dict(result["decisions"][0], settings=settings.as_dict())
+        if result["decisions"]:  # eval re-measures the user with the same settings, on the same database
+            result["decisions"][0] = dict(result["decisions"][0], settings=settings.as_dict(), rendered=identity)
         write_log(args.log, result["decisions"])
     summary = {
         "ok": True, "out": args.out, "log": args.log, "video": args.video, "frames": count,
@@ -97,6 +112,7 @@ def run_render(args: argparse.Namespace) -> int:
         "sensor": args.sensor, "samples": 0 if samples is None else len(samples),
         "wall_seconds": round(result["wall"], 3),
         "realtime_factor": round(seconds / max(result["wall"], 1e-9), 1),
+        "video_frames": video.frames if video is not None else 0,
         "frame_ms_p50": round(float(np.percentile(result["frame_ms"], 50)), 4),
         "frame_ms_p99": round(float(np.percentile(result["frame_ms"], 99)), 4),
         "decision_ms_p99": round(float(np.percentile(result["decision_ms"], 99)), 4)
@@ -108,6 +124,17 @@ def run_render(args: argparse.Namespace) -> int:
         print(f"{args.out}: {count} frames ({seconds:.1f} s at {args.fps:g} fps), "
               f"{summary['decisions']} decisions, {summary['realtime_factor']}x real time")
     return 0
+
+
+def check_output_folder(option: str, value: str | None) -> None:
+    """Refuse, before the render, an output file whose folder does not exist."""
+    if not value:
+        return
+    folder = Path(value).parent
+    if Path(value).is_dir():
+        raise ConfigError(f"{option} {value}: is a folder; give a file name")
+    if not folder.is_dir():
+        raise ConfigError(f"{option} {value}: the folder {folder} does not exist; create it first (mkdir -p {folder})")
 
 
 def load_sensor(source: str, offset: float = 0.0) -> np.ndarray | None:
@@ -132,9 +159,68 @@ def song_duration(db) -> float:
     return float(duration) if duration else end
 
 
+def warn_short_take(samples: np.ndarray | None, start: float, seconds: float) -> None:
+    """Say so when the take ends before the render does: the rest dances at the neutral intensity."""
+    if samples is None:
+        return
+    end = start + seconds
+    last = float(samples[-1, 0])
+    if last < end - 1.0:
+        from .settings import EngineSettings
+
+        print(f"dancebox render: the take ends at {last:.1f} s of the song, the render at {end:.1f} s; "
+              f"after that the dance follows no visitor (the neutral intensity "
+              f"{EngineSettings().neutral_intensity:g}, as when the remote is put down); record a longer take, "
+              f"or start it later with --sensor-offset", file=sys.stderr)
+
+
+class _Progress:
+    """One line on stderr, rewritten in place: share done, frames, x real time and time left.
+
+    (tqdm is the workstation's; the box's own commands draw this line themselves.)
+    """
+
+    def __init__(self, total: int, fps: float, label: str, stream=None):
+        self.total, self.fps, self.label = total, fps, label
+        self.stream = stream or sys.stderr
+        self.done = 0
+        self.began = self.shown = time.perf_counter()
+
+    def update(self, count: int) -> None:
+        self.done = min(self.done + count, self.total)
+        now = time.perf_counter()
+        if now - self.shown < 0.5 and self.done < self.total:
+            return
+        self.shown = now
+        wall = max(now - self.began, 1e-9)
+        speed = self.done / self.fps / wall
+        left = (self.total - self.done) / max(self.done / wall, 1e-9)
+        width = 30
+        filled = int(width * self.done / max(self.total, 1))
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                          f"{100 * self.done / max(self.total, 1):3.0f}%  {self.done}/{self.total} frames  "
+                          f"{speed:.1f}x real time  {left:4.0f} s left ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.write("\r" + " " * 100 + "\r")
+        self.stream.flush()
+
+
+def _progress_bar(count: int, fps: float, video: str | None, quiet: bool) -> _Progress | None:
+    """A progress line over the frames on stderr, when stderr is a terminal."""
+    if quiet or not sys.stderr.isatty():
+        return None
+    return _Progress(count, fps, "dancebox render: video" if video else "dancebox render")
+
+
 def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, count: int,
-                  video=None) -> dict:
-    """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings."""
+                  video=None, progress=None) -> dict:
+    """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings.
+
+    ``video`` (a :class:`_VideoOut`) is handed each frame and draws those its own frame rate
+    needs; ``progress`` (an object with ``update(frames)``) is advanced as frames are done.
+    """
     joints = len(engine.db.parents)
     rotations = np.empty((count, joints, 4))
     roots = np.empty((count, 3))
@@ -160,12 +246,33 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
         rotations[k] = frame.rotations
         roots[k] = frame.root
         if video is not None:
-            video.draw(frame)
+            video.offer(frame)
+        if progress is not None and k % 30 == 29:
+            progress.update(30)
     if video is not None:
         video.close()
     engine.on_decision = None
     return {"rotations": rotations, "root": roots, "decisions": decisions, "frame_ms": frame_ms,
             "decision_ms": np.array(decision_ms), "wall": time.perf_counter() - began}
+
+
+def render_identity(db, args: argparse.Namespace) -> dict:
+    """What a render was made from: the database file and song (checksums), and where it started."""
+    song = db.header.get("song", {})
+    return {"db": os.path.abspath(args.db), "db_sha256": db.sha256, "song": song.get("name"),
+            "song_sha256": song.get("sha256"), "start": args.start, "fps": args.fps}
+
+
+def identity_path(dance: str | os.PathLike) -> Path:
+    """The file beside a rendered BVH that records its identity: ``dance.bvh`` -> ``dance.render.json``."""
+    return Path(dance).with_suffix(".render.json")
+
+
+def write_identity(dance: str | os.PathLike, identity: dict) -> None:
+    # Beside the BVH (a BVH has no place for it): eval reads it to refuse scoring against another database.
+    with open(identity_path(dance), "w", encoding="utf-8") as handle:
+        json.dump(identity, handle)
+        handle.write("\n")
 
 
 def write_log(path: str | os.PathLike, decisions: list[dict]) -> None:
@@ -175,14 +282,33 @@ def write_log(path: str | os.PathLike, decisions: list[dict]) -> None:
 
 
 class _VideoOut:
-    """Offscreen display + ffmpeg writer, fed one PoseFrame at a time."""
+    """Offscreen display + ffmpeg writer, offered every PoseFrame and drawing those the video's rate needs.
 
-    def __init__(self, display, writer, db, figure_height: float):
+    Frames are read back as GL holds them (RGBA, bottom row first) into one reused buffer and
+    piped as they are; ffmpeg flips them and drops alpha in its YUV conversion.
+    """
+
+    def __init__(self, display, writer, db, figure_height: float, fps: float, start: float):
         self.display, self.writer, self.db = display, writer, db
         self.parents = np.asarray(db.parents)
         self.names = db.joint_names
         self.height = figure_height
         self.song = db.header.get("song", {}).get("name", "")
+        self.period = 1.0 / fps
+        self.next_t = start
+        from .facing import side_joints
+
+        # The dancer's facing goes with each frame: the camera turns gently after it.
+        self.sides = side_joints(db.skeleton())
+        self.frames = 0
+        self._pixels = None
+
+    def offer(self, frame) -> None:
+        """Draw ``frame`` if the video's clock has reached it (half an engine frame early at most)."""
+        if frame.t + 1e-6 < self.next_t:
+            return
+        self.draw(frame)
+        self.next_t += self.period
 
     def draw(self, frame) -> None:
         from ..display import Scene
@@ -191,12 +317,48 @@ class _VideoOut:
         self.display.draw(Scene(positions=frame.positions, parents=self.parents, figure_height=self.height,
                                 status=status, user_intensity=frame.user_intensity,
                                 motion_intensity=frame.motion_intensity, joint_names=self.names,
-                                time=frame.t))
-        self.writer.write(self.display.snapshot())
+                                time=frame.t, facing=self._facing(frame.positions)))
+        self._pixels = self.display.snapshot_rgba(self._pixels)
+        self.writer.write(self._pixels)
+        self.frames += 1
+
+    def _facing(self, positions: np.ndarray) -> float | None:
+        if self.sides is None:
+            return None
+        from .facing import facing_yaw
+
+        return float(facing_yaw(positions, *self.sides))
 
     def close(self) -> None:
         self.writer.close()
         self.display.close()
+
+
+def song_audio(given: str | None, database: str, song: dict) -> str | None:
+    """The audio muxed into the video: ``--audio``, else the song the database was built from.
+
+    Looked for where the build read it (the header's ``song.path``), then beside the database
+    (where ``dancebox-deploy`` puts it). Not found: the video is silent, and the warning says
+    where it looked and how to give the file.
+    """
+    if given:
+        if not Path(given).is_file():
+            raise ConfigError(f"--audio {given}: no such file")
+        return given
+    from ..audio import find_song_file
+    from ..errors import AudioError
+
+    built_from = song.get("path")
+    if built_from and Path(built_from).is_file():
+        return str(built_from)
+    try:
+        return find_song_file(database, song)
+    except AudioError as exc:
+        where = f"{built_from}, where the database was built, nor " if built_from else ""
+        name = song.get("name") or "the song"
+        print(f"dancebox render: the video will be silent: {name} is neither at {where}beside the database "
+              f"({exc}); give the song with --audio PATH", file=sys.stderr)
+        return None
 
 
 def open_video(args: argparse.Namespace, db) -> _VideoOut:
@@ -209,21 +371,20 @@ def open_video(args: argparse.Namespace, db) -> _VideoOut:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise ConfigError(f"--size {args.size!r}: expected WIDTHxHEIGHT, e.g. 960x540") from None
-    audio = args.audio or db.header.get("song", {}).get("path")
-    if audio and not Path(audio).is_file():
-        if args.audio:
-            raise ConfigError(f"--audio {audio}: no such file")
-        print(f"dancebox render: song audio {audio} not found; the video will be silent", file=sys.stderr)
-        audio = None
+    audio = song_audio(args.audio, args.db, db.header.get("song", {}))
     figure_height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
     if not figure_height > 0:
         from ..motion import figure_height as measure
 
         figure_height = measure(db.skeleton())
+    video_fps = float(args.video_fps)
+    if not 0 < video_fps <= args.fps:
+        raise ConfigError(f"--video-fps: expected a number in (0, --fps = {args.fps:g}], got {video_fps:g}")
     display = open_display("offscreen", width, height)
     try:
-        writer = VideoWriter(args.video, width, height, args.fps, audio=audio, audio_offset=args.start)
+        writer = VideoWriter(args.video, width, height, video_fps, audio=audio, audio_offset=args.start,
+                             rgba_bottom_up=True, preset="superfast")
     except Exception:
         display.close()
         raise
-    return _VideoOut(display, writer, db, figure_height)
+    return _VideoOut(display, writer, db, figure_height, video_fps, args.start)
