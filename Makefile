@@ -17,7 +17,7 @@ DEBIAN_PACKAGES := libsystemd-dev pkg-config build-essential python3-dev python3
 	libsndfile1 systemd shellcheck
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup debian venv test demo bench clean
+.PHONY: setup debian venv test demo bench clean appliance-test
 setup: debian venv
 
 debian: .stamp-debian
@@ -47,6 +47,22 @@ demo: setup
 
 bench: setup
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+# The booted-box test (vmtest/): a Debian bookworm box in QEMU, installed and deployed to as a
+# technician would, its devices at the kernel, its faults. The image is cached in
+# ~/.cache/dancebox/vm-ARCH-HASH (rebuilt when vmtest/build_image.sh changes); out/appliance/
+# gets report.json and the screen dumps. ARCH=arm64 boots qemu-system-aarch64 -M virt.
+ARCH ?= amd64
+VM_PACKAGES := qemu-system-x86 qemu-system-arm qemu-utils debootstrap openssh-client
+appliance-test: setup
+	@missing=$$(for p in $(VM_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
+		| grep -q '^install ok installed' || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages: $$missing"; \
+		$(SUDO) apt-get update -q && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
+	fi
+	$(SUDO) env PATH="$$PATH" DANCEBOX_DATA="$(DANCEBOX_DATA)" $(abspath $(BIN))/python -m vmtest.run --arch $(ARCH)
 
 clean:
 	rm -rf $(VENV) .stamp-* out .cache

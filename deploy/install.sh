@@ -17,12 +17,15 @@ PREFIX=/opt/dancebox            # the unit's ExecStart points here
 CONFIG_DIR=/etc/dancebox
 STATE_DIR=/var/lib/dancebox
 
-# Runtime libraries the device extras load, and what builds systemd-python from source.
+# Runtime libraries the device extras load. No compiler: a box has none, and nothing here is
+# built from source (systemd's Python bindings are Debian's python3-systemd, seen by the venv
+# through --system-site-packages, as are numpy, pyserial and soundfile from Debian, compiled
+# already: pip on a Pi builds nothing and fetches only the rest as wheels).
 APT_PACKAGES=(
-    python3 python3-venv python3-dev build-essential pkg-config libsystemd-dev
+    python3 python3-venv python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
     libportaudio2 libsndfile1 alsa-utils
-    libegl1 libgles2 libgbm1 libgl1-mesa-dri libsdl2-2.0-0
-    libhidapi-hidraw0 libudev-dev libusb-1.0-0-dev bluez
+    libegl1 libegl-mesa0 libgles2 libgbm1 libgl1-mesa-dri libsdl2-2.0-0
+    libhidapi-hidraw0 libudev1 bluez
     openssh-server coreutils
 )
 
@@ -73,11 +76,9 @@ if [ -n "$ADMIN_USER" ] && [ "$ADMIN_USER" != root ]; then
     run usermod -aG dancebox "$ADMIN_USER"
 fi
 
-# A venv owned by root: the service user can run it but not change it.
-if [ ! -x "$PREFIX/bin/python" ]; then
-    run python3 -m venv "$PREFIX"
-fi
-run "$PREFIX/bin/python" -m pip install -q --upgrade pip
+# A venv owned by root: the service user can run it but not change it. It sees Debian's
+# python3-systemd (an older install without the flag gets it added: venv keeps the packages).
+run python3 -m venv --system-site-packages "$PREFIX"
 run "$PREFIX/bin/python" -m pip install -q --upgrade "${REPO}[device]"
 run ln -sf "$PREFIX/bin/dancebox" /usr/local/bin/dancebox
 run install -D -m 0644 "$REPO/docs/installing.md" "$PREFIX/share/doc/dancebox/installing.md"

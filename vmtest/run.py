@@ -1,0 +1,643 @@
+"""The appliance test: a freshly flashed Debian box in QEMU, set up and abused as in a gallery.
+
+    python -m vmtest.run [--arch amd64|arm64] [--out out/appliance] [--keep]
+
+Steps (each one entry in out/appliance/report.json: name, ok, seconds, detail):
+image (debootstrap, cached under ~/.cache/dancebox keyed by the recipe's hash), boot and SSH,
+no compiler on the box, install as a technician (repository over SSH, ``sudo deploy/install.sh``),
+deploy from the workstation (``dancebox-deploy --activate``) and ``dancebox ctl status``, a Wii
+Remote at the kernel (uhid replaying a take; with and without hid-wiimote), real ALSA (snd-aloop,
+captured by arecord, cross-correlated with the song), KMS on virtio-gpu (QMP screen dumps of a
+moving dancer), then faults: SIGSTOP (watchdog), SIGKILL, a deploy cut off by pulling the
+network, a power cut during activation, a reboot, and the journal's status lines.
+Everything runs on the host as root (debootstrap) and needs qemu-system-x86, debootstrap,
+qemu-utils and OpenSSH's client.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+import traceback
+import wave
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from vmtest.qemu import Box, BoxError, Image, quote
+
+REPO = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+CACHE = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dancebox"
+DATA = Path(os.environ.get("DANCEBOX_DATA", REPO.parent / "shared" / "data"))
+SONGS = ("music/gtzan/disco.00004.wav", "music/gtzan/rock.00032.wav")
+TAKE = "tests/data/wiimote_wrist_gap.jsonl"
+BIN = Path(sys.executable).parent
+GUEST_REPO = "/home/tech/dancebox"
+SONG_DIR = "/var/lib/dancebox/songs"
+STATUS = "dancebox ctl status --json"
+WATCHDOG_SEC = 10
+
+
+def say(message: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+class Report:
+    """The checks so far, written to report.json after each one (a crash keeps what ran)."""
+
+    def __init__(self, out: Path, arch: str):
+        self.out = out
+        self.data: dict = {"arch": arch, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                           "checks": [], "boot_seconds": []}
+        self.started = time.monotonic()
+
+    def check(self, name: str, func: Callable[[], str], *, critical: bool = True) -> bool:
+        say(f"-- {name}")
+        start = time.monotonic()
+        try:
+            detail, ok = func(), True
+        except (BoxError, AssertionError, subprocess.SubprocessError, OSError, ValueError,
+                KeyError) as exc:
+            detail, ok = f"{type(exc).__name__}: {exc}", False
+            if not isinstance(exc, (BoxError, AssertionError)):
+                detail += "\n" + traceback.format_exc(limit=3)
+        seconds = round(time.monotonic() - start, 1)
+        self.data["checks"].append({"name": name, "ok": ok, "seconds": seconds, "detail": detail})
+        say(f"   {'ok' if ok else 'FAILED'} in {seconds} s: {detail.splitlines()[0] if detail else ''}")
+        if not ok:
+            for line in detail.splitlines()[1:20]:
+                say(f"   | {line}")
+        self.write()
+        if not ok and critical:
+            raise StopTest(name)
+        return ok
+
+    def write(self) -> None:
+        self.data["total_seconds"] = round(time.monotonic() - self.started, 1)
+        self.data["passed"] = all(c["ok"] for c in self.data["checks"]) and bool(self.data["checks"])
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "report.json").write_text(json.dumps(self.data, indent=2) + "\n")
+
+
+class StopTest(Exception):
+    """A check the rest depends on failed."""
+
+
+# ---------------------------------------------------------------------------------- image
+def recipe_hash(arch: str) -> str:
+    digest = hashlib.sha256(arch.encode())
+    digest.update((HERE / "build_image.sh").read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def ensure_image(arch: str, report: Report) -> Image:
+    image = Image(CACHE / f"vm-{arch}-{recipe_hash(arch)}", arch)
+    info = report.data.setdefault("image", {"key": image.directory.name, "path": str(image.directory)})
+    if image.ready():
+        info.update(cached=True, build_seconds=json.loads(
+            (image.directory / "build.json").read_text()).get("build_seconds") if
+            (image.directory / "build.json").exists() else None)
+        return image
+    say(f"building the {arch} image in {image.directory} (debootstrap; several minutes)")
+    start = time.monotonic()
+    log = image.directory.parent / f"{image.directory.name}.build.log"
+    image.directory.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "wb") as handle:
+        result = subprocess.run([str(HERE / "build_image.sh"), str(image.directory), arch],
+                                stdout=handle, stderr=subprocess.STDOUT)
+    seconds = round(time.monotonic() - start, 1)
+    if result.returncode != 0 or not image.ready():
+        tail = log.read_text(errors="replace").splitlines()[-20:]
+        raise BoxError(f"image build failed after {seconds} s (log {log}):\n" + "\n".join(tail))
+    (image.directory / "build.json").write_text(json.dumps({"build_seconds": seconds}) + "\n")
+    info.update(cached=False, build_seconds=seconds)
+    say(f"image built in {seconds} s")
+    return image
+
+
+# ---------------------------------------------------------------------------------- boot
+def boot(box: Box, report: Report, timeout: float = 600) -> str:
+    """Power on and wait for SSH; records the boot time. KVM is tried once, with a short
+    deadline, and TCG is used from then on if it does not come up."""
+    accel_info = report.data.setdefault("accel", {})
+    if box.accel == "kvm" and "kvm_ok" not in accel_info:
+        start = box.power_on()
+        try:
+            seconds = box.wait_ssh(90)
+            accel_info.update(kvm_ok=True, used="kvm")
+            report.data["boot_seconds"].append(round(seconds, 1))
+            return f"KVM: SSH after {seconds:.1f} s"
+        except BoxError as exc:
+            box.power_cut()
+            accel_info.update(kvm_ok=False, used="tcg", kvm_failure=str(exc).splitlines()[0])
+            say("KVM did not boot within 90 s: falling back to TCG (software emulation)")
+            box.accel = "tcg"
+    accel_info.setdefault("used", box.accel)
+    box.power_on()
+    seconds = box.wait_ssh(timeout)
+    report.data["boot_seconds"].append(round(seconds, 1))
+    return f"{box.accel.upper()}: SSH after {seconds:.1f} s"
+
+
+def guest_json(box: Box, command: str, timeout: float = 60) -> dict:
+    text = box.out(command, timeout=timeout)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise BoxError(f"{command!r} did not print JSON ({exc}): {text[-500:]!r}") from None
+
+
+def status(box: Box) -> dict:
+    return guest_json(box, STATUS)
+
+
+def wait_for(what: str, predicate: Callable[[], object], timeout: float, every: float = 2.0):
+    """Poll until `predicate()` is truthy (exceptions count as not yet); AssertionError after."""
+    deadline = time.monotonic() + timeout
+    last: object = None
+    while time.monotonic() < deadline:
+        try:
+            value = predicate()
+            if value:
+                return value
+            last = value
+        except (BoxError, json.JSONDecodeError, KeyError, TypeError) as exc:
+            last = f"{type(exc).__name__}: {exc}"
+        time.sleep(every)
+    raise AssertionError(f"{what}: not within {timeout:.0f} s (last: {str(last)[:800]})")
+
+
+def main_pid(box: Box) -> int:
+    return int(box.out("systemctl show -p MainPID --value dancebox").strip() or 0)
+
+
+# ---------------------------------------------------------------------------------- workstation side
+def song_database(song: Path, work: Path) -> Path:
+    """The song's database, built on this workstation (cached beside the image)."""
+    digest = hashlib.sha256(song.read_bytes()).hexdigest()[:12]
+    out = CACHE / "vm-databases" / f"{song.stem}-{digest}.dbx"
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        say(f"building the database of {song.name}")
+        tmp = out.with_suffix(".tmp.dbx")
+        subprocess.run([str(BIN / "dancebox-build"), "db", "--music", str(song), "--library",
+                        str(DATA / "mocap"), "--skeleton", "daz", "--out", str(tmp), "--jobs", "2",
+                        "--json"], check=True, capture_output=True, timeout=1800)
+        tmp.replace(out)
+    return out
+
+
+def deploy_argv(box: Box, database: Path, song: Path, *extra: str) -> list[str]:
+    return [str(BIN / "dancebox-deploy"), "--host", "tech@127.0.0.1", "--port", str(box.port),
+            "--identity", str(box.image.key), "--known-hosts", str(box.known_hosts),
+            "--ssh-config", "/dev/null", "--connect-timeout", "20", str(database),
+            "--song", str(song), "--activate", "--json", *extra]
+
+
+def repo_tarball(path: Path) -> Path:
+    """The checkout as the technician has it: tracked and new files, no .git, venv or output."""
+    listed = subprocess.run(["git", "-C", str(REPO), "ls-files", "-z", "--cached", "--others",
+                             "--exclude-standard"], capture_output=True, check=True).stdout
+    with tarfile.open(path, "w:gz") as tar:
+        for name in sorted(set(listed.decode().split("\0")) - {""}):
+            if (REPO / name).is_file():
+                tar.add(REPO / name, arcname=name)
+    return path
+
+
+def read_wav(path: Path) -> tuple[np.ndarray, int]:
+    with wave.open(str(path), "rb") as handle:
+        rate, channels = handle.getframerate(), handle.getnchannels()
+        data = np.frombuffer(handle.readframes(handle.getnframes()), dtype="<i2")
+    return data.reshape(-1, channels).astype(np.float64).mean(axis=1), rate
+
+
+def locate(capture: np.ndarray, song: np.ndarray) -> tuple[float, int]:
+    """Where the capture sits in the (looped) song: normalised cross-correlation peak, offset."""
+    looped = np.concatenate([song, song])
+    n = len(looped) + len(capture)
+    size = 1 << (n - 1).bit_length()
+    corr = np.fft.irfft(np.fft.rfft(looped, size) * np.conj(np.fft.rfft(capture, size)), size)
+    corr = corr[:len(looped) - len(capture)]
+    # Normalise by the energy of each window of the song, so a loud passage does not win.
+    energy = np.concatenate([[0.0], np.cumsum(looped ** 2)])
+    window = len(capture)
+    norms = np.sqrt((energy[window:window + len(corr)] - energy[:len(corr)]) * np.sum(capture ** 2))
+    score = corr / np.maximum(norms, 1e-9)
+    best = int(np.argmax(score))
+    return float(score[best]), best % len(song)
+
+
+def load_png(path: Path) -> np.ndarray:
+    from PIL import Image as PilImage
+    with PilImage.open(path) as img:
+        return np.asarray(img.convert("RGB"), dtype=np.int16)
+
+
+# ---------------------------------------------------------------------------------- the test
+class ApplianceTest:
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.out = Path(args.out).resolve()
+        if self.out.exists():
+            for old in self.out.glob("*.png"):
+                old.unlink()
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.report = Report(self.out, args.arch)
+        self.run_dir = Path(tempfile.mkdtemp(prefix="run-", dir=_mkdir(CACHE / "vm-runs")))
+        self.box: Box | None = None
+        self.songs = [DATA / s for s in SONGS]
+        self.databases: list[Path] = []
+
+    # -- a: image, boot, install
+    def run(self) -> int:
+        r = self.report
+        try:
+            image = ensure_image(self.args.arch, r)
+            r.check("image", lambda: f"{image.directory} ({'cached' if r.data['image']['cached'] else 'built'}"
+                    f", build {r.data['image'].get('build_seconds')} s)")
+            self.box = Box(image, self.run_dir, accel=self.args.accel)
+            r.check("boot", lambda: boot(self.box, r))
+            r.check("no_compiler", self.no_compiler)
+            r.check("install", self.install)
+            if self.args.arch == "arm64":
+                r.check("run_30s", self.run_30s)
+                return self.finish()
+            r.check("deploy", self.deploy)
+            r.check("ctl_status", self.ctl_status)
+            r.check("audio", self.audio, critical=False)
+            r.check("display", self.display, critical=False)
+            r.check("remote_uhid", self.remote, critical=False)
+            r.check("remote_with_hid_wiimote", self.remote_with_kernel_driver, critical=False)
+            r.check("sigstop_watchdog", self.sigstop, critical=False)
+            r.check("sigkill_restart", self.sigkill, critical=False)
+            r.check("deploy_cut", self.deploy_cut, critical=False)
+            r.check("reboot", self.reboot, critical=False)
+            r.check("power_cut_activation", self.power_cut, critical=False)
+            r.check("journal", self.journal, critical=False)
+            r.check("guest_figures", self.figures, critical=False)
+        except StopTest as stop:
+            say(f"stopping: '{stop}' failed and the rest depends on it")
+        except BoxError as exc:
+            r.data["checks"].append({"name": "setup", "ok": False, "seconds": 0, "detail": str(exc)})
+        return self.finish()
+
+    def finish(self) -> int:
+        r = self.report
+        if self.box is not None:
+            self.box.power_cut()
+            for log in sorted(self.run_dir.glob("console-*.log")):
+                shutil.copy(log, self.out / log.name)
+        r.write()
+        if not self.args.keep:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+        failed = [c["name"] for c in r.data["checks"] if not c["ok"]]
+        say(f"report: {self.out / 'report.json'}; {len(r.data['checks'])} checks, "
+            f"{'all passed' if not failed else 'FAILED: ' + ', '.join(failed)}; "
+            f"{r.data['total_seconds']} s")
+        return 0 if r.data["passed"] else 1
+
+    def no_compiler(self) -> str:
+        found = self.box.out("for c in gcc cc c++ clang make; do command -v $c; done; true").split()
+        assert not found, f"the flashed box has a compiler: {found}"
+        kernel = self.box.out("uname -r").strip()
+        return f"no gcc/cc/c++/clang/make; kernel {kernel}"
+
+    def install(self) -> str:
+        box = self.box
+        tarball = repo_tarball(self.run_dir / "dancebox.tar.gz")
+        box.ssh(f"mkdir -p {GUEST_REPO} && tar -xzf - -C {GUEST_REPO}", input=tarball.read_bytes())
+        # The technician's preparation, as docs/installing.md says: sound card module (here the
+        # loopback card stands in for HDMI audio) and hid-wiimote kept off the remote.
+        box.ssh("echo snd-aloop | sudo tee /etc/modules-load.d/dancebox-test-audio.conf >/dev/null"
+                " && sudo modprobe snd-aloop"
+                " && echo 'blacklist hid_wiimote' | sudo tee /etc/modprobe.d/dancebox-wiimote.conf >/dev/null")
+        start = time.monotonic()
+        result = box.ssh(f"cd {GUEST_REPO} && sudo deploy/install.sh --start", timeout=1800, check=False)
+        log = result.stdout + result.stderr
+        (self.out / "install.log").write_bytes(log)
+        assert result.returncode == 0, (f"install.sh exited {result.returncode}:\n"
+                                        + "\n".join(log.decode(errors='replace').splitlines()[-25:]))
+        seconds = time.monotonic() - start
+        compilers = box.out("for c in gcc cc c++ clang; do command -v $c; done; true").split()
+        assert not compilers, f"install.sh brought a compiler onto the box: {compilers}"
+        state = box.out("systemctl is-enabled dancebox; systemctl is-active dancebox; true").split()
+        assert state[:1] == ["enabled"], f"dancebox.service is not enabled after install: {state}"
+        wait_for("the service to be active after install.sh --start",
+                 lambda: box.out("systemctl is-active dancebox; true").strip() == "active", 120)
+        st = wait_for("ctl status to answer", lambda: status(box), 120)
+        return (f"install.sh in {seconds:.0f} s, no compiler installed, service enabled and active"
+                f" (halted: {st.get('halted')})")
+
+    # -- b: deploy
+    def deploy(self) -> str:
+        self.databases = [song_database(s, self.run_dir) for s in self.songs]
+        start = time.monotonic()
+        result = subprocess.run(deploy_argv(self.box, self.databases[0], self.songs[0]),
+                                capture_output=True, timeout=900)
+        assert result.returncode == 0, (f"dancebox-deploy exited {result.returncode}: "
+                                        f"{result.stderr.decode(errors='replace')[-1500:]}")
+        return f"{self.databases[0].name} and {self.songs[0].name} in {time.monotonic() - start:.1f} s"
+
+    def playing(self, name: str | None = None) -> Callable[[], dict | None]:
+        def check() -> dict | None:
+            st = status(self.box)
+            ok = st.get("playing") and not st.get("halted") and (
+                name is None or Path(st.get("database") or "").name == name)
+            return st if ok else None
+        return check
+
+    def ctl_status(self) -> str:
+        st = wait_for("the deployed song to play", self.playing(self.databases[0].name), 180)
+        first = st["position"]
+        time.sleep(3)
+        later = status(self.box)
+        assert later["position"] != first, f"the song position does not move: {first} -> {later['position']}"
+        return (f"song {st['song']}, position {first} -> {later['position']}, audio {st['audio']},"
+                f" display {st['display']}, fps {st['fps']}")
+
+    # -- c: audio and display
+    def audio(self) -> str:
+        box = self.box
+        song, rate = read_wav(self.songs[0])
+        cards = box.out("cat /proc/asound/cards; aplay -l 2>&1 | head -20")
+        seconds = 6
+        # The position before and after the capture, on the guest's own clock beside it.
+        script = (f"{STATUS} > /tmp/st0.json; date +%s.%N > /tmp/t0; "
+                  f"arecord -q -D plughw:CARD=Loopback,DEV=1 -f S16_LE -c 1 -r {rate} -d {seconds}"
+                  f" /tmp/capture.wav & sleep 0.05; date +%s.%N > /tmp/t1; wait; "
+                  f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json; echo; cat /tmp/t0 /tmp/t1; cat /tmp/st1.json")
+        lines = box.out(script, timeout=60).splitlines()
+        st0, t0, t1 = json.loads(lines[0]), float(lines[1]), float(lines[2])
+        box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
+        shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
+        capture, crate = read_wav(self.run_dir / "capture.wav")
+        assert crate == rate, f"captured at {crate} Hz, the song is {rate} Hz"
+        level = float(np.sqrt(np.mean(capture ** 2)))
+        assert level > 30, f"the loopback capture is silent (RMS {level:.1f}); cards:\n{cards}"
+        # Skip arecord's first half second (it starts after the ssh command's date stamps).
+        skip = int(0.5 * rate)
+        score, offset = locate(capture[skip:], song)
+        assert score > 0.6, f"the capture is not the song (best normalised correlation {score:.2f})"
+        # Where the song should have been when the capture began, from the daemon's position.
+        expected = (st0["position"] + (t1 - t0)) % (len(song) / rate)
+        lag = (offset - skip) / rate - expected
+        lag = (lag + len(song) / rate / 2) % (len(song) / rate) - len(song) / rate / 2
+        self.report.data["audio"] = {"correlation": round(score, 3), "lag_s": round(lag, 3),
+                                     "device": st0.get("audio"), "rms": round(level, 1)}
+        assert abs(lag) < 0.35, (f"sound and dance out of sync: the capture is at song time "
+                                 f"{(offset - skip) / rate:.2f} s, the daemon said {expected:.2f} s")
+        return (f"capture correlates {score:.2f} with {self.songs[0].name}; sound vs the dance's clock "
+                f"{lag * 1000:+.0f} ms; {st0.get('audio')}")
+
+    def display(self) -> str:
+        box = self.box
+        modes = box.out("for c in /sys/class/drm/card*-*; do echo $c $(cat $c/status) "
+                        "$(head -1 $c/modes 2>/dev/null); done; true").strip()
+        driver = box.out("basename $(readlink /sys/class/drm/card0/device/driver) 2>/dev/null; true").strip()
+        st = status(box)
+        assert st.get("display") == "hdmi" and not st.get("display_error"), (
+            f"the daemon has no KMS display: display {st.get('display')}, error {st.get('display_error')}")
+        first = box.screendump(self.run_dir / "screen-1.png")
+        time.sleep(1.5)
+        second = box.screendump(self.run_dir / "screen-2.png")
+        a, b = load_png(first), load_png(second)
+        for src in (first, second):
+            shutil.copy(src, self.out / src.name)
+        colours = len(np.unique(a.reshape(-1, 3)[::97], axis=0))
+        changed = np.any(np.abs(a - b) > 24, axis=2)
+        fraction = float(changed.mean())
+        assert colours > 20, f"the screen is flat ({colours} colours): no rendered scene ({modes})"
+        assert 0.001 < fraction < 0.5, (f"between two dumps 1.5 s apart {fraction:.2%} of the pixels "
+                                        "changed: no dancer moving")
+        ys, xs = np.nonzero(changed)
+        return (f"{driver} {a.shape[1]}x{a.shape[0]}, {colours} colours, {fraction:.2%} pixels moved "
+                f"(box x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}); connectors: {modes}")
+
+    # -- d: the remote
+    def start_remote(self, unit: str) -> None:
+        self.box.ssh(f"sudo systemctl stop {unit} 2>/dev/null; sudo systemctl reset-failed {unit} 2>/dev/null;"
+                     f" sudo systemd-run --quiet --unit={unit} python3 {GUEST_REPO}/vmtest/guest/uhid_wiimote.py"
+                     f" {GUEST_REPO}/{TAKE} --loop --status /run/{unit}.json", timeout=60)
+
+    def remote_state(self, unit: str) -> dict:
+        return guest_json(self.box, f"sudo cat /run/{unit}.json")
+
+    def sensor_samples(self) -> int:
+        st = status(self.box)
+        return sum(s.get("samples") or 0 for s in st.get("sensors", []) if s.get("state") == "connected")
+
+    def remote(self) -> str:
+        box, unit = self.box, "dancebox-test-wiimote"
+        self.start_remote(unit)
+        node = wait_for("a hidraw node for the uhid remote", lambda: box.out(
+            "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 30)
+        assert "dancebox" in node and "crw-rw----" in node, f"the udev rule did not apply: {node}"
+        link = box.out("readlink -f /dev/dancebox-wiimote; true").strip()
+        assert link.startswith("/dev/hidraw"), f"no /dev/dancebox-wiimote symlink: {node}"
+        driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
+        first = wait_for("the daemon to read the remote", self.sensor_samples, 90)
+        time.sleep(3)
+        later = self.sensor_samples()
+        assert later > first, f"samples stopped: {first} -> {later}"
+        fake = self.remote_state(unit)
+        asked = set(fake["counts"])
+        for need in ("out11", "out15", "out17", "out12"):
+            assert need in asked, f"the daemon never sent {need} (LEDs/status/read/mode): {fake['counts']}"
+        st = status(box)
+        self.report.data["remote"] = {"driver": driver, "fake": fake["counts"], "sensor": st.get("sensor")}
+        return (f"{link} ({node.splitlines()[0].split()[0]} group dancebox), HID driver {driver}; daemon read "
+                f"{first} -> {later} samples; the fake answered {fake['counts']}; user intensity "
+                f"{st.get('user_intensity')}")
+
+    def remote_with_kernel_driver(self) -> str:
+        box, unit = self.box, "dancebox-test-wiimote"
+        box.ssh(f"sudo systemctl stop {unit}; sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf;"
+                " sudo modprobe hid-wiimote", timeout=60)
+        time.sleep(5)
+        try:
+            self.start_remote(unit)
+            time.sleep(8)
+            driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
+            inputs = box.out("grep -h '^N: Name=' /proc/bus/input/devices | grep -i nintendo; true").strip()
+            before = self.sensor_samples()
+            time.sleep(4)
+            after = self.sensor_samples()
+            fake = self.remote_state(unit)
+            st = status(box)
+        finally:
+            box.ssh(f"sudo systemctl stop {unit}; echo 'blacklist hid_wiimote' | sudo tee "
+                    "/etc/modprobe.d/dancebox-wiimote.conf >/dev/null; sudo modprobe -r hid-wiimote; true")
+        self.report.data["remote_with_hid_wiimote"] = {"driver": driver, "inputs": inputs,
+                                                       "samples": [before, after], "fake": fake["counts"]}
+        # Not a failure either way: the observation is what the closing note and the docs report.
+        return (f"HID driver {driver}; kernel input devices {inputs.splitlines() or 'none'}; daemon samples "
+                f"{before} -> {after} in 4 s; modes asked {[k for k in fake['counts'] if k.startswith('mode')]}; "
+                f"sensor {st.get('sensor')}")
+
+    # -- e: faults
+    def restarted(self, old_pid: int) -> Callable[[], int]:
+        def check() -> int:
+            pid = main_pid(self.box)
+            active = self.box.out("systemctl is-active dancebox; true").strip()
+            return pid if pid and pid != old_pid and active == "active" else 0
+        return check
+
+    def sigstop(self) -> str:
+        box = self.box
+        pid = main_pid(box)
+        box.ssh(f"sudo kill -STOP {pid}")
+        start = time.monotonic()
+        new = wait_for("a watchdog restart after SIGSTOP", self.restarted(pid), WATCHDOG_SEC + 90, every=1)
+        seconds = time.monotonic() - start
+        journal = box.out("sudo journalctl -u dancebox --no-pager -n 80 | grep -i watchdog; true")
+        assert "watchdog" in journal.lower(), f"no watchdog line in the journal: {journal}"
+        wait_for("playing again", self.playing(), 120)
+        return (f"pid {pid} stopped, pid {new} after {seconds:.1f} s (WatchdogSec={WATCHDOG_SEC});"
+                f" journal: {journal.strip().splitlines()[-1][:200]}")
+
+    def sigkill(self) -> str:
+        pid = main_pid(self.box)
+        self.box.ssh(f"sudo kill -KILL {pid}")
+        start = time.monotonic()
+        new = wait_for("a restart after SIGKILL", self.restarted(pid), 90, every=1)
+        seconds = time.monotonic() - start
+        wait_for("playing again", self.playing(), 120)
+        return f"pid {pid} killed, pid {new} up after {seconds:.1f} s"
+
+    def upload_started(self) -> bool:
+        sizes = self.box.out(f"stat -c %s {SONG_DIR}/.dancebox-upload-* 2>/dev/null; true", timeout=20).split()
+        return any(int(s) > 0 for s in sizes)
+
+    def deploy_cut(self) -> str:
+        box = self.box
+        proc = subprocess.Popen(deploy_argv(box, self.databases[1], self.songs[1]),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        try:
+            wait_for("the upload to begin", self.upload_started, 120, every=0.3)
+            box.link(False)
+            cut_at = time.monotonic()
+            try:
+                _, err = proc.communicate(timeout=180)
+            except subprocess.TimeoutExpired:
+                raise AssertionError("dancebox-deploy hangs with the link down for 180 s") from None
+            failed_after = time.monotonic() - cut_at
+        finally:
+            box.link(True)
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode != 0, "dancebox-deploy claims success with the network cut"
+        message = err.decode(errors="replace").strip().splitlines()[-1:] or ["(no message)"]
+        st = wait_for("the box to answer after the link came back", lambda: status(box), 120)
+        assert Path(st["database"]).name == self.databases[0].name and st["playing"], (
+            f"after a cut deploy the box plays {st.get('database')} (playing {st.get('playing')})")
+        current = box.out(f"readlink {SONG_DIR}/current.dbx").strip()
+        assert Path(current).name == self.databases[0].name, f"current.dbx points at {current}"
+        return (f"deploy failed {failed_after:.0f} s after the link went down ({message[0][:160]});"
+                f" the old song plays on, current.dbx -> {Path(current).name}")
+
+    def reboot(self) -> str:
+        box = self.box
+        box.ssh("sudo systemctl reboot", check=False, timeout=30)
+        wait_for("SSH to go away", lambda: box.ssh("true", check=False, timeout=15).returncode != 0, 120, every=1)
+        start = time.monotonic()
+        box.wait_ssh(600)
+        report_boot = round(time.monotonic() - start, 1)
+        self.report.data["boot_seconds"].append(report_boot)
+        st = wait_for("the service to play after reboot", self.playing(self.databases[0].name), 240)
+        enabled = box.out("systemctl is-enabled dancebox; true").strip()
+        return f"back in {report_boot} s, {enabled}, playing {st['song']} at {st['position']} s"
+
+    def power_cut(self) -> str:
+        box = self.box
+        new_db = self.databases[1]
+        proc = subprocess.Popen(deploy_argv(box, new_db, self.songs[1]),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # Cut the power as soon as the new database is committed: between the rename and the
+        # daemon loading it (the activation), with the page cache not yet written back.
+        try:
+            wait_for("the new database to be committed", lambda: box.ssh(
+                f"test -e {SONG_DIR}/{new_db.name}", check=False, timeout=20).returncode == 0,
+                300, every=0.2)
+        finally:
+            box.power_cut()
+            proc.kill()
+            proc.wait()
+        start = box.power_on()
+        box.wait_ssh(600)
+        self.report.data["boot_seconds"].append(round(time.monotonic() - start, 1))
+        st = wait_for("a song to play after the power cut", self.playing(), 240)
+        name = Path(st["database"]).name
+        assert name in (self.databases[0].name, new_db.name), f"plays an unknown database {name}"
+        local = {d.name: hashlib.sha256(d.read_bytes()).hexdigest() for d in self.databases}
+        remote = box.out(f"sha256sum $(readlink -f {SONG_DIR}/current.dbx)").split()[0]
+        assert remote == local[name], f"{name} on the box is not the file deployed (sha256 {remote})"
+        position = st["position"]
+        time.sleep(3)
+        moved = status(box)["position"]
+        assert moved != position, "the song does not advance after the power cut"
+        return (f"power cut after the commit; boot plays {name} (sha256 matches the workstation's file),"
+                f" position {position} -> {moved}")
+
+    def journal(self) -> str:
+        lines = self.box.out("sudo journalctl -u dancebox --no-pager -o cat | grep -E 'ready:|song ' ; true")
+        boots = self.box.out("sudo journalctl --list-boots --no-pager | wc -l").strip()
+        assert "ready:" in lines, f"no 'ready:' status line in the journal:\n{lines[-800:]}"
+        return f"{len(lines.splitlines())} status lines over {boots} boots; last: {lines.strip().splitlines()[-1][:200]}"
+
+    def figures(self) -> str:
+        box = self.box
+        st = status(box)
+        pid = main_pid(box)
+        rss = box.out(f"grep VmRSS /proc/{pid}/status").split()[1]
+        self.report.data["guest"] = {"fps": st.get("fps"), "rss_mb_daemon": st.get("rss_mb"),
+                                     "vmrss_kb": int(rss), "frames": st.get("frames"),
+                                     "over_budget": st.get("over_budget"), "accel": box.accel}
+        return f"fps {st.get('fps')}, RSS {int(rss) / 1024:.0f} MB, {st.get('frames')} frames, accel {box.accel}"
+
+    # -- f: arm64
+    def run_30s(self) -> str:
+        result = self.box.ssh("sudo -u dancebox timeout 60 /opt/dancebox/bin/dancebox run --help >/dev/null", check=False)
+        return str(result.returncode)
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--arch", choices=("amd64", "arm64"), default="amd64")
+    parser.add_argument("--accel", choices=("kvm", "tcg"), default="kvm",
+                        help="try KVM first (falls back to TCG when it does not boot), or TCG only")
+    parser.add_argument("--out", default=str(REPO / "out" / "appliance"))
+    parser.add_argument("--keep", action="store_true", help="keep the run's disk overlay and logs")
+    args = parser.parse_args(argv)
+    if os.geteuid() != 0:
+        print("vmtest: run as root (debootstrap builds the image)", file=sys.stderr)
+        return 2
+    missing = [t for t in ("qemu-img", "debootstrap", "ssh", "scp",
+                           "qemu-system-x86_64" if args.arch == "amd64" else "qemu-system-aarch64")
+               if shutil.which(t) is None]
+    if missing:
+        print(f"vmtest: missing {' '.join(missing)} (make appliance-test installs them)", file=sys.stderr)
+        return 2
+    if not (DATA / SONGS[0]).is_file():
+        print(f"vmtest: no shared data at {DATA} (set DANCEBOX_DATA)", file=sys.stderr)
+        return 2
+    return ApplianceTest(args).run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
