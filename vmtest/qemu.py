@@ -93,7 +93,7 @@ class Box:
             "-netdev", f"user,id=net0,hostfwd=tcp:127.0.0.1:{self.port}-:22",
             "-device", "virtio-net-pci,netdev=net0,id=nic0",
             # The only display (no default VGA): one DRM card, as on a box with one HDMI output.
-            "-vga", "none", "-device", "virtio-gpu-pci,xres=1280,yres=720",
+            "-vga", "none", "-device", "virtio-gpu-pci,xres=640,yres=480",
             "-display", "none",
             "-qmp", f"unix:{self.qmp_path},server=on,wait=off",
             "-serial", f"file:{self.console_path}", "-monitor", "none",

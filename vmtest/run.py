@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tarfile
@@ -44,8 +45,14 @@ TAKE = "tests/data/wiimote_wrist_gap.jsonl"
 BIN = Path(sys.executable).parent
 GUEST_REPO = "/home/tech/dancebox"
 SONG_DIR = "/var/lib/dancebox/songs"
-STATUS = "dancebox ctl status --json"
+# `dancebox ctl status --json` is refused by the CLI: --json belongs to `ctl`, before the command.
+STATUS = "dancebox ctl --json status"
 WATCHDOG_SEC = 10
+# Under TCG the first frame (llvmpipe compiling the shaders, on an emulated CPU) takes longer
+# than the unit's 10 s watchdog, and loading a database longer than its 60 s start timeout:
+# the emulated box gets a drop-in with these instead.
+TCG_WATCHDOG_SEC = 90
+TCG_START_SEC = 600
 
 
 def say(message: str) -> None:
@@ -322,8 +329,12 @@ class ApplianceTest:
         box.ssh("echo snd-aloop | sudo tee /etc/modules-load.d/dancebox-test-audio.conf >/dev/null"
                 " && sudo modprobe snd-aloop"
                 " && echo 'blacklist hid_wiimote' | sudo tee /etc/modprobe.d/dancebox-wiimote.conf >/dev/null")
+        if box.accel == "tcg":
+            box.ssh("sudo mkdir -p /etc/systemd/system/dancebox.service.d && printf '[Service]\\n"
+                    f"WatchdogSec={TCG_WATCHDOG_SEC}\\nTimeoutStartSec={TCG_START_SEC}\\nEnvironment=PYTHONFAULTHANDLER=1\\n' | sudo tee "
+                    "/etc/systemd/system/dancebox.service.d/emulated-cpu.conf >/dev/null")
         start = time.monotonic()
-        result = box.ssh(f"cd {GUEST_REPO} && sudo deploy/install.sh --start", timeout=1800, check=False)
+        result = box.ssh(f"cd {GUEST_REPO} && sudo deploy/install.sh --start", timeout=2400, check=False)
         log = result.stdout + result.stderr
         (self.out / "install.log").write_bytes(log)
         assert result.returncode == 0, (f"install.sh exited {result.returncode}:\n"
@@ -335,7 +346,7 @@ class ApplianceTest:
         assert state[:1] == ["enabled"], f"dancebox.service is not enabled after install: {state}"
         wait_for("the service to be active after install.sh --start",
                  lambda: box.out("systemctl is-active dancebox; true").strip() == "active", 120)
-        st = wait_for("ctl status to answer", lambda: status(box), 120)
+        st = wait_for("ctl status to answer", lambda: status(box), 600, every=5)
         return (f"install.sh in {seconds:.0f} s, no compiler installed, service enabled and active"
                 f" (halted: {st.get('halted')})")
 
@@ -349,16 +360,23 @@ class ApplianceTest:
                                         f"{result.stderr.decode(errors='replace')[-1500:]}")
         return f"{self.databases[0].name} and {self.songs[0].name} in {time.monotonic() - start:.1f} s"
 
+    def database_of(self, st: dict) -> str:
+        """The file name of the database the daemon plays (current.dbx resolved on the box)."""
+        path = st.get("database") or ""
+        if Path(path).name == "current.dbx":
+            path = self.box.out(f"readlink -f {quote(path)}").strip()
+        return Path(path).name
+
     def playing(self, name: str | None = None) -> Callable[[], dict | None]:
         def check() -> dict | None:
             st = status(self.box)
             ok = st.get("playing") and not st.get("halted") and (
-                name is None or Path(st.get("database") or "").name == name)
+                name is None or self.database_of(st) == name)
             return st if ok else None
         return check
 
     def ctl_status(self) -> str:
-        st = wait_for("the deployed song to play", self.playing(self.databases[0].name), 180)
+        st = wait_for("the deployed song to play", self.playing(self.databases[0].name), 600, every=5)
         first = st["position"]
         time.sleep(3)
         later = status(self.box)
@@ -374,7 +392,7 @@ class ApplianceTest:
         seconds = 6
         # The position before and after the capture, on the guest's own clock beside it.
         script = (f"{STATUS} > /tmp/st0.json; date +%s.%N > /tmp/t0; "
-                  f"arecord -q -D plughw:CARD=Loopback,DEV=1 -f S16_LE -c 1 -r {rate} -d {seconds}"
+                  f"sudo arecord -q -D plughw:CARD=Loopback,DEV=1 -f S16_LE -c 1 -r {rate} -d {seconds}"
                   f" /tmp/capture.wav & sleep 0.05; date +%s.%N > /tmp/t1; wait; "
                   f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json; echo; cat /tmp/t0 /tmp/t1; cat /tmp/st1.json")
         lines = box.out(script, timeout=60).splitlines()
@@ -446,7 +464,7 @@ class ApplianceTest:
         link = box.out("readlink -f /dev/dancebox-wiimote; true").strip()
         assert link.startswith("/dev/hidraw"), f"no /dev/dancebox-wiimote symlink: {node}"
         driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
-        first = wait_for("the daemon to read the remote", self.sensor_samples, 90)
+        first = wait_for("the daemon to read the remote", self.sensor_samples, 300, every=3)
         time.sleep(3)
         later = self.sensor_samples()
         assert later > first, f"samples stopped: {first} -> {later}"
@@ -498,21 +516,22 @@ class ApplianceTest:
         pid = main_pid(box)
         box.ssh(f"sudo kill -STOP {pid}")
         start = time.monotonic()
-        new = wait_for("a watchdog restart after SIGSTOP", self.restarted(pid), WATCHDOG_SEC + 90, every=1)
+        limit = TCG_WATCHDOG_SEC if box.accel == "tcg" else WATCHDOG_SEC
+        new = wait_for("a watchdog restart after SIGSTOP", self.restarted(pid), limit + 600, every=2)
         seconds = time.monotonic() - start
         journal = box.out("sudo journalctl -u dancebox --no-pager -n 80 | grep -i watchdog; true")
         assert "watchdog" in journal.lower(), f"no watchdog line in the journal: {journal}"
-        wait_for("playing again", self.playing(), 120)
-        return (f"pid {pid} stopped, pid {new} after {seconds:.1f} s (WatchdogSec={WATCHDOG_SEC});"
+        wait_for("playing again", self.playing(), 600, every=5)
+        return (f"pid {pid} stopped, pid {new} after {seconds:.1f} s (WatchdogSec={limit});"
                 f" journal: {journal.strip().splitlines()[-1][:200]}")
 
     def sigkill(self) -> str:
         pid = main_pid(self.box)
         self.box.ssh(f"sudo kill -KILL {pid}")
         start = time.monotonic()
-        new = wait_for("a restart after SIGKILL", self.restarted(pid), 90, every=1)
+        new = wait_for("a restart after SIGKILL", self.restarted(pid), 600, every=2)
         seconds = time.monotonic() - start
-        wait_for("playing again", self.playing(), 120)
+        wait_for("playing again", self.playing(), 600, every=5)
         return f"pid {pid} killed, pid {new} up after {seconds:.1f} s"
 
     def upload_started(self) -> bool:
@@ -538,8 +557,8 @@ class ApplianceTest:
                 proc.kill()
         assert proc.returncode != 0, "dancebox-deploy claims success with the network cut"
         message = err.decode(errors="replace").strip().splitlines()[-1:] or ["(no message)"]
-        st = wait_for("the box to answer after the link came back", lambda: status(box), 120)
-        assert Path(st["database"]).name == self.databases[0].name and st["playing"], (
+        st = wait_for("the box to answer after the link came back", lambda: status(box), 300)
+        assert self.database_of(st) == self.databases[0].name and st["playing"], (
             f"after a cut deploy the box plays {st.get('database')} (playing {st.get('playing')})")
         current = box.out(f"readlink {SONG_DIR}/current.dbx").strip()
         assert Path(current).name == self.databases[0].name, f"current.dbx points at {current}"
@@ -554,7 +573,7 @@ class ApplianceTest:
         box.wait_ssh(600)
         report_boot = round(time.monotonic() - start, 1)
         self.report.data["boot_seconds"].append(report_boot)
-        st = wait_for("the service to play after reboot", self.playing(self.databases[0].name), 240)
+        st = wait_for("the service to play after reboot", self.playing(self.databases[0].name), 900, every=5)
         enabled = box.out("systemctl is-enabled dancebox; true").strip()
         return f"back in {report_boot} s, {enabled}, playing {st['song']} at {st['position']} s"
 
@@ -576,8 +595,8 @@ class ApplianceTest:
         start = box.power_on()
         box.wait_ssh(600)
         self.report.data["boot_seconds"].append(round(time.monotonic() - start, 1))
-        st = wait_for("a song to play after the power cut", self.playing(), 240)
-        name = Path(st["database"]).name
+        st = wait_for("a song to play after the power cut", self.playing(), 900, every=5)
+        name = self.database_of(st)
         assert name in (self.databases[0].name, new_db.name), f"plays an unknown database {name}"
         local = {d.name: hashlib.sha256(d.read_bytes()).hexdigest() for d in self.databases}
         remote = box.out(f"sha256sum $(readlink -f {SONG_DIR}/current.dbx)").split()[0]
@@ -636,7 +655,14 @@ def main(argv: list[str] | None = None) -> int:
     if not (DATA / SONGS[0]).is_file():
         print(f"vmtest: no shared data at {DATA} (set DANCEBOX_DATA)", file=sys.stderr)
         return 2
-    return ApplianceTest(args).run()
+    test = ApplianceTest(args)
+    # A CI timeout or Ctrl-C must not leave a QEMU behind: SIGTERM unwinds like Ctrl-C.
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        return test.run()
+    except KeyboardInterrupt:
+        say("interrupted: powering the box off")
+        return test.finish() or 130
 
 
 if __name__ == "__main__":
