@@ -51,7 +51,7 @@ bench: setup
 # The booted-box test (vmtest/): a Debian bookworm box in QEMU, installed and deployed to as a
 # technician would, its devices at the kernel, its faults. The image is cached in
 # ~/.cache/dancebox/vm-ARCH-HASH (rebuilt when vmtest/build_image.sh changes); out/appliance/
-# gets report.json and the screen dumps. ARCH=arm64 boots qemu-system-aarch64 -M virt.
+# gets report.json and the screen dumps. ARCH=arm64 is refused for now (no second stage yet).
 ARCH ?= amd64
 VM_PACKAGES := qemu-system-x86 qemu-system-arm qemu-utils debootstrap openssh-client
 appliance-test: setup

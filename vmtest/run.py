@@ -277,9 +277,6 @@ class ApplianceTest:
             r.check("boot", lambda: boot(self.box, r))
             r.check("no_compiler", self.no_compiler)
             r.check("install", self.install)
-            if self.args.arch == "arm64":
-                r.check("run_30s", self.run_30s)
-                return self.finish()
             r.check("deploy", self.deploy)
             r.check("ctl_status", self.ctl_status)
             r.check("audio", self.audio, critical=False)
@@ -624,12 +621,6 @@ class ApplianceTest:
                                      "over_budget": st.get("over_budget"), "accel": box.accel}
         return f"fps {st.get('fps')}, RSS {int(rss) / 1024:.0f} MB, {st.get('frames')} frames, accel {box.accel}"
 
-    # -- f: arm64
-    def run_30s(self) -> str:
-        result = self.box.ssh("sudo -u dancebox timeout 60 /opt/dancebox/bin/dancebox run --help >/dev/null", check=False)
-        return str(result.returncode)
-
-
 def _mkdir(path: Path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -643,6 +634,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(REPO / "out" / "appliance"))
     parser.add_argument("--keep", action="store_true", help="keep the run's disk overlay and logs")
     args = parser.parse_args(argv)
+    if args.arch == "arm64":
+        # build_image.sh makes the first debootstrap stage for arm64 (--foreign: no binfmt here);
+        # booting it to run the second stage inside the guest is not written yet.
+        print("vmtest: ARCH=arm64 is not supported yet: the image's second debootstrap stage has to"
+              " run inside an aarch64 guest first", file=sys.stderr)
+        return 2
     if os.geteuid() != 0:
         print("vmtest: run as root (debootstrap builds the image)", file=sys.stderr)
         return 2
