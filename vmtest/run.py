@@ -353,8 +353,15 @@ class ApplianceTest:
         start = time.monotonic()
         result = subprocess.run(deploy_argv(self.box, self.databases[0], self.songs[0]),
                                 capture_output=True, timeout=900)
-        assert result.returncode == 0, (f"dancebox-deploy exited {result.returncode}: "
-                                        f"{result.stderr.decode(errors='replace')[-1500:]}")
+        err = result.stderr.decode(errors="replace")
+        if result.returncode != 0 and "copied and verified, but" in err:
+            # The files are in place; `ctl load` verifies and loads inside the control request,
+            # which outlasts ctl's 10 s on an emulated CPU. The daemon must still pick it up.
+            wait_for("the daemon to load the deployed database", self.playing(self.databases[0].name),
+                     600, every=5)
+            return (f"in place in {time.monotonic() - start:.1f} s, but ctl load timed out and the "
+                    f"daemon loaded it afterwards: {err.strip().splitlines()[-1][:300]}")
+        assert result.returncode == 0, f"dancebox-deploy exited {result.returncode}: {err[-1500:]}"
         return f"{self.databases[0].name} and {self.songs[0].name} in {time.monotonic() - start:.1f} s"
 
     def database_of(self, st: dict) -> str:
