@@ -37,6 +37,7 @@ import numpy as np
 from . import config as config_mod
 from .config import Config, ConfigError
 from .frame_stats import FrameStats
+from .health import rss_mb as _rss_mb  # one reading of /proc/self/statm for the whole box
 from .notify import Notifier, setup_logging
 from .parts import ControlPort, Outputs, Playlist, Screen, SensorHub, SensorLink, Session, open_session
 from .parts.base import describe
@@ -478,15 +479,6 @@ class Daemon:
     def status(self) -> dict:
         """The latest status (safe to call from any thread)."""
         return dict(self._status)
-
-
-def _rss_mb() -> float:
-    try:
-        with open("/proc/self/statm") as handle:
-            pages = int(handle.read().split()[1])
-        return round(pages * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
-    except (OSError, ValueError, IndexError):
-        return 0.0
 
 
 # ---------------------------------------------------------------------------------- command line
