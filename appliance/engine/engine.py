@@ -145,11 +145,11 @@ class DanceEngine:
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
-        self._kinematic, _, self._fastest, self._limit = analyse_pool(db, self.settings.max_warp)
+        self._kinematic, _, self._fastest, self._limit, self._select_limit = analyse_pool(db, self.settings.max_warp)
         self._use_motion_beats()
         self._use_speed_limits()
         rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))
-        self.selector.set_swing(db.parents, rest, self._limit * db.fps)
+        self.selector.set_swing(db.parents, rest, self._select_limit * db.fps)
         self.selector.set_unscaled_effort(*unscaled_effort(db))
         self._effort_sum = self.selector.effort_sum
         self._line_steps = line_steps(db.pool_rotations, db.cand_start, db.cand_frames)
@@ -229,7 +229,8 @@ class DanceEngine:
         t = max(t, self._last_t)
         self._run_events(t)
         self._ramp_d(t)
-        self.facing.drift(self._playing, t, t - self._last_t, self._shown)   # towards the viewer (facing.py)
+        shown = None if self._displayed is None else self._displayed[3]
+        self.facing.drift(self._playing, t, t - self._last_t, shown)   # towards the viewer (facing.py)
         rotations, root = self._pose(self._playing, t)
         self._shown = (rotations, root)
         self._last_t = t
@@ -287,8 +288,8 @@ class DanceEngine:
     def _use_speed_limits(self) -> None:
         """Violent frames and per-candidate d caps for the current ``max_warp``."""
         warp = self.settings.max_warp
-        self.selector.set_violent_frames(violent_frames(self.db, self._fastest, self._limit, warp))
-        self._d_cap = _speed_caps(self.db, self._fastest, self._limit, warp)
+        self.selector.set_violent_frames(violent_frames(self.db, self._fastest, self._select_limit, warp))
+        self._d_cap = _speed_caps(self.db, self._fastest, self._select_limit, warp)
         self.selector.set_speed_caps(self._d_cap)
 
     def _use_motion_beats(self) -> None:
@@ -622,7 +623,7 @@ class ForwardKinematics:
 
 
 def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
-                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """Motion beats, violent frames, fastest joint step per frame and its 99.9th percentile.
 
     Returns ``(K,)`` pool positions (fractional frames), ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
@@ -644,6 +645,7 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     speed = np.empty(len(rotations))
     fastest = np.zeros(len(rotations))
     samples: list[np.ndarray] = []   # joint steps for the percentile, at most ~2M of them
+    samples_all: list[np.ndarray] = []  # the same with the seams between clips (the selection's limit)
     stride = max(1, int(len(rotations) * len(db.parents) // 2_000_000) + 1)
     # Steps across the seam of two clips stored side by side are no motion: they would raise the
     # percentile (by 70 % on the salsa library) and let real pops pass under it.
@@ -658,6 +660,7 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
         steps = np.linalg.norm(np.diff(positions, axis=0), axis=2)
         motion = covered[hi - len(steps):hi]
         samples.append(steps[motion][::stride].ravel().astype(np.float32))
+        samples_all.append(steps[::stride].ravel().astype(np.float32))
         speed[lo + (0 if previous is not None else 1): hi] = steps.mean(axis=1)
         fastest[lo + (0 if previous is not None else 1): hi] = steps.max(axis=1)
         previous = positions[-1:]
@@ -677,7 +680,13 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     beats = _stop_times(smooth, _clear_stops(smooth, np.array(kept, dtype=np.int64)))
     # The limit is the library's 99.9th percentile of per-frame joint displacement (any joint).
     limit = float(np.percentile(np.concatenate(samples), 99.9)) if samples else np.inf
-    return beats, violent_frames(db, fastest, limit, max_warp), fastest, float(limit)
+    # Selection prices switches, blends and d against a looser limit: the one counting the seams
+    # between clips. Against the motion-only limit (about 40 % lower on salsa) the fastest and
+    # most energetic candidates became last resorts, and an energetic visitor no longer got
+    # energetic dance (intensity-change correlation 0.80 -> 0.18 on blues x salsa). What is
+    # displayed is still held under the motion-only limit by the governor (_govern).
+    select = float(np.percentile(np.concatenate(samples_all), 99.9)) if samples_all else np.inf
+    return beats, violent_frames(db, fastest, select, max_warp), fastest, float(limit), max(float(limit), select)
 
 
 def violent_frames(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:

@@ -175,14 +175,15 @@ class FacingSteer:
         planted = list(self.foot_lock.planted) if self.foot_lock is not None else []
         return self.steer(align, start, frames, chain[self._contact_slots], planted)
 
-    def drift(self, playing, t: float, dt: float, shown: tuple[np.ndarray, np.ndarray] | None) -> None:
+    def drift(self, playing, t: float, dt: float, shown: np.ndarray | None) -> None:
         """Between joins: turn ``playing``'s alignment slowly towards the viewer, in place.
 
         At most ``DRIFT_SPEED``, only while the next ``DRIFT_LOOK_S`` of the segment are further
         than ``DEAD_BAND`` from the viewer on average, pivoting about the one planted foot (about
         the root when none is); never while both feet are planted, which would drag them.
         ``playing`` is the engine's playing segment (``start``, ``frames``, ``warp``, ``align``);
-        ``shown`` the engine's last pose, whose feet give the pivot.
+        ``shown`` the joint positions ``(J, 3)`` displayed last (the engine computes them anyway:
+        a forward kinematics pass here per pivot cost 3 ms), whose planted foot is the pivot.
         """
         if not self.enabled or not 0.0 < dt < 0.25 or playing.joining is not None:
             return
@@ -204,9 +205,7 @@ class FacingSteer:
             foot = planted.index(True)
             # A planted foot stays put: its position is worked out again every PIVOT_S only.
             if self._pivot is None or self._pivot[0] != foot or not 0.0 <= t - self._pivot[1] < PIVOT_S:
-                chain = self._chain.positions(np.asarray(shown[0])[None],
-                                              np.asarray(shown[1], dtype=np.float64)[None])[0]
-                self._pivot = (foot, t, chain[self._contact_slots[foot]])
+                self._pivot = (foot, t, np.array(shown[self.contacts[foot]], dtype=np.float64))
             pivot = self._pivot[2]
         playing.align = turned(playing.align, -math.copysign(DRIFT_SPEED * dt, slope), pivot)
 

@@ -192,10 +192,8 @@ class FootLock:
         The floor is the ``FLOOR_PERCENTILE``-th percentile of the contact joints' heights over
         (a sample of) the pool, the figure height the database's own, and the step budget the
         ``STEP_PERCENTILE``-th percentile speed of the leg joints from one pool frame to the next
-        (pairs that straddle two clips stored side by side are left out: there are as many of them as
-        clips, enough to move a percentile this high).
+        (the few pairs that straddle two clips do not move a percentile this high).
         """
-        from .engine import _covered
         skeleton = db.skeleton()
         height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0) or figure_height(skeleton)
         lock = cls(skeleton, height, 0.0)
@@ -206,7 +204,6 @@ class FootLock:
                                            np.asarray(db.pool_root[::step], dtype=np.float64))
             lock.floor = float(np.percentile(heights, FLOOR_PERCENTILE))
             first = np.arange(0, count - 1, step)
-            first = first[_covered(db, count)[first + 1]]
             if len(first):
                 pairs = np.stack([first, first + 1], axis=1).ravel()
                 now = lock.chain_positions(np.asarray(db.pool_rotations[pairs], dtype=np.float64),
