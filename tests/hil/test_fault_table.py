@@ -119,7 +119,8 @@ def test_an_unusable_take_is_named_and_its_fix_is_read_within_two_seconds(dancin
     take.write_text('{"format": "dancebox-sensor-take", "version": 1, "transport": "serial", "baud": "fast"}\n')
     reply = dancing.ctl("set", key="sensor.url", value=f"replay://{take}")
     assert not reply["ok"] and "baud must be a whole number" in reply["error"]
-    assert "baud" in dancing.status()["sensor_error"]
+    # Status is rebuilt once per frame: the reply may come before the frame that publishes it.
+    dancing.wait_status(lambda s: "baud" in (s["sensor_error"] or ""), timeout=5)
     line_take(take, [b"0.0,0.0,1.0\n"] * 3000)
     took, status = dancing.wait_status(lambda s: s["sensor_error"] is None and s["sensor_present"], timeout=10)
     assert took < 3.0  # retried every second, then connected
