@@ -273,6 +273,8 @@ class Installation:
         now = time.monotonic()
         if self._status is None or key != self._status_key or now - self._status_at >= STATUS_EVERY_S:
             self._status, self._status_key, self._status_at = self._build_status(), key, now
+        # Uptime is read per call (a clock, no file): a status cached at start must not say 0 s.
+        self._status["health"]["uptime_s"] = round(time.monotonic() - self.health.started, 1)
         return self._status
 
     def _build_status(self) -> dict[str, Any]:
