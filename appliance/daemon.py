@@ -283,7 +283,6 @@ class Daemon:
             self.playlist.guard("sensor presence", self.playlist.set_sensor_present, presence)
         if samples is not None:
             self._guarded("installation", self.installation.saw_samples, samples)
-        if samples is not None:
             self.playlist.guard("sensor samples", self.playlist.push_samples, samples)
         for button in buttons:
             self._button(button)

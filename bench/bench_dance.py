@@ -44,15 +44,12 @@ from pathlib import Path
 
 import numpy as np
 
-from _data import data_dir
+from _data import CALM, ENERGETIC, data_dir, passage_specs
 
 LIBRARIES = {"salsa": "mocap/cmu_60_61_salsa", "modern": "mocap/cmu_005_modern_dance"}
 AUDIO = (".wav", ".ogg", ".mp3", ".flac")
 LONG_S, CLIP_MIN_S = 90.0, 15.0
 # What an accelerometer in the right hand reads as calm and as energetic (as in bench_engine.py).
-CALM = [("mocap/cmu_60_61_salsa/60_15_scaled.bvh", 20.0, 34.0), ("mocap/cmu_60_61_salsa/60_14_scaled.bvh", 8.0, 14.0)]
-ENERGETIC = [("mocap/cmu_005_modern_dance/005_06.bvh", 0.0, 7.3), ("mocap/cmu_005_modern_dance/005_19.bvh", 0.0, 7.1),
-             ("mocap/cmu_005_modern_dance/005_08.bvh", 0.0, 6.0)]
 TARGETS = {"ratio": 2.5, "mean_ratio": 3.0, "jumps": 0, "response_bars": 1.0, "r": 0.7}
 
 
@@ -144,25 +141,16 @@ def build(music, library_dir: Path, out: Path, rebuild: bool) -> None:
 def make_takes(data: Path, seconds: float, work: Path) -> tuple[str, str]:
     """Mirrored takes of ``seconds``: calm / energetic / calm and energetic / calm / energetic."""
     from appliance.sensors import recording
-    from offline_tools.sensor_take import ClipSpec, make_take, simulate_force
+    from offline_tools.sensor_take import make_take, simulate_force
 
     rate, third = 100.0, seconds / 3.0
-
-    def clips(pool, length):
-        specs, total, i = [], 0.0, 0
-        while total < length:
-            path, a, b = pool[i % len(pool)]
-            use = min(b - a, length - total)
-            specs.append(ClipSpec(str(data / path), a, a + use))
-            total += use
-            i += 1
-        return specs
 
     urls = []
     for name, order in (("calm_first", (CALM, ENERGETIC, CALM[::-1])), ("lively_first", (ENERGETIC, CALM, ENERGETIC[::-1]))):
         out = work / f"take_{name}_{seconds:.1f}s.jsonl"
         if not out.exists():
-            specs = clips(order[0], third) + clips(order[1], third) + clips(order[2], seconds - 2 * third + 1.0)
+            specs = (passage_specs(data, order[0], third) + passage_specs(data, order[1], third)
+                     + passage_specs(data, order[2], seconds - 2 * third + 1.0))
             header, records = make_take(simulate_force(specs, "right_hand", rate), "witmotion", rate,
                                         note=f"bench_dance: {name.replace('_', ' ')}")
             recording.write_take(out, header, records)
@@ -174,34 +162,19 @@ def make_takes(data: Path, seconds: float, work: Path) -> tuple[str, str]:
 def render(db, samples: np.ndarray, seconds: float, fps: float) -> dict:
     """The engine on a virtual clock, as ``dancebox render`` runs it, keeping what a frame shows."""
     from appliance.engine import DanceEngine
+    from appliance.engine.render import render_frames
 
     started = time.perf_counter()
     engine = DanceEngine(db, seed=0)
     start_s = time.perf_counter() - started
     engine.set_sensor_present(True)
-    decisions: list[dict] = []
-    engine.on_decision = decisions.append
     count = int(math.floor(seconds * fps)) + 1
-    rotations = np.empty((count, len(db.parents), 4))
-    roots = np.empty((count, 3))
-    meter, frame_ms, decision_ms = np.empty(count), [], []
-    fed = 0
-    for k in range(count):
-        t = k / fps
-        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
-        if upto > fed:
-            engine.push_samples(samples[fed:upto])
-            fed = upto
-        seen = len(decisions)
-        tick = time.perf_counter()
-        frame = engine.frame(t)
-        spent = (time.perf_counter() - tick) * 1e3
-        (decision_ms if len(decisions) > seen else frame_ms).append(spent)
-        rotations[k], roots[k], meter[k] = frame.rotations, frame.root, frame.user_intensity
-    dance = replace(db.skeleton(rotations, roots), frame_time=1.0 / fps)
-    return {"dance": dance, "decisions": decisions, "meter": meter, "start_s": start_s,
+    run = render_frames(engine, samples, 0.0, fps, count)
+    dance = replace(db.skeleton(run["rotations"], run["root"]), frame_time=1.0 / fps)
+    decided = run["decided"]
+    return {"dance": dance, "decisions": run["decisions"], "meter": run["meter"], "start_s": start_s,
             "governed": engine.governed_frames,
-            "frame_ms": np.array(frame_ms), "decision_ms": np.array(decision_ms)}
+            "frame_ms": run["frame_ms"][~decided], "decision_ms": run["frame_ms"][decided]}
 
 
 def motion_intensity(dance) -> np.ndarray:

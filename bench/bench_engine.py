@@ -34,7 +34,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from bench._data import data_dir  # noqa: E402
+from bench._data import CALM, ENERGETIC, data_dir, passage_specs  # noqa: E402
 
 SONGS = {
     "blues": "music/gtzan/blues.00017.wav",
@@ -46,9 +46,6 @@ BUILD_ARGS = {"armygeddon": ["--threshold", "0"]}
 LIBRARIES = {"salsa43": "mocap/cmu_60_61_salsa", "modern100": "mocap/cmu_005_modern_dance"}
 RUNS = [("blues", "salsa43"), ("disco", "salsa43"), ("armygeddon", "salsa43"), ("blues", "modern100")]
 # Clips (file, start, end) an accelerometer in the right hand reads as calm or as energetic.
-CALM = [("mocap/cmu_60_61_salsa/60_15_scaled.bvh", 20.0, 34.0), ("mocap/cmu_60_61_salsa/60_14_scaled.bvh", 8.0, 14.0)]
-ENERGETIC = [("mocap/cmu_005_modern_dance/005_06.bvh", 0.0, 7.3), ("mocap/cmu_005_modern_dance/005_19.bvh", 0.0, 7.1),
-             ("mocap/cmu_005_modern_dance/005_08.bvh", 0.0, 6.0)]
 TARGETS = {"decision_ms": 1.0, "frame_ms": {43: 1.0, 100: 2.0}, "alignment_ratio": 2.0, "jump_ratio": 1.0,
            "correlation": 0.7}
 
@@ -64,22 +61,13 @@ def build(song: Path, library: Path, out: Path, extra: list[str]) -> None:
 def make_take(data: Path, seconds: float, out: Path) -> str:
     """A calm / energetic / calm take of ``seconds`` (thirds), as a Wii Remote recording."""
     from appliance.sensors import recording
-    from offline_tools.sensor_take import ClipSpec, make_take as take_records, simulate_force
+    from offline_tools.sensor_take import make_take as take_records, simulate_force
 
     rate = 100.0
     third = seconds / 3.0
 
-    def clips(pool, length):
-        specs, total, i = [], 0.0, 0
-        while total < length:
-            path, a, b = pool[i % len(pool)]
-            use = min(b - a, length - total)
-            specs.append(ClipSpec(str(data / path), a, a + use))
-            total += use
-            i += 1
-        return specs
-
-    specs = clips(CALM, third) + clips(ENERGETIC, third) + clips(CALM[::-1], seconds - 2 * third + 1.0)
+    specs = (passage_specs(data, CALM, third) + passage_specs(data, ENERGETIC, third)
+             + passage_specs(data, CALM[::-1], seconds - 2 * third + 1.0))
     g = simulate_force(specs, "right_hand", rate)
     header, records = take_records(g, "wiimote", rate, note="bench: calm / energetic / calm")
     recording.write_take(out, header, records)

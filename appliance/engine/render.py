@@ -220,11 +220,15 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
 
     ``video`` (a :class:`_VideoOut`) is handed each frame and draws those its own frame rate
     needs; ``progress`` (an object with ``update(frames)``) is advanced as frames are done.
+    Besides the poses it keeps per frame the user's meter ``meter (count,)`` and whether the
+    engine made a decision in it, ``decided (count,) bool`` (benches time the two apart).
     """
     joints = len(engine.db.parents)
     rotations = np.empty((count, joints, 4))
     roots = np.empty((count, 3))
     frame_ms = np.empty(count)
+    meter = np.empty(count)
+    decided = np.zeros(count, dtype=bool)
     decision_ms: list[float] = []
     decisions: list[dict] = []
     engine.on_decision = decisions.append
@@ -242,7 +246,9 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
         frame = engine.frame(t)
         frame_ms[k] = (time.perf_counter() - tick) * 1e3
         if len(decisions) > seen:
+            decided[k] = True
             decision_ms.append(engine.last_decision_seconds * 1e3)
+        meter[k] = frame.user_intensity
         rotations[k] = frame.rotations
         roots[k] = frame.root
         if video is not None:
@@ -253,7 +259,8 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
         video.close()
     engine.on_decision = None
     return {"rotations": rotations, "root": roots, "decisions": decisions, "frame_ms": frame_ms,
-            "decision_ms": np.array(decision_ms), "wall": time.perf_counter() - began}
+            "decision_ms": np.array(decision_ms), "meter": meter, "decided": decided,
+            "wall": time.perf_counter() - began}
 
 
 def render_identity(db, args: argparse.Namespace) -> dict:
