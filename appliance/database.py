@@ -45,6 +45,25 @@ trans_cost             (T,) f4     junction difference (posture + velocity), low
 trans_fallback         (T,) u1     1 where no candidate was under the threshold: nearest kept
 =====================  ==========  ==========================================================
 
+Since format version 2 the file also holds what the engine derives from the pool once (computed by
+:func:`write_database` from the arrays above, see :mod:`appliance.engine.precompute`), so the box
+starts without seconds of forward kinematics over the pool (M motion beats):
+
+=====================  ==========  ==========================================================
+name                   shape       meaning
+=====================  ==========  ==========================================================
+pool_motion_beats      (M,) f8     pool positions (fractional frames) where the body stops
+pool_fastest_step      (P,) f8     fastest joint step into each pool frame (library units)
+pool_step_limits       (2,) f8     p99.9 joint step: motion only; with the seams between clips
+pool_fixed_effort      (P,) f8     the part of each frame's W displacement mapping leaves alone
+joint_weights          (J,) f8     eq. 1's joint weights, read back from W by least squares
+pool_facing            (P,) f4     heading of each pool frame (radians, 0 = +Z); empty when
+                                   the skeleton has no thighs and upper arms to tell it by
+foot_lock_levels       (2,) f8     the foot lock's floor height and library step speed
+=====================  ==========  ==========================================================
+
+A file of an older version is refused with the advice to rebuild it (``dancebox-build db``).
+
 Header keys: ``format``, ``version``, ``song`` (``name``, ``path`` where the build read it, ``sha256``,
 ``duration``, ``tempo``, ``meter``, ``beats_source``: "tracked" or the beat file / ``--bpm`` the user
 gave), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
@@ -73,7 +92,7 @@ from .motion.motion import Motion
 MAGIC = b"DANCEBOX"
 TRAILER_TAG = b"SHA-256:"
 FORMAT_NAME = "dancebox-song-db"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: the engine's pool analysis is stored (ENGINE_SCHEMA)
 ALIGN = 64
 _PREAMBLE = struct.Struct("<8sIQ")
 _TRAILER_SIZE = len(TRAILER_TAG) + 32
@@ -91,6 +110,13 @@ SCHEMA: dict[str, tuple[str, int]] = {
     "trans_offsets": ("<i8", 1), "trans_target": ("<i4", 1), "trans_cost": ("<f4", 1),
     "trans_fallback": ("<u1", 1),
 }
+# Written by write_database itself from the arrays above (appliance.engine.precompute).
+ENGINE_SCHEMA: dict[str, tuple[str, int]] = {
+    "pool_motion_beats": ("<f8", 1), "pool_fastest_step": ("<f8", 1), "pool_step_limits": ("<f8", 1),
+    "pool_fixed_effort": ("<f8", 1), "joint_weights": ("<f8", 1), "pool_facing": ("<f4", 1),
+    "foot_lock_levels": ("<f8", 1),
+}
+FILE_SCHEMA = {**SCHEMA, **ENGINE_SCHEMA}
 REQUIRED_HEADER = ("song", "skeleton", "fps", "clips")
 
 
@@ -109,7 +135,8 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
     header : dict
         JSON-serializable metadata with at least the keys in :data:`REQUIRED_HEADER`.
     arrays : dict of np.ndarray
-        Every array named in :data:`SCHEMA`, cast to its dtype.
+        Every array named in :data:`SCHEMA`, cast to its dtype. Those of :data:`ENGINE_SCHEMA` are
+        computed from them here (any given are computed afresh, so they always match the pool).
 
     Returns
     -------
@@ -120,7 +147,7 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
     if missing:
         raise DatabaseError(f"cannot write {path}: header lacks {', '.join(missing)}")
     absent = [k for k in SCHEMA if k not in arrays]
-    unknown = [k for k in arrays if k not in SCHEMA]
+    unknown = [k for k in arrays if k not in FILE_SCHEMA]
     if absent or unknown:
         raise DatabaseError(f"cannot write {path}: arrays missing {absent}, unknown {unknown}")
     prepared = {}
@@ -130,6 +157,7 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
             raise DatabaseError(f"cannot write {path}: array {name} has {array.ndim} dimensions, expected {ndim}")
         prepared[name] = array
     _check_consistency(prepared, header, str(path))
+    prepared.update(_engine_arrays(prepared, header, str(path)))
 
     table, offset = {}, 0
     for name, array in prepared.items():
@@ -161,6 +189,19 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
         if os.path.exists(tmp):
             os.unlink(tmp)
     return digest.hexdigest()
+
+
+def _engine_arrays(prepared: dict[str, np.ndarray], header: dict, path: str) -> dict[str, np.ndarray]:
+    """The arrays of :data:`ENGINE_SCHEMA` for the database about to be written, cast to their dtypes."""
+    from .engine.precompute import engine_arrays  # the engine imports this module: import when writing
+
+    try:
+        derived = engine_arrays(SongDatabase(path=path, header=header, arrays=prepared, sha256=""))
+    except Exception as exc:  # contents the writer's checks let through but no engine can read
+        raise DatabaseError(f"cannot write {path}: the engine's analysis of the pool failed "
+                            f"({type(exc).__name__}: {exc})") from exc
+    return {name: np.ascontiguousarray(np.asarray(derived[name]).astype(dtype, copy=False))
+            for name, (dtype, _) in ENGINE_SCHEMA.items()}
 
 
 def _check_consistency(a: dict[str, np.ndarray], header: dict, path: str) -> None:
@@ -333,8 +374,7 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
         # The file's bytes are not quoted: over the control socket they could be anyone's secret.
         raise DatabaseError(f"{path}: not a dancebox song database (it does not start with {MAGIC!r})")
     if version != FORMAT_VERSION:
-        raise DatabaseError(f"{path}: database format version {version}; this dancebox reads version "
-                            f"{FORMAT_VERSION}: rebuild it with the matching dancebox-build")
+        raise DatabaseError(_version_message(path, version))
     body_end = _PREAMBLE.size + header_len
     if body_end > size - _TRAILER_SIZE:
         raise DatabaseError(f"{path}: truncated: the header alone needs {body_end} bytes, the file has {size}")
@@ -368,6 +408,16 @@ def load_database(path: str | os.PathLike, *, verify: bool = True) -> SongDataba
                                      offset=body_end + entry["offset"]).reshape(shape)
     _check_loaded(arrays, header, path)
     return SongDatabase(path=path, header=header, arrays=arrays, sha256=stored.hex())
+
+
+def _version_message(path: str, version: int) -> str:
+    """Why a file of another format version is refused, and what to do (the daemon shows it)."""
+    if 0 < version < FORMAT_VERSION:
+        return (f"{path}: database format version {version} is older than this dancebox's {FORMAT_VERSION} "
+                "(it lacks the engine's stored pool analysis): rebuild it with dancebox-build db "
+                "(the same --music and --library)")
+    return (f"{path}: database format version {version}; this dancebox reads version {FORMAT_VERSION}: "
+            "rebuild it with dancebox-build db of this version, or update the box")
 
 
 # dtypes a database may declare: plain little-endian numbers only (np.dtype() of an arbitrary
@@ -487,6 +537,25 @@ def _content_problems(a: dict[str, np.ndarray], header: dict) -> list[str]:
             problems.append("pool_rotations holds rotations that are not unit quaternions")
     if candidates and len(a["cand_scale"]) == candidates and not (a["cand_scale"] > 0).all():
         problems.append("a candidate's time scale is not positive")
+    return problems + _engine_problems(a, pool, joints)
+
+
+def _engine_problems(a: dict[str, np.ndarray], pool: int, joints: int) -> list[str]:
+    """The stored engine arrays (:data:`ENGINE_SCHEMA`) fit the pool they were computed from."""
+    if not all(name in a for name in ENGINE_SCHEMA):  # checking a database about to be written
+        return []
+    problems = []
+    sizes = {"pool_fastest_step": (pool,), "pool_fixed_effort": (pool,), "joint_weights": (joints,),
+             "pool_step_limits": (2,), "foot_lock_levels": (2,), "pool_facing": (pool, 0)}
+    for name, allowed in sizes.items():
+        if len(a[name]) not in allowed:
+            problems.append(f"{name} has {len(a[name])} entries, expected {' or '.join(map(str, allowed))}")
+    for name in ENGINE_SCHEMA:
+        if a[name].size and not np.isfinite(a[name]).all():
+            problems.append(f"{name} holds NaN or infinity")
+    beats = a["pool_motion_beats"]
+    if len(beats) and np.isfinite(beats).all() and (beats.min() < 0 or beats.max() >= max(pool, 1)):
+        problems.append("a motion beat is outside the frame pool")
     return problems
 
 
@@ -502,7 +571,7 @@ def _expected_size(header: dict, body_end: int, path: str) -> int:
     if header.get("format") != FORMAT_NAME:
         raise DatabaseError(f"{path}: header format is {str(header.get('format'))[:40]!r}, expected {FORMAT_NAME!r}")
     table = header["arrays"]
-    missing = [name for name in SCHEMA if name not in table]
+    missing = [name for name in FILE_SCHEMA if name not in table]
     if missing:
         raise DatabaseError(f"{path}: arrays missing from the database: {', '.join(missing)}")
     spans = []
@@ -525,13 +594,13 @@ def _check_entry(name: str, entry, path: str) -> tuple[int, int]:
     dtype, shape, offset = entry.get("dtype"), entry.get("shape"), entry.get("offset")
     if dtype not in ALLOWED_DTYPES:
         raise DatabaseError(f"{where} has dtype {str(dtype)[:20]!r}, expected one of {', '.join(sorted(ALLOWED_DTYPES))}")
-    if name in SCHEMA and dtype != np.dtype(SCHEMA[name][0]).str:
-        raise DatabaseError(f"{where} is {dtype}, expected {SCHEMA[name][0]}")
+    if name in FILE_SCHEMA and dtype != np.dtype(FILE_SCHEMA[name][0]).str:
+        raise DatabaseError(f"{where} is {dtype}, expected {FILE_SCHEMA[name][0]}")
     if not isinstance(shape, list) or len(shape) > 4 or not all(
             isinstance(n, int) and not isinstance(n, bool) and 0 <= n < _MAX_DIM for n in shape):
         raise DatabaseError(f"{where} has shape {str(shape)[:40]}, expected a list of sizes")
-    if name in SCHEMA and len(shape) != SCHEMA[name][1]:
-        raise DatabaseError(f"{where} has {len(shape)} dimensions, expected {SCHEMA[name][1]}")
+    if name in FILE_SCHEMA and len(shape) != FILE_SCHEMA[name][1]:
+        raise DatabaseError(f"{where} has {len(shape)} dimensions, expected {FILE_SCHEMA[name][1]}")
     if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0 or offset % ALIGN:
         raise DatabaseError(f"{where} has offset {str(offset)[:30]}, expected a multiple of {ALIGN} from 0")
     return math.prod(shape) * np.dtype(dtype).itemsize, offset

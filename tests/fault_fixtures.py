@@ -15,7 +15,8 @@ import numpy as np
 from appliance import database as dbfile
 
 
-def raw_database(path: str | Path, header: dict, arrays: dict[str, np.ndarray]) -> Path:
+def raw_database(path: str | Path, header: dict, arrays: dict[str, np.ndarray],
+                 version: int = dbfile.FORMAT_VERSION) -> Path:
     """Write `arrays` and `header` in the .dbx layout with a valid checksum, skipping every check."""
     table, offset, blobs = {}, 0, []
     for name, array in arrays.items():
@@ -24,10 +25,10 @@ def raw_database(path: str | Path, header: dict, arrays: dict[str, np.ndarray]) 
         blob = array.tobytes() + b"\0" * dbfile._pad(array.nbytes)
         blobs.append(blob)
         offset += len(blob)
-    full = dict(header, format=dbfile.FORMAT_NAME, version=dbfile.FORMAT_VERSION, arrays=table)
+    full = dict(header, format=dbfile.FORMAT_NAME, version=version, arrays=table)
     head = json.dumps(full, separators=(",", ":")).encode()
     head += b" " * dbfile._pad(dbfile._PREAMBLE.size + len(head))
-    body = dbfile._PREAMBLE.pack(dbfile.MAGIC, dbfile.FORMAT_VERSION, len(head)) + head + b"".join(blobs)
+    body = dbfile._PREAMBLE.pack(dbfile.MAGIC, version, len(head)) + head + b"".join(blobs)
     Path(path).write_bytes(body + dbfile.TRAILER_TAG + hashlib.sha256(body).digest())
     return Path(path)
 
@@ -40,6 +41,13 @@ def altered_database(source: str | Path, path: str | Path, *, header: dict | Non
     contents = {name: np.array(a) for name, a in db.arrays.items()}
     contents.update(arrays)
     return raw_database(path, {**base, **(header or {})}, contents)
+
+
+def old_format_database(source: str | Path, path: str | Path) -> Path:
+    """`source` as format version 1 wrote it: the same song, without the engine's stored arrays."""
+    db = dbfile.load_database(source)
+    base = {k: v for k, v in db.header.items() if k not in ("format", "version", "arrays")}
+    return raw_database(path, base, {name: np.array(db.arrays[name]) for name in dbfile.SCHEMA}, version=1)
 
 
 def flipped_dtype_database(source: str | Path, path: str | Path) -> Path:

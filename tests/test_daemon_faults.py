@@ -15,7 +15,8 @@ from appliance.daemon import Daemon, SensorLink
 from appliance.sensors import Sample, SensorState
 
 from engine_fixtures import synthetic_database
-from fault_fixtures import flipped_dtype_database, song_database, wrong_contents_database, write_wav
+from fault_fixtures import (flipped_dtype_database, old_format_database, song_database, wrong_contents_database,
+                            write_wav)
 
 BASE = {"audio.backend": "null", "display.backend": "none", "sensor.url": ["none"], "control.socket": ""}
 
@@ -58,7 +59,9 @@ def test_a_missing_song_file_halts_and_the_song_starts_when_it_appears(db, tmp_p
 
 
 @pytest.mark.parametrize("damage, why", [(flipped_dtype_database, "checksum mismatch"),
-                                         (wrong_contents_database, "a transition points to no candidate")])
+                                         (wrong_contents_database, "a transition points to no candidate"),
+                                         (old_format_database, "current.dbx: database format version 1 is older "
+                                                               "than this dancebox's 2")])
 def test_a_damaged_database_halts_and_a_new_one_is_picked_up(db, tmp_path, damage, why):
     target = damage(db, tmp_path / "current.dbx")
     clock = VirtualClock()
@@ -66,6 +69,8 @@ def test_a_damaged_database_halts_and_a_new_one_is_picked_up(db, tmp_path, damag
     try:
         run_for(daemon, clock, 0.2)
         assert why in daemon.status()["halted"]
+        if damage is old_format_database:  # the daemon stays up and says how to fix it
+            assert "rebuild it with dancebox-build db" in daemon.status()["halted"]
         target.write_bytes(db.read_bytes())  # a new database is deployed
         run_for(daemon, clock, 0.2)
         assert daemon.halted is None and daemon.session is not None

@@ -44,9 +44,10 @@ from ..errors import DatabaseError
 from ..motion import quaternions as quat
 from . import _quat
 from .blending import Blend, RootAlignment
-from .displacement import SegmentLine, displace_pose, line_steps, target_d
+from .displacement import SegmentLine, displace_pose, target_d
 from .facing import FacingSteer
 from .foot_contact import FootLock
+from .precompute import stored_arrays
 from .selection import Choice, Selector, Window
 from .settings import EngineSettings
 from .timewarp import Warp, build_warp
@@ -145,14 +146,18 @@ class DanceEngine:
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
-        self._kinematic, _, self._fastest, self._limit, self._select_limit = analyse_pool(db, self.settings.max_warp)
+        # The pool's analysis is stored with the database (precompute.py): read, not recomputed.
+        pool = stored_arrays(db)
+        self._kinematic = np.asarray(pool["pool_motion_beats"], dtype=np.float64)
+        self._fastest = np.asarray(pool["pool_fastest_step"], dtype=np.float64)
+        self._limit, self._select_limit = (float(v) for v in pool["pool_step_limits"])
         self._use_motion_beats()
         self._use_speed_limits()
         rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))
         self.selector.set_swing(db.parents, rest, self._select_limit * db.fps)
-        self.selector.set_unscaled_effort(*unscaled_effort(db))
+        self.selector.set_unscaled_effort(np.asarray(pool["pool_fixed_effort"], dtype=np.float64),
+                                          np.asarray(pool["joint_weights"], dtype=np.float64))
         self._effort_sum = self.selector.effort_sum
-        self._line_steps = line_steps(db.pool_rotations, db.cand_start, db.cand_frames)
         self._fixed_sum = self.selector.fixed_sum
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._schedule = self._build_schedule()
@@ -495,9 +500,18 @@ class DanceEngine:
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
-        line = SegmentLine.of_candidate(self._rotations, self._roots, start, frames, self._line_steps[candidate])
+        line = SegmentLine.of_candidate(self._rotations, self._roots, start, frames, self._line_step(start, frames))
         return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f), line,
                         float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
+
+    def _line_step(self, start: int, frames: int) -> np.ndarray:
+        """``log(q_s^-1 q_e)`` ``(J, 3)`` of the candidate at pool frames ``start .. start + frames - 1``.
+
+        One pose's logarithm (tens of microseconds) when a segment is prepared, rather than every
+        candidate's at start (a (C, J, 3) table: 0.2 s and 17 MB for a 90 s song)."""
+        first = np.asarray(self._rotations[start], dtype=np.float64)
+        last = np.asarray(self._rotations[start + max(frames, 1) - 1], dtype=np.float64)
+        return _quat.qlog(_quat.qmul(_quat.qconj(first), last))
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Make ``incoming`` the playing segment at ``t``, to be joined on the pose now shown.

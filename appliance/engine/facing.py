@@ -131,7 +131,8 @@ class FacingSteer:
         Direction (radians about Y, 0 = +Z) the dancer should face.
     """
 
-    def __init__(self, db, height: float, contacts: list[int] = (), viewer_yaw: float = 0.0, chunk: int = 8192):
+    def __init__(self, db, height: float, contacts: list[int] = (), viewer_yaw: float = 0.0, chunk: int = 8192,
+                 stored: bool = True):
         self.viewer_yaw = float(viewer_yaw)
         self.height = float(height)
         sides = side_joints(db.skeleton())
@@ -150,6 +151,11 @@ class FacingSteer:
         self._contact_slots = [slots[j] for j in self.contacts]
         self._look = max(int(DRIFT_LOOK_S * db.fps), 1)
         rotations, roots = db.pool_rotations, db.pool_root
+        # Stored with the database (see precompute.py): no kinematics of the whole pool at start.
+        facing = getattr(db, "arrays", {}).get("pool_facing") if stored else None
+        if facing is not None and len(facing) == len(rotations):
+            self.pool_facing = facing
+            return
         self.pool_facing = np.empty(len(rotations), dtype=np.float32)
         for lo in range(0, len(rotations), chunk):
             hi = min(lo + chunk, len(rotations))

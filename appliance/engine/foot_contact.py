@@ -186,16 +186,21 @@ class FootLock:
         self._gate = 1.0
 
     @classmethod
-    def for_database(cls, db, sample_frames: int = 20000) -> "FootLock":
+    def for_database(cls, db, sample_frames: int = 20000, stored: bool = True) -> "FootLock":
         """A foot lock for ``db``'s skeleton, the floor taken from its own frames.
 
         The floor is the ``FLOOR_PERCENTILE``-th percentile of the contact joints' heights over
         (a sample of) the pool, the figure height the database's own, and the step budget the
         ``STEP_PERCENTILE``-th percentile speed of the leg joints from one pool frame to the next
-        (the few pairs that straddle two clips do not move a percentile this high).
+        (the few pairs that straddle two clips do not move a percentile this high). With
+        ``stored``, both are read from the database's ``foot_lock_levels`` when it has them
+        (written with it, see :mod:`.precompute`): no kinematics of the pool at start.
         """
         skeleton = db.skeleton()
         height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0) or figure_height(skeleton)
+        levels = getattr(db, "arrays", {}).get("foot_lock_levels") if stored else None
+        if levels is not None and len(levels) == 2:
+            return cls(skeleton, height, float(levels[0]), float(levels[1]))
         lock = cls(skeleton, height, 0.0)
         if lock.legs:
             count = len(db.pool_rotations)
