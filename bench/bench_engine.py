@@ -6,8 +6,9 @@ calm and of energetic dancers, written as a Wii Remote take and decoded by the b
 render the song with it on a virtual clock, and score the render with ``dancebox-build eval``'s
 functions. Printed, with PASS/FAIL:
 
-* per decision (selection + preparing the next segment): p99 under 1 ms;
-* per displayed frame, pose synthesis: p99 under 1 ms (43 joints) / 2 ms (100 joints);
+* engine start (the database already loaded): at most 0.2 s;
+* per decision (selection + preparing the next segment): p99 at most 0.5 ms;
+* per displayed frame, pose synthesis: p99 at most 0.5 ms (43 and 100 joints);
 * beat alignment (Bailando, sigma 0.05 s) at least 2x that of random real dance (the library's
   clips laid on the song at random offsets, see ``evaluate.random_baseline``);
 * no joint jump above the library's 99.9th percentile of per-frame joint displacement;
@@ -16,16 +17,22 @@ functions. Printed, with PASS/FAIL:
 Times are thread CPU time (what the engine costs; robust when other processes share the cores)
 with wall-clock time next to them.
 
-Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--json]``
+``--baseline DIR`` times another checkout of the project (``git archive REV | tar -x -C DIR``)
+against this one instead, on the same databases (its copy written as format version 1 when it is
+older) and the same takes, alternating the two ``--repeats`` times in subprocesses, and prints the
+median of each figure side by side with the ratio: on a shared machine only such ratios mean much.
+
+Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--json] [--baseline DIR [--repeats N]]``
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
 import subprocess
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -35,6 +42,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from bench._data import CALM, ENERGETIC, data_dir, passage_specs  # noqa: E402
+from bench._engine_timing import drive, start, summary  # noqa: E402
 
 SONGS = {
     "blues": "music/gtzan/blues.00017.wav",
@@ -44,10 +52,11 @@ SONGS = {
 # The song ends in near silence: no library rhythm matches its last segment above the default.
 BUILD_ARGS = {"armygeddon": ["--threshold", "0"]}
 LIBRARIES = {"salsa43": "mocap/cmu_60_61_salsa", "modern100": "mocap/cmu_005_modern_dance"}
-RUNS = [("blues", "salsa43"), ("disco", "salsa43"), ("armygeddon", "salsa43"), ("blues", "modern100")]
+RUNS = [("blues", "salsa43"), ("disco", "salsa43"), ("armygeddon", "salsa43"), ("blues", "modern100"),
+        ("armygeddon", "modern100")]
 # Clips (file, start, end) an accelerometer in the right hand reads as calm or as energetic.
-TARGETS = {"decision_ms": 1.0, "frame_ms": {43: 1.0, 100: 2.0}, "alignment_ratio": 2.0, "jump_ratio": 1.0,
-           "correlation": 0.7}
+TARGETS = {"start_s": 0.2, "decision_ms": 0.5, "frame_ms": {43: 0.5, 100: 0.5}, "alignment_ratio": 2.0,
+           "jump_ratio": 1.0, "correlation": 0.7}
 
 
 def build(song: Path, library: Path, out: Path, extra: list[str]) -> None:
@@ -75,55 +84,27 @@ def make_take(data: Path, seconds: float, out: Path) -> str:
 
 
 def run_one(db_path: Path, take_url: str, seconds: float, fps: float = 60.0) -> dict:
-    from appliance.database import SongDatabase
-    from appliance.engine import DanceEngine
     from appliance.engine.render import load_sensor
     from offline_tools.evaluate import evaluate
 
-    db = SongDatabase.load(db_path)
+    db, engine, started = start(str(db_path))
     samples = load_sensor(take_url)
-    started = time.perf_counter()
-    engine = DanceEngine(db, seed=0)
-    load_s = time.perf_counter() - started
-    decision_cpu, decision_wall = [], []
-    decide = engine._decide
-
-    def timed(*args):
-        cpu, wall = time.thread_time(), time.perf_counter()
-        decide(*args)
-        decision_cpu.append((time.thread_time() - cpu) * 1e3)
-        decision_wall.append((time.perf_counter() - wall) * 1e3)
-
-    engine._decide = timed  # measure the decisions apart from the frames they happen in
     count = int(min(seconds, float(db.segments[-1, 1])) * fps)
-    rotations = np.empty((count, len(db.parents), 4))
-    roots = np.empty((count, 3))
-    frame_cpu, frame_wall = [], []
-    fed = 0
-    for k in range(count):
-        t = k / fps
-        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
-        engine.push_samples(samples[fed:upto])
-        fed = upto
-        before = len(decision_cpu)
-        cpu, wall = time.thread_time(), time.perf_counter()
-        frame = engine.frame(t)
-        cpu, wall = (time.thread_time() - cpu) * 1e3, (time.perf_counter() - wall) * 1e3
-        if len(decision_cpu) == before:
-            frame_cpu.append(cpu)
-            frame_wall.append(wall)
-        rotations[k], roots[k] = frame.rotations, frame.root
-    dance = replace(db.skeleton(rotations, roots), frame_time=1.0 / fps)
+    times = drive(engine, samples, count, fps, keep=True)
+    timing = summary(times)
+    dance = replace(db.skeleton(times["rotations"], times["roots"]), frame_time=1.0 / fps)
     report = evaluate(db, dance, samples=samples, log=list(engine.decisions))
     response = report["response"]
     return {
-        "db": db_path.name, "joints": len(db.parents), "seconds": count / fps, "engine_load_s": round(load_s, 2),
+        "db": db_path.name, "joints": len(db.parents), "seconds": count / fps,
+        "load_s": round(started["load_s"], 3), "engine_load_s": round(started["start_wall_s"], 3),
+        "engine_start_cpu_s": round(started["start_cpu_s"], 3),
         "candidates_per_segment": round(db.num_candidates / db.num_segments, 1),
-        "decisions": len(decision_cpu),
-        "decision_cpu_ms_p50": _p(decision_cpu, 50), "decision_cpu_ms_p99": _p(decision_cpu, 99),
-        "decision_wall_ms_p99": _p(decision_wall, 99),
-        "frame_cpu_ms_p50": _p(frame_cpu, 50), "frame_cpu_ms_p99": _p(frame_cpu, 99),
-        "frame_wall_ms_p99": _p(frame_wall, 99),
+        "decisions": timing["decisions"],
+        "decision_cpu_ms_p50": timing["decision_cpu_ms_p50"], "decision_cpu_ms_p99": timing["decision_cpu_ms_p99"],
+        "decision_wall_ms_p99": timing["decision_wall_ms_p99"],
+        "frame_cpu_ms_p50": timing["frame_cpu_ms_p50"], "frame_cpu_ms_p99": timing["frame_cpu_ms_p99"],
+        "frame_wall_ms_p99": timing["frame_wall_ms_p99"],
         "beat_alignment": round(report["beat_alignment"], 3),
         "baseline_random": round(report["baseline_random"]["beat_alignment"], 3),
         "alignment_ratio": round(report["alignment_vs_baseline"], 2),
@@ -146,8 +127,9 @@ def _r(value) -> float | None:
 def verdicts(row: dict) -> dict:
     frame_target = TARGETS["frame_ms"][43 if row["joints"] <= 43 else 100]
     return {
-        "decision": row["decision_cpu_ms_p99"] < TARGETS["decision_ms"],
-        "frame": row["frame_cpu_ms_p99"] < frame_target,
+        "start": row["engine_start_cpu_s"] <= TARGETS["start_s"],
+        "decision": row["decision_cpu_ms_p99"] <= TARGETS["decision_ms"],
+        "frame": row["frame_cpu_ms_p99"] <= frame_target,
         "alignment": row["alignment_ratio"] >= TARGETS["alignment_ratio"],
         "jump": row["joint_jump_ratio"] <= TARGETS["jump_ratio"],
         "correlation": (row["correlation_lag1"] or 0.0) >= TARGETS["correlation"],
@@ -160,9 +142,13 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=90.0, help="longest render per song")
     parser.add_argument("--quick", action="store_true", help="only the first run")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--baseline", help="another checkout of the project: time it against this one")
+    parser.add_argument("--repeats", type=int, default=3, help="with --baseline: runs of each, alternating")
     args = parser.parse_args()
     data, work = data_dir(), Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    if args.baseline:
+        return compare(data, work, Path(args.baseline), args)
     rows = []
     for song, library in RUNS[:1] if args.quick else RUNS:
         db_path = work / f"{song}_{library}.dbx"
@@ -181,9 +167,78 @@ def main() -> int:
     return 0
 
 
+COMPARED = [("start_cpu_s", "start s cpu"), ("start_wall_s", "start s wall"), ("load_s", "load s wall"),
+            ("decision_cpu_ms_p99", "decision p99 ms cpu"), ("decision_wall_ms_p99", "decision p99 ms wall"),
+            ("frame_cpu_ms_p99", "frame p99 ms cpu"), ("frame_wall_ms_p99", "frame p99 ms wall"),
+            ("decision_cpu_ms_p50", "decision p50 ms cpu"), ("frame_cpu_ms_p50", "frame p50 ms cpu")]
+
+
+def compare(data: Path, work: Path, baseline: Path, args) -> int:
+    """Time ``baseline``'s engine against this one's, alternating runs, medians side by side."""
+    from appliance.database import SongDatabase
+
+    results = []
+    for song, library in RUNS[:1] if args.quick else RUNS:
+        db_path = work / f"{song}_{library}.dbx"
+        build(data / SONGS[song], data / LIBRARIES[library], db_path, BUILD_ARGS.get(song, []))
+        seconds = min(args.seconds, float(SongDatabase.load(db_path, verify=False).segments[-1, 1]))
+        take = make_take(data, seconds, work / f"take_{int(seconds)}s.jsonl")
+        old_path = _for_baseline(db_path, baseline)
+        runs: dict[str, list[dict]] = {"baseline": [], "this": []}
+        for _ in range(max(args.repeats, 1)):
+            for name, code, path in (("baseline", baseline, old_path), ("this", REPO, db_path)):
+                env = dict(os.environ, PYTHONPATH=str(code))
+                out = subprocess.run([sys.executable, str(REPO / "bench" / "_engine_timing.py"), str(path), take,
+                                      str(seconds)], env=env, check=True, capture_output=True, text=True).stdout
+                runs[name].append(json.loads(out.strip().splitlines()[-1]))
+        row = {"db": db_path.name, "joints": runs["this"][0]["joints"], "repeats": len(runs["this"])}
+        for key, _ in COMPARED:
+            old = float(np.median([r[key] for r in runs["baseline"]]))
+            new = float(np.median([r[key] for r in runs["this"]]))
+            row[key] = {"baseline": round(old, 4), "this": round(new, 4), "ratio": round(old / new, 2) if new else None}
+        results.append(row)
+        if not args.json:
+            print(f"{row['db']} (J={row['joints']}, median of {row['repeats']} alternating runs each)", flush=True)
+            for key, label in COMPARED:
+                v = row[key]
+                print(f"    {label:22s} baseline {v['baseline']:9.4f}  this {v['this']:9.4f}  = {v['ratio']}x faster",
+                      flush=True)
+    if args.json:
+        print(json.dumps(results))
+    return 0
+
+
+def _for_baseline(db_path: Path, baseline: Path) -> Path:
+    """The database as ``baseline``'s loader reads it: the same arrays, as format version 1 when
+    that checkout predates the stored engine arrays (version 2)."""
+    text = (baseline / "appliance" / "database.py").read_text()
+    if "ENGINE_SCHEMA" in text:
+        return db_path
+    from appliance import database as dbfile
+
+    out = db_path.with_suffix(".v1.dbx")
+    if out.exists() and out.stat().st_mtime >= db_path.stat().st_mtime:
+        return out
+    db = dbfile.load_database(db_path)
+    header = {k: v for k, v in db.header.items() if k not in ("format", "version", "arrays")}
+    arrays = {name: np.ascontiguousarray(db.arrays[name]) for name in dbfile.SCHEMA}
+    table, offset, blobs = {}, 0, []
+    for name, array in arrays.items():
+        table[name] = {"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset}
+        blobs.append(array.tobytes() + b"\0" * dbfile._pad(array.nbytes))
+        offset += len(blobs[-1])
+    head = json.dumps(dict(header, format=dbfile.FORMAT_NAME, version=1, arrays=table), separators=(",", ":")).encode()
+    head += b" " * dbfile._pad(dbfile._PREAMBLE.size + len(head))
+    body = dbfile._PREAMBLE.pack(dbfile.MAGIC, 1, len(head)) + head + b"".join(blobs)
+    out.write_bytes(body + dbfile.TRAILER_TAG + hashlib.sha256(body).digest())
+    return out
+
+
 def _line(row: dict) -> str:
     ok = {k: "PASS" if v else "FAIL" for k, v in row["pass"].items()}
     return (f"{row['db']:28s} J={row['joints']:3d} {row['seconds']:5.1f}s {row['candidates_per_segment']:6.0f} cand/seg | "
+            f"start {row['engine_start_cpu_s']:.3f} s cpu ({row['engine_load_s']:.3f} wall, load {row['load_s']:.3f}) "
+            f"{ok['start']} | "
             f"decision p99 {row['decision_cpu_ms_p99']:.3f} ms cpu ({row['decision_wall_ms_p99']:.3f} wall) {ok['decision']} | "
             f"frame p99 {row['frame_cpu_ms_p99']:.3f} ms cpu ({row['frame_wall_ms_p99']:.3f} wall) {ok['frame']} | "
             f"BAS {row['beat_alignment']:.3f} vs random {row['baseline_random']:.3f} = {row['alignment_ratio']:.2f}x {ok['alignment']} | "

@@ -60,7 +60,9 @@ _HOLD_S = 0.035   # a switch this soon after the last frame blends from that fra
 _NO_ALIGNMENT = RootAlignment.identity()   # immutable: one for every freshly prepared segment
 _GOVERNOR_SHARE = 0.97   # of the library's p99.9 joint speed: the most a displayed joint moves
 _GOVERN_GAP_S = 0.1      # frames further apart than this (a stall, a seek) are not held back
-_GOVERN_STEPS = 6        # bisection steps on how far towards the wanted pose a held frame goes
+_GOVERN_STEPS = 6        # most poses tried for how far towards the wanted pose a held frame goes
+_GOVERN_CLOSE = 0.96     # a held frame whose largest step is this share of the cap is close enough
+_GOVERN_AIM = 0.99       # share of the cap a step of the share aims at (the step is not quite linear)
 
 
 @dataclass
@@ -261,8 +263,8 @@ class DanceEngine:
         and the library's own frames exceed its 99.9th percentile in 0.1 % of them. What is shown
         is the last word: when some joint would move further since the frame shown last than
         ``_GOVERNOR_SHARE`` of the library's p99.9 speed allows in that time, the frame shows the
-        pose part of the way there (nlerp of every joint, by bisection on the share), and the
-        next frames catch up. Like the foot lock, it never feeds back into the engine's own pose.
+        pose part of the way there (nlerp of every joint, the share found by :meth:`_held_back`),
+        and the next frames catch up. Like the foot lock, it never feeds back into the engine's own pose.
         """
         positions = self.kinematics.positions(rotations, root)
         last = self._displayed
@@ -270,24 +272,43 @@ class DanceEngine:
         if last is not None and 0.0 < t - last[0] <= _GOVERN_GAP_S and math.isfinite(self._limit):
             _, last_rot, last_root, last_pos = last
             cap = _GOVERNOR_SHARE * self._limit * self.db.fps * (t - last[0])
-            if float(np.max(np.einsum("jk,jk->j", positions - last_pos, positions - last_pos))) > cap * cap:
+            far = float(np.max(np.einsum("jk,jk->j", positions - last_pos, positions - last_pos)))
+            if far > cap * cap:
                 self.governed_frames += 1
-                rotations, root, positions = self._held_back(last_rot, last_root, last_pos, rotations, root, cap)
+                rotations, root, positions = self._held_back(last_rot, last_root, last_pos, rotations, root, cap,
+                                                             math.sqrt(far))
         self._displayed = (t, rotations, root, positions)
         return rotations, root, positions
 
-    def _held_back(self, last_rot, last_root, last_pos, rotations, root, cap):
-        low, best = 0.0, (last_rot, last_root, last_pos)
-        high = 1.0
+    def _held_back(self, last_rot, last_root, last_pos, rotations, root, cap, far):
+        """The pose a share w of the way from the last shown to the wanted one whose largest joint
+        step stays within ``cap`` (the wanted pose's is ``far``), with w as large as found.
+
+        Over one frame the largest step grows nearly linearly with w, so w is aimed at the cap by
+        secant steps (each checked by forward kinematics; the first almost always lands within
+        ``_GOVERN_CLOSE`` of the cap), bisecting when a step would leave the bracket: one or two
+        poses a held frame instead of six.
+        """
+        low, high, best = 0.0, 1.0, (last_rot, last_root, last_pos)
+        w, moved_w, moved = 0.0, 0.0, 0.0   # the last pose tried under the cap, and its step
+        guess = _GOVERN_AIM * cap / far
         for _ in range(_GOVERN_STEPS):
-            w = 0.5 * (low + high)
+            if not low < guess < high:
+                guess = 0.5 * (low + high)
+            w = guess
             rot = _quat.nlerp(last_rot, rotations, w)
             at = last_root + w * (root - last_root)
             pos = self.kinematics.positions(rot, at)
-            if float(np.max(np.einsum("jk,jk->j", pos - last_pos, pos - last_pos))) <= cap * cap:
-                low, best = w, (rot, at, pos)
+            step = math.sqrt(float(np.max(np.einsum("jk,jk->j", pos - last_pos, pos - last_pos))))
+            if step <= cap:
+                low, best, moved_w, moved = w, (rot, at, pos), w, step
+                if step >= _GOVERN_CLOSE * cap:
+                    break
             else:
                 high = w
+            # The secant through the last two poses tried (or through no move at w = 0).
+            guess = w + (_GOVERN_AIM * cap - step) * (w - moved_w) / max(step - moved, 1e-12) \
+                if w != moved_w else w * _GOVERN_AIM * cap / max(step, 1e-12)
         return best
 
     def _use_speed_limits(self) -> None:

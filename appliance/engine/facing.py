@@ -199,11 +199,11 @@ class FacingSteer:
         first = playing.start + min(int(playing.warp(t)), playing.frames - 1)
         last = min(first + self._look, playing.start + playing.frames)
         headings = self.pool_facing[first:last:_STRIDE].astype(np.float64) + _yaw(playing.align.turn) - self.viewer_yaw
-        off = np.abs(wrap(headings))
-        if not len(off) or float(off.mean()) <= DEAD_BAND:
+        wrapped = wrap(headings)
+        if not len(wrapped) or float(np.abs(wrapped).mean()) <= DEAD_BAND:
             return
         # The slope of the mean |heading + turn| at no turn: turn against it.
-        slope = float(np.sign(wrap(headings)).mean())
+        slope = float(np.sign(wrapped).mean())
         if abs(slope) < 0.2:
             return
         pivot = playing.align.target
@@ -279,12 +279,16 @@ def turned(align: RootAlignment, angle: float, pivot: np.ndarray) -> RootAlignme
     ``root'' = R (root' - P) + P`` with ``root' = align(root)``: the turn composes with the
     alignment's, and its target moves to ``R (target - P) + P``.
     """
-    extra = np.array([math.cos(0.5 * angle), 0.0, math.sin(0.5 * angle), 0.0])
-    p = np.array([float(pivot[0]), 0.0, float(pivot[2])])
+    # On floats: the slow drift turns every frame, and numpy's per-call cost is all it would add.
+    ew, ey = math.cos(0.5 * angle), math.sin(0.5 * angle)   # the extra turn (ew, 0, ey, 0)
+    w, x, y, z = (float(v) for v in align.turn)
+    turn = np.array([ew * w - ey * y, ew * x + ey * z, ew * y + ey * w, ew * z - ey * x])
+    px, pz = float(pivot[0]), float(pivot[2])
     c, s = math.cos(angle), math.sin(angle)
-    d = np.asarray(align.target, dtype=np.float64) - p
-    target = p + np.array([c * d[0] + s * d[2], d[1], -s * d[0] + c * d[2]])
-    return RootAlignment(quat.qmul(extra, np.asarray(align.turn, dtype=np.float64)), align.pivot, target)
+    dx, dy, dz = (float(v) for v in align.target)
+    dx, dz = dx - px, dz - pz
+    target = np.array([px + c * dx + s * dz, dy, pz - s * dx + c * dz])
+    return RootAlignment(turn, align.pivot, target)
 
 
 def _yaw(q: np.ndarray) -> float:
