@@ -60,6 +60,9 @@ joint_weights          (J,) f8     eq. 1's joint weights, read back from W by le
 pool_facing            (P,) f4     heading of each pool frame (radians, 0 = +Z); empty when
                                    the skeleton has no thighs and upper arms to tell it by
 foot_lock_levels       (2,) f8     the foot lock's floor height and library step speed
+cand_peak_step         (C,) f8     fastest joint step inside each candidate (its d cap's basis)
+cand_rhythm_misfit     (C,) f8     share of its segment's beats the warp leaves without a motion
+                                   beat, for the settings in header ``engine_arrays``
 =====================  ==========  ==========================================================
 
 A file of an older version is refused with the advice to rebuild it (``dancebox-build db``).
@@ -69,7 +72,8 @@ Header keys: ``format``, ``version``, ``song`` (``name``, ``path`` where the bui
 gave), ``skeleton`` (``family``, ``joint_names``, ``rotation_orders``, ``figure_height``),
 ``fps`` (frame rate of the pool), ``clips`` (list of ``name``, ``sha256``, ``fps``, ``frames``, and
 ``family``, the skeleton family the clip was captured on, with ``retargeted``), ``builder``
-(settings used), ``arrays`` (the table: dtype, shape, offset).
+(settings used), ``engine_arrays`` (``rhythm_settings``: the engine settings ``cand_rhythm_misfit``
+was computed for), ``arrays`` (the table: dtype, shape, offset).
 """
 
 from __future__ import annotations
@@ -114,7 +118,7 @@ SCHEMA: dict[str, tuple[str, int]] = {
 ENGINE_SCHEMA: dict[str, tuple[str, int]] = {
     "pool_motion_beats": ("<f8", 1), "pool_fastest_step": ("<f8", 1), "pool_step_limits": ("<f8", 1),
     "pool_fixed_effort": ("<f8", 1), "joint_weights": ("<f8", 1), "pool_facing": ("<f4", 1),
-    "foot_lock_levels": ("<f8", 1),
+    "foot_lock_levels": ("<f8", 1), "cand_peak_step": ("<f8", 1), "cand_rhythm_misfit": ("<f8", 1),
 }
 FILE_SCHEMA = {**SCHEMA, **ENGINE_SCHEMA}
 REQUIRED_HEADER = ("song", "skeleton", "fps", "clips")
@@ -163,7 +167,10 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
     for name, array in prepared.items():
         table[name] = {"dtype": array.dtype.str, "shape": list(array.shape), "offset": offset}
         offset += array.nbytes + _pad(array.nbytes)
-    full_header = dict(header, format=FORMAT_NAME, version=FORMAT_VERSION, arrays=table)
+    from .engine.precompute import engine_header
+
+    full_header = dict(header, format=FORMAT_NAME, version=FORMAT_VERSION, engine_arrays=engine_header(),
+                       arrays=table)
     header_bytes = json.dumps(full_header, separators=(",", ":"), allow_nan=False).encode()
     header_bytes += b" " * _pad(_PREAMBLE.size + len(header_bytes))
 
@@ -545,7 +552,9 @@ def _engine_problems(a: dict[str, np.ndarray], pool: int, joints: int) -> list[s
     if not all(name in a for name in ENGINE_SCHEMA):  # checking a database about to be written
         return []
     problems = []
+    candidates = len(a["cand_clip"])
     sizes = {"pool_fastest_step": (pool,), "pool_fixed_effort": (pool,), "joint_weights": (joints,),
+             "cand_peak_step": (candidates,), "cand_rhythm_misfit": (candidates,),
              "pool_step_limits": (2,), "foot_lock_levels": (2,), "pool_facing": (pool, 0)}
     for name, allowed in sizes.items():
         if len(a[name]) not in allowed:

@@ -88,12 +88,14 @@ def _with_table(source, tmp_path, edit) -> str:
     data = bytearray(open(source, "rb").read())
     from appliance import database as dbfile
     import hashlib
-    _, _, length = dbfile._PREAMBLE.unpack_from(data, 0)
+    magic, version, length = dbfile._PREAMBLE.unpack_from(data, 0)
     header = json.loads(bytes(data[dbfile._PREAMBLE.size:dbfile._PREAMBLE.size + length]))
     edit(header["arrays"])
     text = json.dumps(header, separators=(",", ":")).encode()
-    assert len(text) <= length
-    data[dbfile._PREAMBLE.size:dbfile._PREAMBLE.size + length] = text + b" " * (length - len(text))
+    # Array offsets count from the header's end: a longer header takes more 64-byte blocks.
+    grown = length + dbfile.ALIGN * -(-max(len(text) - length, 0) // dbfile.ALIGN)
+    data[:dbfile._PREAMBLE.size + length] = (dbfile._PREAMBLE.pack(magic, version, grown) + text
+                                             + b" " * (grown - len(text)))
     end = len(data) - 40
     data[end + 8:] = hashlib.sha256(bytes(data[:end])).digest()
     path = tmp_path / "t.dbx"

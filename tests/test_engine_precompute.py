@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from appliance.database import ENGINE_SCHEMA, SCHEMA, SongDatabase, load_database
-from appliance.engine import DanceEngine
+from appliance.engine import DanceEngine, EngineSettings
 from appliance.engine.precompute import engine_arrays
 from appliance.errors import DatabaseError
 from engine_fixtures import real_database
@@ -52,6 +52,8 @@ def test_engine_start_reads_the_stored_arrays_and_dances_as_if_it_had_computed_t
     assert np.shares_memory(engine.selector.joint_weights, db.joint_weights)
     assert engine.facing.pool_facing is db.pool_facing
     assert (engine.foot_lock.floor, engine.foot_lock.step_speed) == tuple(db.foot_lock_levels)
+    assert np.shares_memory(engine.selector.rhythm_misfit, db.cand_rhythm_misfit)
+    np.testing.assert_array_equal(engine.selector.rhythm_misfit, recomputing.selector.rhythm_misfit)
     assert start_s < 0.5 * recompute_s, (start_s, recompute_s)
     for k in range(240):
         a, b = engine.frame(k / 30.0), recomputing.frame(k / 30.0)
@@ -67,3 +69,13 @@ def test_an_old_format_database_is_refused_with_the_advice_to_rebuild_it(salsa_p
         message = str(caught.value)
         assert str(old) in message and "format version 1" in message
         assert "rebuild it with dancebox-build db" in message
+
+
+def test_the_stored_rhythm_misfit_is_only_used_for_the_settings_it_was_computed_for(salsa_path):
+    db = load_database(salsa_path)
+    other = DanceEngine(db, EngineSettings(max_warp=0.1))
+    assert not np.shares_memory(other.selector.rhythm_misfit, db.cand_rhythm_misfit)
+    np.testing.assert_array_equal(other.selector.rhythm_misfit,
+                                  DanceEngine(_in_memory(db), EngineSettings(max_warp=0.1)).selector.rhythm_misfit)
+    other.update_settings(max_warp=EngineSettings().max_warp)   # back to what the database holds
+    np.testing.assert_array_equal(other.selector.rhythm_misfit, db.cand_rhythm_misfit)

@@ -57,6 +57,9 @@ DECISION_LOG_LENGTH = 4096
 _END, _INSIDE = 0, 1
 _REWIND_S = 0.5   # a clock going back further than this is a restart of the song
 _HOLD_S = 0.035   # a switch this soon after the last frame blends from that frame
+# The settings the rhythm misfit of every candidate depends on (the time warp's walk over the beats):
+# a change of any of them computes it again; the database stores it for the defaults.
+RHYTHM_SETTINGS = ("warp_keys", "beat_snap_fraction", "max_warp")
 _NO_ALIGNMENT = RootAlignment.identity()   # immutable: one for every freshly prepared segment
 _GOVERNOR_SHARE = 0.97   # of the library's p99.9 joint speed: the most a displayed joint moves
 _GOVERN_GAP_S = 0.1      # frames further apart than this (a stall, a seek) are not held back
@@ -153,6 +156,8 @@ class DanceEngine:
         self._kinematic = np.asarray(pool["pool_motion_beats"], dtype=np.float64)
         self._fastest = np.asarray(pool["pool_fastest_step"], dtype=np.float64)
         self._limit, self._select_limit = (float(v) for v in pool["pool_step_limits"])
+        self._peak = np.asarray(pool["cand_peak_step"], dtype=np.float64)
+        self._stored_misfit = stored_misfit(db, pool)   # (rhythm settings, misfit) or None
         self._use_motion_beats()
         self._use_speed_limits()
         rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))
@@ -205,7 +210,7 @@ class DanceEngine:
         self.user.update_settings(new)
         if new.max_warp != old.max_warp:
             self._use_speed_limits()   # the warp may play a piece faster: violent frames and d caps move
-        if (new.warp_keys, new.beat_snap_fraction, new.max_warp) != (old.warp_keys, old.beat_snap_fraction, old.max_warp):
+        if any(getattr(new, name) != getattr(old, name) for name in RHYTHM_SETTINGS):
             self._use_motion_beats()
         if reschedule:
             self._schedule = self._build_schedule()
@@ -315,13 +320,16 @@ class DanceEngine:
         """Violent frames and per-candidate d caps for the current ``max_warp``."""
         warp = self.settings.max_warp
         self.selector.set_violent_frames(violent_frames(self.db, self._fastest, self._select_limit, warp))
-        self._d_cap = _speed_caps(self.db, self._fastest, self._select_limit, warp)
+        self._d_cap = _speed_caps(self._peak, self._select_limit, warp)
         self.selector.set_speed_caps(self._d_cap)
 
     def _use_motion_beats(self) -> None:
-        self._keyframes = (self._kinematic if self.settings.warp_keys == "kinematic"
-                           else np.sort(np.asarray(self.db.pool_keyframes, dtype=np.float64)))
-        self.selector.set_motion_beats(self._keyframes)
+        self._keyframes = warp_keyframes(self.db, self._kinematic, self.settings)
+        stored = self._stored_misfit
+        if stored is not None and stored[0] == {name: getattr(self.settings, name) for name in RHYTHM_SETTINGS}:
+            self.selector.set_rhythm_misfit(stored[1])   # as the database was built for these settings
+        else:
+            self.selector.set_motion_beats(self._keyframes)
 
     # ================================================================ timeline
     def _build_schedule(self) -> np.ndarray:
@@ -818,14 +826,36 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096,
     return float(alpha[0]) * root_speed, alpha
 
 
-def _speed_caps(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:
-    """Largest d per candidate ``(C,)`` that keeps its fastest joint under ``limit`` (at least 1)."""
+def candidate_peaks(db: SongDatabase, fastest: np.ndarray) -> np.ndarray:
+    """Fastest joint step ``(C,)`` inside each candidate, from the pool's per-frame ``fastest (P,)``."""
     starts = np.asarray(db.cand_start, dtype=np.int64) + 1
     stops = np.maximum(starts + np.asarray(db.cand_frames, dtype=np.int64) - 1, starts + 1)
     bounds = np.stack([starts, np.minimum(stops, len(fastest))], axis=1).ravel()
-    peak = np.maximum.reduceat(np.append(fastest, 0.0), np.minimum(bounds, len(fastest)))[::2]
+    return np.maximum.reduceat(np.append(fastest, 0.0), np.minimum(bounds, len(fastest)))[::2]
+
+
+def _speed_caps(peak: np.ndarray, limit: float, max_warp: float) -> np.ndarray:
+    """Largest d per candidate ``(C,)`` that keeps its fastest joint step ``peak (C,)`` under
+    ``limit`` (at least 1)."""
     peak = peak * (1.0 + max_warp)   # the warp may play a piece faster
     return np.maximum(1.0, limit / np.maximum(peak, 1e-12))
+
+
+def warp_keyframes(db: SongDatabase, kinematic: np.ndarray, settings: EngineSettings) -> np.ndarray:
+    """The pool positions ``(K,)`` the time warp anchors on beats: the motion beats of
+    :func:`analyse_pool` (``warp_keys = "kinematic"``) or the database's Weight Effort keyframes."""
+    if settings.warp_keys == "kinematic":
+        return kinematic
+    return np.sort(np.asarray(db.pool_keyframes, dtype=np.float64))
+
+
+def stored_misfit(db: SongDatabase, pool: dict[str, np.ndarray]) -> tuple[dict, np.ndarray] | None:
+    """The rhythm settings the database's ``cand_rhythm_misfit`` was computed for, and the misfit."""
+    used = db.header.get("engine_arrays", {}).get("rhythm_settings") if isinstance(
+        db.header.get("engine_arrays"), dict) else None
+    if not isinstance(used, dict) or "cand_rhythm_misfit" not in pool:
+        return None
+    return used, np.asarray(pool["cand_rhythm_misfit"], dtype=np.float64)
 
 
 def _check_database(db: SongDatabase) -> None:

@@ -177,6 +177,11 @@ class Selector:
         self.rhythm_misfit = misfit
         self._refresh_static()
 
+    def set_rhythm_misfit(self, misfit: np.ndarray) -> None:
+        """The misfit ``(C,)`` :meth:`set_motion_beats` would compute, as the database stores it."""
+        self.rhythm_misfit = np.asarray(misfit, dtype=np.float64)
+        self._refresh_static()
+
     # ----------------------------------------------------------------- eq. 4
     def target(self, current_intensity: float, user_change: float, user_level: float) -> float:
         """The motion intensity eq. 4 aims at (with the optional pull to the user's level)."""
@@ -366,7 +371,7 @@ class Selector:
             while a >= 0:
                 carry[a, j] = float(np.linalg.norm(rest[j] - rest[a]))
                 a = int(parents[a])
-        self._swing = carry[1:]
+        self._swing = carry[1:][:, _undominated(parents, carry[1:])]
         self._speed_limit = float(speed_limit)
 
     def _posture_weights(self) -> np.ndarray:
@@ -456,6 +461,24 @@ class Selector:
         start = self._noise_at % (len(self._noise) - n + 1)
         self._noise_at += 7919
         return int(np.argmin(cost + self._noise[start:start + n]))
+
+
+def _undominated(parents: np.ndarray, carry: np.ndarray) -> np.ndarray:
+    """Columns ``(K,)`` of the swing matrix ``carry (J - 1, J)`` that can hold its largest product.
+
+    A joint none of whose ancestors is further from it than from one of its children can never
+    swing further than that child (the turns are angles, never negative, and the child also turns
+    with the joint itself), so its column cannot hold the maximum: dropping it leaves the result
+    as it was and the product small (a quarter of the columns with 100 joints, under the size at
+    which the BLAS starts threads, which cost more than they save on a box that is busy dancing).
+    """
+    parents = np.asarray(parents, dtype=np.int64)
+    keep = np.ones(carry.shape[1], dtype=bool)
+    for child in range(len(parents)):
+        joint = int(parents[child])
+        if joint >= 0 and keep[joint] and np.all(carry[:, child] >= carry[:, joint]):
+            keep[joint] = False
+    return np.flatnonzero(keep)
 
 
 def rank_intensity(values: np.ndarray) -> np.ndarray:

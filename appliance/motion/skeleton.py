@@ -7,6 +7,7 @@ conventions, so no stage hard-codes one skeleton's joint names.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 from dataclasses import replace
@@ -34,6 +35,7 @@ _PARTS = {
 }
 
 
+@functools.lru_cache(maxsize=4096)   # find_joint splits every name once per role: 50 ms at engine start
 def split_side(name: str) -> tuple[str | None, str]:
     """``('left'|'right'|None, part)`` of a joint name, e.g. ``'CC_Base_L_Hand' -> ('left', 'hand')``."""
     bare = _PREFIXES.sub("", name.strip())
