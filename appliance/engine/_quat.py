@@ -73,18 +73,29 @@ def nlerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
     return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
 
 
+def _matrix_table() -> tuple[np.ndarray, np.ndarray]:
+    """``(16, 9)`` table M and ``(9,)`` identity with ``R = I + (q q^T).ravel() @ M`` (row-major 3x3)."""
+    w, x, y, z = range(4)
+    terms = {  # entry -> {(i, k): coefficient of q_i q_k}
+        (0, 0): {(y, y): -2, (z, z): -2}, (0, 1): {(x, y): 2, (w, z): -2}, (0, 2): {(x, z): 2, (w, y): 2},
+        (1, 0): {(x, y): 2, (w, z): 2}, (1, 1): {(x, x): -2, (z, z): -2}, (1, 2): {(y, z): 2, (w, x): -2},
+        (2, 0): {(x, z): 2, (w, y): -2}, (2, 1): {(y, z): 2, (w, x): 2}, (2, 2): {(x, x): -2, (y, y): -2},
+    }
+    table = np.zeros((16, 9))
+    for (r, c), products in terms.items():
+        for (i, k), coefficient in products.items():
+            table[4 * i + k, 3 * r + c] = coefficient
+    return table, np.eye(3).ravel()
+
+
+_MATRIX, _EYE = _matrix_table()
+
+
 def to_matrix_into(q: np.ndarray, out: np.ndarray) -> None:
-    """Write rotation matrices of ``q (J, 4)`` into ``out[:, :3, :3]`` (``out`` is ``(J, 4, 4)``)."""
-    w, x, y, z = q.T
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    out[:, 0, 0] = 1 - 2 * (yy + zz)
-    out[:, 0, 1] = 2 * (xy - wz)
-    out[:, 0, 2] = 2 * (xz + wy)
-    out[:, 1, 0] = 2 * (xy + wz)
-    out[:, 1, 1] = 1 - 2 * (xx + zz)
-    out[:, 1, 2] = 2 * (yz - wx)
-    out[:, 2, 0] = 2 * (xz - wy)
-    out[:, 2, 1] = 2 * (yz + wx)
-    out[:, 2, 2] = 1 - 2 * (xx + yy)
+    """Write rotation matrices of ``q (J, 4)`` into ``out[:, :3, :3]`` (``out`` is ``(J, 4, 4)``).
+
+    The entries are quadratic in q: one outer product and one small matrix product give all nine
+    (``1 - 2 (y^2 + z^2)``, ``2 (xy - wz)``, ...), where one numpy call per entry cost three times as much.
+    """
+    outer = (q[:, :, None] * q[:, None, :]).reshape(len(q), 16)
+    out[:, :3, :3] = (outer @ _MATRIX + _EYE).reshape(len(q), 3, 3)
