@@ -49,7 +49,7 @@ from .facing import FacingSteer
 from .foot_contact import FootLock
 from .selection import Choice, Selector, Window
 from .settings import EngineSettings
-from .timewarp import Warp, build_warp
+from .timewarp import BeatClock, Warp, build_warp
 from .user_intensity import UserIntensity
 
 DECISION_LOG_LENGTH = 4096
@@ -145,6 +145,9 @@ class DanceEngine:
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
+        # The dance's own clock, which eases into every beat: the warp, blends, d's ramp and the
+        # facing turn all run on it, so the body's speed dips on the beats (timewarp.BeatClock).
+        self._clock = BeatClock(self._beats, self.settings.beat_ease, self._period)
         self._kinematic, _, self._fastest, self._limit, self._select_limit = analyse_pool(db, self.settings.max_warp)
         self._use_motion_beats()
         self._use_speed_limits()
@@ -196,6 +199,7 @@ class DanceEngine:
         self.settings = new
         self.selector.update_settings(new)
         self.user.update_settings(new)
+        self._clock.ease = new.beat_ease   # shared by every prepared warp
         if new.max_warp != old.max_warp:
             self._use_speed_limits()   # the warp may play a piece faster: violent frames and d caps move
         if (new.warp_keys, new.beat_snap_fraction, new.max_warp) != (old.warp_keys, old.beat_snap_fraction, old.max_warp):
@@ -230,7 +234,7 @@ class DanceEngine:
         self._run_events(t)
         self._ramp_d(t)
         shown = None if self._displayed is None else self._displayed[3]
-        self.facing.drift(self._playing, t, t - self._last_t, shown)   # towards the viewer (facing.py)
+        self.facing.drift(self._playing, t, self._clock(t) - self._clock(self._last_t), shown)   # facing.py
         rotations, root = self._pose(self._playing, t)
         self._shown = (rotations, root)
         self._last_t = t
@@ -240,7 +244,7 @@ class DanceEngine:
             rotations, root = self.foot_lock.apply(t, rotations, root)
         rotations, root, positions = self._govern(t, rotations, root)
         playing = self._playing
-        if playing.blend is not None and playing.blend.done(t):
+        if playing.blend is not None and playing.blend.done(self._clock(t)):
             playing.blend = None
         return PoseFrame(
             t=t, rotations=rotations, root=root, positions=positions,
@@ -496,7 +500,7 @@ class DanceEngine:
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
         line = SegmentLine.of_candidate(self._rotations, self._roots, start, frames, self._line_steps[candidate])
-        return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f), line,
+        return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f, self._clock), line,
                         float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -522,7 +526,9 @@ class DanceEngine:
         playing.align = self.facing.at_join(playing.align, playing.start + ahead, playing.frames - ahead,
                                             shown_rot, shown_root)
         aligned_rot, aligned_root = playing.align.apply(raw_rot, raw_root)
-        playing.blend = Blend.between(t, self.settings.blend_s, shown_rot, shown_root, aligned_rot, aligned_root)
+        # The fade runs on the beat clock: it pauses on the beats, where the body's stop must show.
+        playing.blend = Blend.between(self._clock(t), self.settings.blend_s, shown_rot, shown_root,
+                                      aligned_rot, aligned_root)
 
     def _segment_at(self, local: float) -> int:
         index = int(np.searchsorted(self._segments[:, 0], local, side="right")) - 1
@@ -551,11 +557,11 @@ class DanceEngine:
             self._join(playing, t, rotations, root)
         rotations, root = playing.align.apply(rotations, root)
         if playing.blend is not None:
-            rotations, root = playing.blend.apply(t, rotations, root)
+            rotations, root = playing.blend.apply(self._clock(t), rotations, root)
         return rotations, root
 
     def _ramp_d(self, t: float) -> None:
-        dt = t - self._last_t
+        dt = self._clock(t) - self._clock(self._last_t)   # d's change pauses on the beats too
         if self.settings.d_ramp_s <= 0.0:
             self._d = self._d_target
         elif dt > 0.0:

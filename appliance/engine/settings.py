@@ -100,6 +100,14 @@ class EngineSettings:
         Largest local deviation of the time warp from the candidate's own scale (fraction).
     beat_snap_fraction : float
         A keyframe is moved onto a beat only when it is nearer than this fraction of a beat period.
+    beat_ease : float
+        How far the dance slows into every beat (:class:`~appliance.engine.timewarp.BeatClock`): the
+        warped motion, blends, d's ramp and the facing turn run at ``1 - beat_ease`` of their speed on
+        a beat and up to ``1 + beat_ease / 2`` mid-way, so the body's stops land on the beats (a
+        dancer hitting the accents). 0.85 was chosen by song: on 7 songs x 2 libraries (60 s each)
+        the beat alignment rose with it (4.1x random real dance at 0.5, 4.6x at 0.7, 4.9x at 0.85,
+        5.0x at 0.95) while the frames the governor holds back grew (3.6 % to 5.2 %); 0.85 is the
+        smallest value within 5 % of the best. Other songs were scored with it (bench_dance.py).
     warp_keys : str
         What the time warp puts on the beats: ``"kinematic"`` (default) the moments the joints'
         positions stop (minima of mean joint speed, computed from the pool when the engine
@@ -139,6 +147,7 @@ class EngineSettings:
     neutral_intensity: float = 0.5
     max_warp: float = 0.25
     beat_snap_fraction: float = 0.45
+    beat_ease: float = 0.85
     warp_keys: str = "kinematic"
     foot_lock: bool = True
 
@@ -190,7 +199,7 @@ _BOUNDS: dict[str, tuple] = {
     "window_min_s": (float, 0.1, 30.0), "range_tau_s": (float, 1.0, 36000.0),
     "range_low_pct": (float, 0.0, 100.0), "range_high_pct": (float, 0.0, 100.0),
     "range_min_decades": (float, 0.0, 6.0), "neutral_intensity": (float, 0.0, 1.0),
-    "max_warp": (float, 0.0, 0.5), "beat_snap_fraction": (float, 0.0, 0.5),
+    "max_warp": (float, 0.0, 0.5), "beat_snap_fraction": (float, 0.0, 0.5), "beat_ease": (float, 0.0, 0.95),
     "warp_keys": (str, WARP_KEYS),
     "foot_lock": (bool,),
 }

@@ -11,6 +11,7 @@ candidate's own rate, so the warp never visibly speeds up or stalls the motion.
 from __future__ import annotations
 
 import bisect
+import math
 
 import numpy as np
 
@@ -104,13 +105,17 @@ class Warp:
     ----------
     times, frames : np.ndarray [shape=(A,)]
         Anchors, both strictly increasing (A >= 2).
+    clock : BeatClock, optional
+        Read the anchors on this clock instead of song time (see :class:`BeatClock`): the rate
+        then eases into every beat.
     """
 
-    __slots__ = ("times", "frames", "_t", "_f", "_m")
+    __slots__ = ("times", "frames", "clock", "_t", "_f", "_m")
 
-    def __init__(self, times: np.ndarray, frames: np.ndarray):
+    def __init__(self, times: np.ndarray, frames: np.ndarray, clock: "BeatClock | None" = None):
         self.times = np.asarray(times, dtype=np.float64)
         self.frames = np.asarray(frames, dtype=np.float64)
+        self.clock = clock
         t, f = self.times.tolist(), self.frames.tolist()
         secant = [(f[k + 1] - f[k]) / max(t[k + 1] - t[k], 1e-12) for k in range(len(t) - 1)]
         slopes = [secant[0]]
@@ -120,10 +125,12 @@ class Warp:
         self._t, self._f, self._m = t, f, slopes
 
     def shifted(self, offset: float) -> "Warp":
-        return Warp(self.times + offset, self.frames)
+        return Warp(self.times + offset, self.frames, self.clock)
 
     def __call__(self, t: float) -> float:
         """The (fractional) candidate frame shown at music time ``t`` (held at the ends)."""
+        if self.clock is not None:
+            t = self.clock(t)
         times = self._t
         if t <= times[0]:
             return self._f[0]
@@ -135,6 +142,72 @@ class Warp:
         s2, s3 = s * s, s * s * s
         return ((2 * s3 - 3 * s2 + 1) * self._f[k] + (s3 - 2 * s2 + s) * h * self._m[k]
                 + (3 * s2 - 2 * s3) * self._f[k + 1] + (s3 - s2) * h * self._m[k + 1])
+
+
+class BeatClock:
+    """Song time -> the dance's clock, which slows into every beat and makes up for it between.
+
+    A dancer hits a beat by slowing into it. Between two beats ``b0 < b1`` (``h = b1 - b0``,
+    ``x = (t - b0) / h``)::
+
+        tau(t) = b0 + h * ((1 - ease) * x + ease * x^2 * (3 - 2 x))
+
+    so ``tau`` passes through every beat (``tau(b) = b``), is monotone, advances one beat per beat,
+    and runs at ``1 - ease`` of song speed on the beats and ``1 + ease / 2`` mid-way. Whatever the
+    engine plays on this clock (the warped motion, a blend's fade, the ramp of d, the slow facing
+    turn) moves ``1 - ease`` as fast on a beat as around it: the joints' speed dips on the beat
+    itself, where the music's beat alignment looks for the body's stop, even where the source
+    motion had no stop of its own (the anchors of :func:`build_warp` put its own stops there when it
+    has one). Before the first and after the last beat it is song time; it repeats every
+    ``period`` (the song loops). ``ease`` may be changed in place (live settings).
+
+    Parameters
+    ----------
+    beats : np.ndarray [shape=(B,)]
+        Beat times of one pass of the song, sorted.
+    ease : float
+        In [0, 1): 0 is song time.
+    period : float, optional
+        Length of one pass of the song (the clock repeats); none: no repeat.
+    """
+
+    __slots__ = ("ease", "_beats", "_period")
+
+    def __init__(self, beats: np.ndarray, ease: float, period: float | None = None):
+        self.ease = float(ease)
+        # Only strictly increasing beats: a repeated annotation would be an empty interval.
+        beats = np.asarray(beats, dtype=np.float64)
+        keep = np.concatenate([[True], np.diff(beats) > 1e-6]) if len(beats) else np.zeros(0, dtype=bool)
+        self._beats = beats[keep].tolist()
+        self._period = float(period) if period else 0.0
+
+    def __call__(self, t: float) -> float:
+        ease, beats = self.ease, self._beats
+        if ease <= 0.0 or len(beats) < 2:
+            return t
+        base = 0.0
+        if self._period > 0.0:
+            base = math.floor(t / self._period) * self._period
+        local = t - base
+        if local <= beats[0] or local >= beats[-1]:
+            return t
+        k = bisect.bisect_right(beats, local) - 1
+        b0 = beats[k]
+        h = beats[k + 1] - b0
+        x = (local - b0) / h
+        return base + b0 + h * (x + ease * x * x * (3.0 - 2.0 * x) - ease * x)
+
+    def rate(self, t: float) -> float:
+        """``d tau / dt`` at ``t``: ``1 - ease`` on a beat, ``1 + ease / 2`` mid-way, 1 outside."""
+        ease, beats = self.ease, self._beats
+        if ease <= 0.0 or len(beats) < 2:
+            return 1.0
+        local = t - (math.floor(t / self._period) * self._period if self._period > 0.0 else 0.0)
+        if local < beats[0] or local > beats[-1]:
+            return 1.0
+        k = min(bisect.bisect_right(beats, local) - 1, len(beats) - 2)
+        x = (local - beats[k]) / (beats[k + 1] - beats[k])
+        return 1.0 - ease + 6.0 * ease * x * (1.0 - x)
 
 
 def anchored_beats(m0: float, m1: float, starts: np.ndarray, frames: np.ndarray, keyframes: np.ndarray,
