@@ -138,6 +138,20 @@ def build(music, library_dir: Path, out: Path, rebuild: bool) -> None:
         build_from_analyses(music, clips, family, out, settings)
 
 
+def _loads(out: Path) -> bool:
+    """True when ``out`` is a database of the current format (no build needed)."""
+    from appliance.database import SongDatabase
+    from appliance.errors import DanceboxError
+
+    if not out.exists():
+        return False
+    try:
+        SongDatabase.load(out, verify=False)
+        return True
+    except DanceboxError:
+        return False
+
+
 def make_takes(data: Path, seconds: float, work: Path) -> tuple[str, str]:
     """Mirrored takes of ``seconds``: calm / energetic / calm and energetic / calm / energetic."""
     from appliance.sensors import recording
@@ -330,16 +344,21 @@ def main() -> int:
     rows = []
     print(_header(), flush=True)
     for song in tqdm(songs, desc="songs", unit="song", disable=not sys.stderr.isatty()):
-        try:
-            music = analyse(song)
-        except Exception as exc:  # one bad song never stops the bench
-            print(f"{song.name}: cannot analyse: {exc}", flush=True)
-            continue
+        outs = {library: work / f"{song.name}__{library}.dbx" for library in args.libraries}
+        music = None
+        # The song is analysed only when a database must be built: scoring reads the database alone.
+        if args.rebuild or not all(_loads(out) for out in outs.values()):
+            try:
+                music = analyse(song)
+            except Exception as exc:  # one bad song never stops the bench
+                print(f"{song.name}: cannot analyse: {exc}", flush=True)
+                continue
         takes = make_takes(data, song.seconds, work)
         for library in args.libraries:
-            out = work / f"{song.name}__{library}.dbx"
+            out = outs[library]
             try:
-                build(music, data / LIBRARIES[library], out, args.rebuild)
+                if music is not None:
+                    build(music, data / LIBRARIES[library], out, args.rebuild)
                 db = SongDatabase.load(out)
                 figure = work / "figures" / f"{song.name}__{library}.png" if song.seconds >= LONG_S else None
                 row = score_pair(db, song, takes, args.fps, figure)

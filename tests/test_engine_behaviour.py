@@ -194,6 +194,7 @@ def test_memory_stays_flat_over_a_long_run(synthetic_db):
 @pytest.mark.parametrize("changes", [
     {"max_warp": 0.1}, {"max_warp": 0.4, "beat_snap_fraction": 0.3},
     {"blend_s": 0.2, "window_min_s": 2.0}, {"range_low_pct": 30.0, "range_tau_s": 20.0, "switch_at": "beat"},
+    {"beat_ease": 0.3},
 ])
 def test_a_live_settings_change_leaves_the_engine_as_a_fresh_one(synthetic_db, changes):
     """update_settings re-derives all a fresh engine derives: same speed caps, costs, schedule, frames."""
