@@ -232,9 +232,11 @@ class DanceEngine:
             self.restart(t)
         t = max(t, self._last_t)
         self._run_events(t)
-        self._ramp_d(t)
+        # d's ramp and the facing turn advance on the beat clock too: they pause on the beats.
+        dtau = -self._clock(self._last_t) + self._clock(t)   # t last: the frame's poses reuse it
+        self._ramp_d(dtau)
         shown = None if self._displayed is None else self._displayed[3]
-        self.facing.drift(self._playing, t, self._clock(t) - self._clock(self._last_t), shown)   # facing.py
+        self.facing.drift(self._playing, t, dtau, shown)   # towards the viewer (facing.py)
         rotations, root = self._pose(self._playing, t)
         self._shown = (rotations, root)
         self._last_t = t
@@ -560,8 +562,7 @@ class DanceEngine:
             rotations, root = playing.blend.apply(self._clock(t), rotations, root)
         return rotations, root
 
-    def _ramp_d(self, t: float) -> None:
-        dt = self._clock(t) - self._clock(self._last_t)   # d's change pauses on the beats too
+    def _ramp_d(self, dt: float) -> None:
         if self.settings.d_ramp_s <= 0.0:
             self._d = self._d_target
         elif dt > 0.0:

@@ -171,7 +171,7 @@ class BeatClock:
         Length of one pass of the song (the clock repeats); none: no repeat.
     """
 
-    __slots__ = ("ease", "_beats", "_period")
+    __slots__ = ("ease", "_beats", "_period", "_memo")
 
     def __init__(self, beats: np.ndarray, ease: float, period: float | None = None):
         self.ease = float(ease)
@@ -180,11 +180,20 @@ class BeatClock:
         keep = np.concatenate([[True], np.diff(beats) > 1e-6]) if len(beats) else np.zeros(0, dtype=bool)
         self._beats = beats[keep].tolist()
         self._period = float(period) if period else 0.0
+        self._memo = (math.nan, 0.0, 0.0)   # (t, ease, tau): a frame asks for the same t several times
 
     def __call__(self, t: float) -> float:
         ease, beats = self.ease, self._beats
         if ease <= 0.0 or len(beats) < 2:
             return t
+        memo = self._memo
+        if memo[0] == t and memo[1] == ease:
+            return memo[2]
+        tau = self._tau(t, ease, beats)
+        self._memo = (t, ease, tau)
+        return tau
+
+    def _tau(self, t: float, ease: float, beats: list[float]) -> float:
         base = 0.0
         if self._period > 0.0:
             base = math.floor(t / self._period) * self._period
