@@ -118,3 +118,40 @@ def test_eval_refuses_a_dance_rendered_from_another_database(tmp_path, db_path, 
     assert dancebox_build(["eval", "--db", str(db_path), "--dance", str(dance), "--baseline", "none"]) == 0
     out = capsys.readouterr().out
     assert "on the beat" in out and "library's own 99.9th percentile" in out
+
+
+def test_video_encodes_with_the_fastest_x264_preset_and_refuses_an_unknown_one(tmp_path, db_path, capsys):
+    from appliance.engine.render import VIDEO_PRESET, X264_PRESETS
+
+    assert VIDEO_PRESET == X264_PRESETS[0] == "ultrafast"
+    with pytest.raises(SystemExit):
+        dancebox(["render", "--db", str(db_path), "--out", str(tmp_path / "d.bvh"), "--video",
+                  str(tmp_path / "v.mp4"), "--x264-preset", "warpspeed"])
+    assert "warpspeed" in capsys.readouterr().err and not (tmp_path / "v.mp4").exists()
+
+
+def test_a_gl_error_is_caught_once_per_frame_when_per_call_checks_are_off():
+    # A fresh interpreter: PyOpenGL reads the flag at its first import only.
+    code = """
+import numpy as np
+from appliance.display import _gl
+assert _gl.batch_rendering()
+from appliance.display import Scene, open_display
+from appliance.errors import DisplayError
+display = open_display("offscreen", 64, 36)
+scene = Scene(positions=np.zeros((0, 3), np.float32), parents=np.zeros(0, int), figure_height=1.7)
+display.draw(scene)                         # a good frame passes
+_gl.gles2().glEnable(0x1234)                # not a capability: GL_INVALID_ENUM, raised by no call now
+try:
+    display.draw(scene)
+except DisplayError as exc:
+    print("caught:", exc)
+"""
+    import os
+    import sys
+
+    env = dict(os.environ)
+    env.pop("PYOPENGL_ERROR_CHECKING", None)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "caught: GL error 0x0500" in done.stdout

@@ -16,6 +16,21 @@ if "OpenGL" not in sys.modules:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
+def batch_rendering() -> bool:
+    """Turn off PyOpenGL's check after every GL call, for a process that draws frames as fast as it can.
+
+    Those checks (a ``glGetError`` and Python bookkeeping per call, ~100 calls a frame) cost
+    about a millisecond a frame with llvmpipe; the offscreen display checks ``glGetError`` once
+    per frame instead (:meth:`OffscreenDisplay._draw`). Only possible before PyOpenGL is first
+    imported (it reads the flag then); returns whether it took effect. ``dancebox render --video``
+    calls it; the box's displays keep the per-call checks.
+    """
+    if "OpenGL" in sys.modules:
+        return False
+    os.environ.setdefault("PYOPENGL_ERROR_CHECKING", "0")
+    return True
+
+
 def gles2():
     """Return the ``OpenGL.GLES2`` module, raising DisplayError when PyOpenGL cannot load it."""
     try:

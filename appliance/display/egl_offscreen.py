@@ -53,6 +53,10 @@ class OffscreenDisplay(Display):
         self._context.make_current()
         self._framebuffer.bind()
         self._renderer.draw(scene)
+        # One check per frame (PyOpenGL's per-call checks may be off, see _gl.batch_rendering).
+        error = int(self._gl.glGetError())
+        if error != self._gl.GL_NO_ERROR:
+            raise DisplayError(f"GL error 0x{error:04x} while drawing a frame offscreen")
         # Start rasterizing now (llvmpipe works in other threads) while Python builds the next frame.
         self._gl.glFlush()
 

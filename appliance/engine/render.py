@@ -20,6 +20,10 @@ import numpy as np
 from ..errors import ConfigError, DanceboxError
 
 _STATUS_EVERY_S = 0.5
+# ultrafast at x264's default quality (CRF 23): about half superfast's encoding CPU per frame, for
+# files of about 1.3 MB per 10 s at 640x360 (bench/bench_video.py).
+VIDEO_PRESET, VIDEO_CRF = "ultrafast", 23
+X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,6 +52,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="override an engine setting, e.g. --set switch_at=segment (repeatable)")
     p.add_argument("--size", default="640x360",
                    help="video frame size WxH (default 640x360; 960x540 or 1280x720 take 2-3x longer)")
+    p.add_argument("--x264-preset", default=VIDEO_PRESET, choices=X264_PRESETS,
+                   help=f"x264 speed preset of --video (default {VIDEO_PRESET}: the fastest; superfast or veryfast make "
+                        "files 1.5-3x smaller and take 1.5-2x the encoding time)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(handler=run_render)
@@ -370,8 +377,10 @@ def song_audio(given: str | None, database: str, song: dict) -> str | None:
 
 def open_video(args: argparse.Namespace, db) -> _VideoOut:
     try:
-        from ..display import open_display
+        from ..display import _gl, open_display
         from ..display.video import VideoWriter
+
+        _gl.batch_rendering()
     except ImportError as exc:
         raise DanceboxError(f"--video: the display module is not available here ({exc})") from None
     try:
@@ -390,7 +399,7 @@ def open_video(args: argparse.Namespace, db) -> _VideoOut:
     display = open_display("offscreen", width, height)
     try:
         writer = VideoWriter(args.video, width, height, video_fps, audio=audio, audio_offset=args.start,
-                             rgba_bottom_up=True, preset="superfast")
+                             rgba_bottom_up=True, preset=args.x264_preset, quality=VIDEO_CRF)
     except Exception:
         display.close()
         raise
