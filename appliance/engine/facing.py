@@ -43,6 +43,7 @@ MAX_TURN = math.radians(90.0)    # largest extra turn at one transition
 DRIFT_SPEED = math.radians(45.0)  # radians per second, the slow turn between joins
 DRIFT_LOOK_S = 1.5               # seconds of the segment ahead the slow turn looks at
 PIVOT_S = 0.2                    # seconds a planted foot's position is reused as the pivot
+LEASH_SHARE = 0.5                # share of the foot lock's leash a join's turn may move a planted foot
 _STRIDE = 4                      # every 4th pool frame is enough to judge a segment's headings
 
 
@@ -236,8 +237,8 @@ class FacingSteer:
         limit = MAX_TURN
         if len(held) >= 2:
             half = 0.5 * math.hypot(held[0][0] - held[1][0], held[0][2] - held[1][2])
-            if half > 1e-9:  # neither foot may move more than half the leash
-                limit = min(limit, 0.5 * LEASH * self.height / half)
+            if half > 1e-9:  # neither foot may move more than LEASH_SHARE of the leash
+                limit = min(limit, LEASH_SHARE * LEASH * self.height / half)
             pivot = 0.5 * (held[0] + held[1])
         elif held:
             pivot = held[0]
