@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -74,7 +75,7 @@ def measure(db, steer: bool, step_limit: float) -> dict:
             "mean_turn_deg": float(np.degrees(np.abs(turns)).mean()) if turns else 0.0, "seconds": duration}
 
 
-def measure_pair(song, library: str, work: Path, data: Path, music, steps: dict) -> dict:
+def measure_pair(song, library: str, work: Path, data: Path, music, steps: dict, baseline: bool = True) -> dict:
     from appliance.database import SongDatabase
     from offline_tools.evaluate import library_motion_stats
 
@@ -83,7 +84,8 @@ def measure_pair(song, library: str, work: Path, data: Path, music, steps: dict)
     db = SongDatabase.load(out)
     if library not in steps:  # the library's own step, the same whatever song it was built for
         steps[library] = library_motion_stats(db, FPS)["step_p999"]
-    before, after = measure(db, False, steps[library]), measure(db, True, steps[library])
+    after = measure(db, True, steps[library])
+    before = measure(db, False, steps[library]) if baseline else {"fixed": math.nan, "follow": math.nan, "jumps": -1}
     return {"song": song.name, "library": library, "seconds": round(after["seconds"], 1),
             "fixed_before": round(before["fixed"], 1), "follow_before": round(before["follow"], 1),
             "fixed": round(after["fixed"], 1), "follow": round(after["follow"], 1),
@@ -111,6 +113,8 @@ def main() -> int:
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--long", action="store_true", help="only the songs of 90 s or more")
     group.add_argument("--clips", action="store_true", help="only the annotated clips")
+    parser.add_argument("--steer-only", action="store_true",
+                        help="skip the engine without the steer (half the time; its columns print nan)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     data = data_dir()
@@ -131,7 +135,7 @@ def main() -> int:
             try:
                 if music is None:
                     raise RuntimeError(reason)
-                row = measure_pair(song, library, args.work, data, music, steps)
+                row = measure_pair(song, library, args.work, data, music, steps, baseline=not args.steer_only)
             except Exception as exc:  # noqa: BLE001 - the pair is listed, the rest goes on
                 row = {"song": song.name, "library": library, "error": f"{type(exc).__name__}: {exc}"}
             rows.append(row)
@@ -149,7 +153,7 @@ def main() -> int:
                       f"{worst['fixed']:.1f} deg" if worst else "nothing measured")
         print(f"{'PASS' if ok else 'FAIL'}: {len(measured)} of {len(rows)} pairs measured, {over} at or over "
               f"{TARGET_DEG:g} deg; {worst_text}; jumps without / with the steer "
-              f"{sum(r['jumps_before'] for r in measured)} / {sum(r['jumps'] for r in measured)}")
+              f"{sum(max(r['jumps_before'], 0) for r in measured)} / {sum(r['jumps'] for r in measured)}")
     return 0
 
 
