@@ -201,15 +201,23 @@ def capsule_vertices(
     if out is None or out.shape != (count, verts, 6):
         out = np.empty((count, verts, 6), dtype=np.float32)
     axis = (p1 - p0).astype(np.float32)
-    length = np.linalg.norm(axis, axis=1, keepdims=True)
+    length = np.sqrt(np.einsum("bi,bi->b", axis, axis))[:, None]
     # A zero-length bone (a ball) still needs a frame; any unit axis will do.
     z = np.where(length > 1e-9, axis / np.maximum(length, 1e-9), np.float32([0, 1, 0]))
-    helper = np.where(np.abs(z[:, :1]) < 0.9, np.float32([1, 0, 0]), np.float32([0, 1, 0]))
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(z, x)
+    # x = helper x z, helper the X axis (the Y axis for a bone along X); the cross products are
+    # written out: np.cross and np.linalg.norm cost more than the rest of this function (video render).
+    along_x = np.abs(z[:, 0]) >= 0.9
+    x = np.empty_like(z)
+    x[:, 0] = np.where(along_x, z[:, 2], 0.0)
+    x[:, 1] = np.where(along_x, 0.0, -z[:, 2])
+    x[:, 2] = np.where(along_x, -z[:, 0], z[:, 1])
+    x /= np.sqrt(np.einsum("bi,bi->b", x, x))[:, None]
+    y = np.empty_like(z)  # z x x
+    y[:, 0] = z[:, 1] * x[:, 2] - z[:, 2] * x[:, 1]
+    y[:, 1] = z[:, 2] * x[:, 0] - z[:, 0] * x[:, 2]
+    y[:, 2] = z[:, 0] * x[:, 1] - z[:, 1] * x[:, 0]
     frames = np.stack([x, y, z], axis=1)  # (B, 3, 3): rows are the frame's axes
-    normals = np.einsum("vk,bkc->bvc", mesh.d, frames, optimize=False)
+    normals = np.matmul(mesh.d[None], frames)
     out[:, :, 3:] = normals
     np.multiply(normals, radii[:, None, None], out=out[:, :, :3])
     out[:, :, :3] += p0[:, None, :]
