@@ -146,7 +146,6 @@ class DanceEngine:
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
         self._kinematic, _, self._fastest, self._limit, self._select_limit = analyse_pool(db, self.settings.max_warp)
-        self.facing.speed_limit = self._limit * db.fps   # the slow facing turn keeps under it too
         self._use_motion_beats()
         self._use_speed_limits()
         rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))

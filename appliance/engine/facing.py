@@ -47,10 +47,6 @@ DRIFT_SPEED = math.radians(90.0)
 DRIFT_LOOK_S = 1.5               # seconds of the segment ahead the slow turn looks at
 PIVOT_S = 0.2                    # seconds a planted foot's position is reused as the pivot
 LEASH_SHARE = 0.5                # share of the foot lock's leash a join's turn may move a planted foot
-# The slow turn adds (distance from the pivot) x (turn speed) to every joint's speed: it is slowed
-# so that the fastest joint stays under this share of the library's p99.9 joint speed (a margin,
-# not fitted: the turn must not make joint jumps the dance did not have).
-DRIFT_HEADROOM_SHARE = 0.8
 _STRIDE = 4                      # every 4th pool frame is enough to judge a segment's headings
 
 
@@ -147,9 +143,6 @@ class FacingSteer:
         self.turns: list[float] = []   # extra yaw of each transition, radians (for tests and benches)
         self.foot_lock = None
         self._pivot: tuple[int, float, np.ndarray] | None = None   # (foot, time, position) of the last pivot
-        # The library's p99.9 joint speed (units per second), set by the engine; the slow turn keeps under it.
-        self.speed_limit = math.inf
-        self._last_shown: np.ndarray | None = None   # the pose shown the frame before, for joint speeds
         if not self.enabled:
             return
         self.left, self.right = sides
@@ -196,7 +189,6 @@ class FacingSteer:
         ``shown`` the joint positions ``(J, 3)`` displayed last (the engine computes them anyway:
         a forward kinematics pass here per pivot cost 3 ms), whose planted foot is the pivot.
         """
-        previous, self._last_shown = self._last_shown, None if shown is None else np.array(shown, dtype=np.float64)
         if not self.enabled or not 0.0 < dt < 0.25 or playing.joining is not None:
             return
         planted = list(self.foot_lock.planted) if self.foot_lock is not None else []
@@ -219,24 +211,7 @@ class FacingSteer:
             if self._pivot is None or self._pivot[0] != foot or not 0.0 <= t - self._pivot[1] < PIVOT_S:
                 self._pivot = (foot, t, np.array(shown[self.contacts[foot]], dtype=np.float64))
             pivot = self._pivot[2]
-        speed = self._turn_speed(previous, self._last_shown, pivot, dt)
-        if speed > 0.0:
-            playing.align = turned(playing.align, -math.copysign(speed * dt, slope), pivot)
-
-    def _turn_speed(self, previous: np.ndarray | None, shown: np.ndarray | None, pivot: np.ndarray,
-                    dt: float) -> float:
-        """``DRIFT_SPEED``, slowed so that no joint of ``shown (J, 3)`` outruns the library's joints.
-
-        The joints' speed now is read from the last two poses shown; the turn adds at most
-        (farthest joint from the pivot) x (turn speed), kept within ``DRIFT_HEADROOM_SHARE`` of
-        :attr:`speed_limit`.
-        """
-        if previous is None or shown is None or previous.shape != shown.shape or not math.isfinite(self.speed_limit):
-            return DRIFT_SPEED
-        moving = float(np.sqrt(np.max(np.einsum("jk,jk->j", shown - previous, shown - previous)))) / dt
-        reach = float(np.max(np.hypot(shown[:, 0] - pivot[0], shown[:, 2] - pivot[2])))
-        headroom = DRIFT_HEADROOM_SHARE * self.speed_limit - moving
-        return float(min(DRIFT_SPEED, max(headroom, 0.0) / max(reach, 1e-9)))
+        playing.align = turned(playing.align, -math.copysign(DRIFT_SPEED * dt, slope), pivot)
 
     def mean_facing(self, start: int, frames: int) -> float:
         """Circular mean heading of pool frames ``[start, start + frames)``."""
