@@ -75,17 +75,17 @@ def measure(db, steer: bool, step_limit: float) -> dict:
             "mean_turn_deg": float(np.degrees(np.abs(turns)).mean()) if turns else 0.0, "seconds": duration}
 
 
-def measure_pair(song, library: str, work: Path, data: Path, music, steps: dict, baseline: bool = True) -> dict:
+def measure_pair(song, library: str, work: Path, data: Path, music, baseline: bool = True) -> dict:
     from appliance.database import SongDatabase
     from offline_tools.evaluate import library_motion_stats
 
     out = work / f"{song.name}__{library}.dbx"
     build(music, data / LIBRARIES[library], out, rebuild=False)
     db = SongDatabase.load(out)
-    if library not in steps:  # the library's own step, the same whatever song it was built for
-        steps[library] = library_motion_stats(db, FPS)["step_p999"]
-    after = measure(db, True, steps[library])
-    before = measure(db, False, steps[library]) if baseline else {"fixed": math.nan, "follow": math.nan, "jumps": -1}
+    # Per database, as eval does: the pool (the library's frames this song's candidates use) differs per song.
+    step = library_motion_stats(db, FPS)["step_p999"]
+    after = measure(db, True, step)
+    before = measure(db, False, step) if baseline else {"fixed": math.nan, "follow": math.nan, "jumps": -1}
     return {"song": song.name, "library": library, "seconds": round(after["seconds"], 1),
             "fixed_before": round(before["fixed"], 1), "follow_before": round(before["follow"], 1),
             "fixed": round(after["fixed"], 1), "follow": round(after["follow"], 1),
@@ -125,7 +125,6 @@ def main() -> int:
     if args.long or args.clips:
         songs = [s for s in songs if (s.seconds >= LONG_S) == args.long]
     rows: list[dict] = []
-    steps: dict = {}
     for song in songs:
         try:
             music = analyse(song)
@@ -135,7 +134,7 @@ def main() -> int:
             try:
                 if music is None:
                     raise RuntimeError(reason)
-                row = measure_pair(song, library, args.work, data, music, steps, baseline=not args.steer_only)
+                row = measure_pair(song, library, args.work, data, music, baseline=not args.steer_only)
             except Exception as exc:  # noqa: BLE001 - the pair is listed, the rest goes on
                 row = {"song": song.name, "library": library, "error": f"{type(exc).__name__}: {exc}"}
             rows.append(row)
