@@ -37,7 +37,7 @@ from appliance.motion.motion import forward_kinematics
 from appliance.motion import quaternions as quat
 
 from .candidates import CandidateSettings, Candidates, MotionStream, find_candidates
-from .connectivity import ConnectivitySettings, Transitions, connect, junction_features
+from .connectivity import ConnectivitySettings, Transitions, connect, junction_feature_rows
 from .motion_analysis import AnalysedClip, MotionSettings, joint_weights
 
 BUILDER_VERSION = 1
@@ -229,18 +229,12 @@ def _junctions(candidates: Candidates, clips: list[AnalysedClip], reference: Mot
         rows = order[bounds[c]:bounds[c + 1]]
         if len(rows):
             frames = which[rows]
-            rotations[rows] = clips[c].motion.rotations[frames][:, :, kept]
+            rotations[rows] = clips[c].motion.rotations[frames[:, :, None], kept]
             root[rows] = clips[c].motion.root_translation[frames] * root_scale[c]
-    flat_rot = rotations.reshape(-1, len(kept), 4)
-    positions = forward_kinematics(flat_rot, root.reshape(-1, 3), reference.offsets[kept],
-                                   np.where(reference.parents[kept] >= 0, remap[reference.parents[kept]], -1))
-    positions = positions.reshape(which.shape + (len(kept), 3))
-    scale = candidates.scale
-    fps = clips[0].analysis.fps
-    end_features = junction_features(positions[:, 1], positions[:, 0], rotations[:, 1, 0], fps, scale, height,
-                                     settings.velocity_weight)
-    start_features = junction_features(positions[:, 2], positions[:, 2] - (positions[:, 3] - positions[:, 2]),
-                                       rotations[:, 2, 0], fps, scale, height, settings.velocity_weight)
+    parents = np.where(reference.parents[kept] >= 0, remap[reference.parents[kept]], -1)
+    end_features, start_features = junction_feature_rows(rotations, root, reference.offsets[kept], parents,
+                                                         clips[0].analysis.fps, candidates.scale, height,
+                                                         settings.velocity_weight)
     ends = [end_features[candidates.segment_slice(s)] for s in range(len(candidates.per_segment))]
     starts = [start_features[candidates.segment_slice(s)] for s in range(len(candidates.per_segment))]
     return ends, starts

@@ -114,6 +114,43 @@ def junction_features(positions: np.ndarray, previous: np.ndarray, root_rotation
     return (feature / np.sqrt(joints)).astype(np.float32)
 
 
+def junction_feature_rows(rotations: np.ndarray, root: np.ndarray, offsets: np.ndarray, parents: np.ndarray,
+                          fps: float, scale: np.ndarray, height: float, velocity_weight: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """End and start features of candidates from their 4 junction frames, in one compiled pass.
+
+    The same numbers as :func:`junction_features` on ``forward_kinematics`` of those frames (the end
+    at the last frame, velocity from the one before; the start at the first frame, velocity from
+    the one after), without a library's worth of temporary arrays.
+
+    Parameters
+    ----------
+    rotations : np.ndarray [shape=(n, 4, K, 4)]
+        Local rotations at frames last-1, last, first, first+1 of each candidate.
+    root : np.ndarray [shape=(n, 4, 3)]
+        Root positions (Y up) at those frames.
+    offsets : np.ndarray [shape=(K, 3)]
+    parents : np.ndarray [shape=(K,), dtype=int]
+        The skeleton's joints (parents before children, -1 for the root).
+    fps, scale, height, velocity_weight
+        As for :func:`junction_features`.
+
+    Returns
+    -------
+    ends, starts : np.ndarray [shape=(n, 6 * K)], float32
+    """
+    n, _, joints, _ = rotations.shape
+    rotations = np.ascontiguousarray(rotations, dtype=np.float64)
+    unturn = [quat.yaw_quaternion(-quat.yaw_of(rotations[:, f, 0], up=1), up=1) for f in (1, 2)]
+    ends = np.empty((n, 6 * joints), dtype=np.float32)
+    starts = np.empty((n, 6 * joints), dtype=np.float32)
+    _kernels().junction_rows(rotations, np.ascontiguousarray(root, dtype=np.float64),
+                             np.ascontiguousarray(offsets, dtype=np.float64), np.asarray(parents, dtype=np.int64),
+                             unturn[0], unturn[1], fps * np.asarray(scale, dtype=float), float(height),
+                             velocity_weight / height, float(np.sqrt(joints)), ends, starts)
+    return ends, starts
+
+
 def pairwise_costs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distances ``(len(a), len(b))`` between feature rows, via one matrix product."""
     # float32 product: features are O(1) and costs of interest O(0.01-0.1), far above its rounding.
@@ -123,28 +160,42 @@ def pairwise_costs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(squared, 0.0))
 
 
-def _cheapest_under(cost: np.ndarray, threshold: float, limit: int
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per row, the entries under ``threshold`` (at most ``limit``, cheapest first), else the row's minimum.
+def _kernels():
+    from .numba_guard import import_compiled
 
-    Returns ``rows, cols, costs, fallback`` sorted by row then cost. Only the few entries under the
-    threshold are sorted, never whole rows.
+    return import_compiled("offline_tools._build_kernels")
+
+
+def cheapest_under(a: np.ndarray, b: np.ndarray, threshold: float, limit: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row of the costs ``pairwise_costs(a, b)``, the entries under ``threshold`` (at most ``limit``,
+    cheapest first, equal costs by column), else the row's minimum, marked as a fallback.
+
+    Only the matrix product is a whole ``(len(a), len(b))`` array: costs, the test and the few
+    sorts happen row by row in one compiled pass (numpy's temporaries of a 1300 x 1300 block, its
+    ``nonzero`` and its sort of every entry under the threshold cost ten times more).
+
+    Returns
+    -------
+    rows, cols : np.ndarray [shape=(T,), dtype=int64]
+        Sorted by row, then cost.
+    costs : np.ndarray [shape=(T,), dtype=float32]
+        The same bits as ``pairwise_costs``.
+    fallback : np.ndarray [shape=(T,), dtype=uint8]
     """
-    rows, cols = np.nonzero(cost < threshold)
-    values = cost[rows, cols]
-    empty = np.ones(len(cost), dtype=bool)
-    empty[rows] = False
-    lonely = np.flatnonzero(empty)
-    nearest = np.argmin(cost[lonely], axis=1) if len(lonely) else np.zeros(0, dtype=np.int64)
-    rows = np.concatenate([rows, lonely])
-    cols = np.concatenate([cols, nearest])
-    values = np.concatenate([values, cost[lonely, nearest]])
-    fallback = np.concatenate([np.zeros(len(values) - len(lonely), np.uint8), np.ones(len(lonely), np.uint8)])
-    order = np.lexsort((values, rows))
-    rows, cols, values, fallback = rows[order], cols[order], values[order], fallback[order]
-    starts = np.searchsorted(rows, np.arange(len(cost)))
-    keep = (np.arange(len(rows)) - starts[rows]) < limit
-    return rows[keep], cols[keep], values[keep], fallback[keep]
+    a32, b32 = np.asarray(a, dtype=np.float32), np.asarray(b, dtype=np.float32)
+    products = np.ascontiguousarray(a32 @ b32.T)
+    a_norms = np.einsum("ij,ij->i", a32, a32)
+    b_norms = np.einsum("ij,ij->i", b32, b32)
+    width = max(1, min(limit, len(b32)))
+    cols = np.empty((len(a32), width), dtype=np.int64)
+    costs = np.empty((len(a32), width), dtype=np.float32)
+    fallback = np.empty(len(a32), dtype=np.uint8)
+    counts = _kernels().cheapest_under(products, a_norms, b_norms, np.float32(threshold), width, cols, costs,
+                                       fallback)
+    kept = np.arange(width)[None, :] < counts[:, None]
+    rows = np.repeat(np.arange(len(a32), dtype=np.int64), counts)
+    return rows, cols[kept], costs[kept], np.repeat(fallback, counts)
 
 
 def connect(ends: list[np.ndarray], starts: list[np.ndarray], settings: ConnectivitySettings = ConnectivitySettings()
@@ -173,9 +224,10 @@ def connect(ends: list[np.ndarray], starts: list[np.ndarray], settings: Connecti
         if sizes[s + 1] == 0:
             raise AnalysisError(f"music segment {s + 1} has no candidates: segment {s} cannot be connected")
         for lo in range(0, sizes[s], settings.chunk_rows):
-            cost = pairwise_costs(ends[s][lo:lo + settings.chunk_rows], starts[s + 1])
-            rows, cols, kept_cost, fallback = _cheapest_under(cost, settings.threshold, settings.max_per_candidate)
-            per_candidate[first[s] + lo: first[s] + lo + len(cost)] = np.bincount(rows, minlength=len(cost))
+            block = ends[s][lo:lo + settings.chunk_rows]
+            rows, cols, kept_cost, fallback = cheapest_under(block, starts[s + 1], settings.threshold,
+                                                             settings.max_per_candidate)
+            per_candidate[first[s] + lo: first[s] + lo + len(block)] = np.bincount(rows, minlength=len(block))
             targets.append(first[s + 1] + cols)
             costs.append(kept_cost)
             fallbacks.append(fallback)

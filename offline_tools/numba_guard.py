@@ -9,17 +9,21 @@ That is what happens on a fresh install when a script builds several songs in pa
 This module is only the lock (`compile_lock`); what runs under it - the music analysis of a short
 synthetic drum loop, which compiles or loads every kernel the real analysis uses - is
 `music_analysis.warm_up`, and ``python -m offline_tools.music_analysis`` runs it once at setup.
+The build's own kernels (:mod:`offline_tools._build_kernels`) are imported under it too
+(`import_compiled`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import importlib
 import os
 import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 
 
 def lock_path() -> Path:
@@ -61,3 +65,16 @@ def compile_lock() -> Iterator[None]:
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def import_compiled(name: str) -> ModuleType:
+    """Import a module of dancebox's own numba kernels under the compile lock, once per process.
+
+    Such a module gives every kernel an explicit signature, so that numba compiles it (or loads it
+    from its on-disk cache) during the import: the same race as librosa's kernels, the same lock.
+    """
+    module = sys.modules.get(name)
+    if module is None:
+        with compile_lock():
+            module = importlib.import_module(name)
+    return module
