@@ -186,6 +186,7 @@ def cheapest_under(products, a_norms, b_norms, threshold, limit, cols, costs, fa
     zero = np.float32(0.0)
     row_cost = np.empty(width, dtype=np.float32)
     under = np.empty(width, dtype=np.int64)
+    best = np.empty(limit, dtype=np.int64)
     for r in range(rows):
         found = 0
         nearest = 0
@@ -205,10 +206,22 @@ def cheapest_under(products, a_norms, b_norms, threshold, limit, cols, costs, fa
             continue
         fallback[r] = 0
         picked = under[:found]
+        if found > limit:  # only the limit cheapest are sorted: those under the limit-th cost, then its ties
+            kth = np.partition(row_cost[picked], limit - 1)[limit - 1]
+            chosen = 0
+            for k in range(found):
+                if row_cost[under[k]] < kth:
+                    best[chosen] = under[k]
+                    chosen += 1
+            for k in range(found):  # in column order, where a stable sort of them all puts them
+                if chosen < limit and row_cost[under[k]] == kth:
+                    best[chosen] = under[k]
+                    chosen += 1
+            picked = best[:chosen]
+            found = chosen
         order = np.argsort(row_cost[picked], kind="mergesort")  # stable: equal costs by column
-        kept = min(found, limit)
-        for k in range(kept):
+        for k in range(found):
             cols[r, k] = picked[order[k]]
             costs[r, k] = row_cost[picked[order[k]]]
-        counts[r] = kept
+        counts[r] = found
     return counts

@@ -240,33 +240,53 @@ def _junctions(candidates: Candidates, clips: list[AnalysedClip], reference: Mot
     return ends, starts
 
 
+def merged_ranges(clip: np.ndarray, start: np.ndarray, frames: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frame ranges ``[start, start + frames)`` merged clip by clip where they overlap or touch.
+
+    Parameters
+    ----------
+    clip, start, frames : np.ndarray [shape=(C,), dtype=int]
+
+    Returns
+    -------
+    order : np.ndarray [shape=(C,)]
+        The ranges sorted by clip, then start.
+    group : np.ndarray [shape=(C,)]
+        Merged range of each sorted one.
+    group_clip, group_lo, group_hi : np.ndarray [shape=(G,)]
+        Each merged range's clip and frames ``[lo, hi)``, in pool order.
+    """
+    order = np.lexsort((start, clip))
+    c, lo, hi = clip[order], start[order], start[order] + frames[order]
+    # A range opens a new group unless it starts by the farthest end so far in its clip: the clip
+    # index times a bound on the ends keeps that running maximum within the clip.
+    span = int(hi.max()) + 1 if len(hi) else 1
+    reach = np.maximum.accumulate(c * span + hi)
+    opens = np.ones(len(order), dtype=bool)
+    opens[1:] = (c[1:] != c[:-1]) | (c[1:] * span + lo[1:] > reach[:-1])
+    first = np.flatnonzero(opens)
+    group_hi = np.maximum.reduceat(hi, first) if len(first) else np.zeros(0, dtype=np.int64)
+    return order, np.cumsum(opens) - 1, c[first], lo[first], group_hi
+
+
 def _assemble(music: Any, segments: np.ndarray, energy: np.ndarray, candidates: Candidates,
               transitions: Transitions, clips: list[AnalysedClip], root_scale: np.ndarray
               ) -> tuple[dict[str, np.ndarray], list[dict]]:
     """The database arrays: the frame pool (merged frame ranges per clip) and everything indexing it."""
     reference = clips[0].motion
-    order = np.lexsort((candidates.start, candidates.clip))
-    pool_rot, pool_root, pool_w, pool_keys = [], [], [], []
+    order, group, group_clip, group_lo, group_hi = merged_ranges(candidates.clip, candidates.start, candidates.frames)
+    group_pool = np.concatenate([[0], np.cumsum(group_hi - group_lo)]).astype(np.int64)
     cand_pool_start = np.empty(candidates.num_candidates, dtype=np.int64)
-    pool_size = 0
-    i = 0
-    while i < len(order):  # merge overlapping ranges clip by clip
-        c = candidates.clip[order[i]]
-        lo, hi = candidates.start[order[i]], candidates.start[order[i]] + candidates.frames[order[i]]
-        members = [order[i]]
-        i += 1
-        while i < len(order) and candidates.clip[order[i]] == c and candidates.start[order[i]] <= hi:
-            hi = max(hi, candidates.start[order[i]] + candidates.frames[order[i]])
-            members.append(order[i])
-            i += 1
+    cand_pool_start[order] = candidates.start[order] - group_lo[group] + group_pool[group]
+    pool_rot, pool_root, pool_w, pool_keys = [], [], [], []
+    for c, lo, hi, pool_size in zip(group_clip.tolist(), group_lo.tolist(), group_hi.tolist(), group_pool.tolist()):
         motion, analysis = clips[c].motion, clips[c].analysis
         pool_rot.append(motion.rotations[lo:hi].astype(np.float32))
         pool_root.append((motion.root_translation[lo:hi] * root_scale[c]).astype(np.float32))
         pool_w.append(analysis.weight_effort[lo:hi].astype(np.float32))
         keys = analysis.keyframes[(analysis.keyframes >= lo) & (analysis.keyframes < hi)]
         pool_keys.append(keys - lo + pool_size)
-        cand_pool_start[members] = candidates.start[members] - lo + pool_size
-        pool_size += hi - lo
     joints = reference.num_joints
     pool_weight_effort = np.concatenate(pool_w) if pool_w else np.zeros(0, np.float32)
     sums = np.concatenate([[0.0], np.cumsum(pool_weight_effort, dtype=np.float64)])

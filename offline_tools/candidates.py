@@ -101,6 +101,14 @@ class MotionStream:
             self._spectrum[length] = np.fft.rfft(self.feature, length)
         return self._spectrum[length]
 
+    def clip_ends(self) -> np.ndarray:
+        """End (exclusive) of the clip each position lies in ``(N,)``: a window must end by it."""
+        if "ends" not in self._spectrum:
+            positions = np.arange(len(self.feature))
+            clip_of = np.searchsorted(self.clip_starts, positions, side="right") - 1
+            self._spectrum["ends"] = self.clip_starts[np.minimum(clip_of + 1, self.num_clips)].astype(np.int64)
+        return self._spectrum["ends"]
+
     def window_sums(self) -> tuple[np.ndarray, np.ndarray]:
         """Running sums of the feature and its square ``(N+1,)`` each, for window statistics."""
         if "sums" not in self._spectrum:
@@ -199,22 +207,14 @@ def correlate_many(stream: MotionStream, templates: Sequence[np.ndarray]) -> np.
     numerators = np.fft.irfft(stream.spectrum(length)[None, :] * np.conj(np.fft.rfft(kernels, axis=1)),
                               length, axis=1)
     sums, squares = stream.window_sums()
-    positions = np.arange(total)
-    clip_of = np.searchsorted(stream.clip_starts, positions, side="right") - 1
-    clip_end = stream.clip_starts[np.minimum(clip_of + 1, stream.num_clips)]
+    clip_end = stream.clip_ends()
+    normalized_scores = _kernels().normalized_scores
     for i, t in enumerate(centred):
         n = len(t)
-        norm = float(np.sqrt(np.dot(t, t)))
-        valid = positions + n <= clip_end
-        if n > total or not valid.any():
+        if n > total:
             continue
-        p = positions[valid]
-        s1 = sums[p + n] - sums[p]
-        variance = np.maximum(squares[p + n] - squares[p] - s1 * s1 / n, 0.0)
-        denominator = norm * np.sqrt(variance)
-        flat = denominator <= 1e-9 * max(n, 1)
-        score = np.where(flat, 0.0, numerators[i, p] / np.where(flat, 1.0, denominator))
-        out[i, p] = np.clip(score, -1.0, 1.0)
+        # one compiled pass per template: numpy's fancy-indexed temporaries of the whole library cost 5x more
+        normalized_scores(numerators[i], sums, squares, clip_end, n, float(np.sqrt(np.dot(t, t))), out[i])
     return out
 
 
@@ -236,15 +236,14 @@ def _fast_length(n: int) -> int:
 
 def suppress_non_maxima(score: np.ndarray, radius: int) -> np.ndarray:
     """Positions ``(M,)`` that hold the best score within ``radius`` samples (first of equal ones)."""
-    finite = np.isfinite(score)
-    if radius <= 0:
-        return np.flatnonzero(finite)
-    padded = np.pad(np.where(finite, score, -np.inf), radius, constant_values=-np.inf)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * radius + 1)
-    peak = finite & (score >= windows.max(axis=1))
-    # Of a run of equal maxima keep the first, so a plateau gives one candidate.
-    earlier = windows[:, :radius].max(axis=1)
-    return np.flatnonzero(peak & (score > earlier))
+    # compiled: a sliding window view of the whole library and its two maxima cost 20x more
+    return _kernels().local_maxima(np.ascontiguousarray(score, dtype=np.float64), int(max(radius, 0)))
+
+
+def _kernels():
+    from .numba_guard import import_compiled
+
+    return import_compiled("offline_tools._build_kernels")
 
 
 def _has_no_rhythm(feature: np.ndarray) -> bool:
@@ -303,9 +302,8 @@ def find_candidates(segment_features: Sequence[np.ndarray], stream: MotionStream
     for feature in segment_features:
         templates = [scaled_template(np.asarray(feature, dtype=np.float64), s) for s in scales]
         scores = correlate_many(stream, templates)  # (scales, N)
-        above.append(int((scores >= settings.threshold).sum()))
-        which = np.argmax(scores, axis=0)
-        top = scores[which, np.arange(scores.shape[1])]
+        top, which = np.empty(scores.shape[1]), np.empty(scores.shape[1], dtype=np.int64)
+        above.append(int(_kernels().best_over_scales(scores, settings.threshold, top, which)))  # argmax, max, count
         best.append(float(top.max()) if top.size else -np.inf)
         if _has_no_rhythm(feature):
             which, peaks = _rhythm_free_offsets(scores, scales, radius, settings.max_per_segment)

@@ -26,7 +26,7 @@ from pathlib import Path
 from types import ModuleType
 
 
-def lock_path() -> Path:
+def lock_path(name: str = "numba-compile") -> Path:
     """The lock file, in the user's cache folder (one lock whatever ``NUMBA_CACHE_DIR`` says).
 
     Where that folder cannot be made (a read-only or missing home), a per-user file in the system's
@@ -36,17 +36,18 @@ def lock_path() -> Path:
     try:
         base.mkdir(parents=True, exist_ok=True)
     except OSError:
-        return Path(tempfile.gettempdir()) / f"dancebox-numba-compile-{os.getuid()}.lock"
-    return base / "numba-compile.lock"
+        return Path(tempfile.gettempdir()) / f"dancebox-{name}-{os.getuid()}.lock"
+    return base / f"{name}.lock"
 
 
 @contextlib.contextmanager
-def compile_lock() -> Iterator[None]:
+def compile_lock(name: str = "numba-compile") -> Iterator[None]:
     """Hold the exclusive compile lock, saying so on stderr when another process has it first.
 
+    ``name`` picks the lock: one per set of kernels sharing cache files (librosa's by default).
     Without a lock file to be had it yields unguarded rather than refuse to analyse the song.
     """
-    path = lock_path()
+    path = lock_path(name)
     try:
         lock = open(path, "a")
     except OSError as error:
@@ -58,7 +59,8 @@ def compile_lock() -> Iterator[None]:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            print(f"waiting for another dancebox process to finish compiling librosa's numba kernels "
+            whose = "librosa's" if name == "numba-compile" else "the build's"
+            print(f"waiting for another dancebox process to finish compiling {whose} numba kernels "
                   f"(lock {path})", file=sys.stderr, flush=True)
             fcntl.flock(lock, fcntl.LOCK_EX)
         try:
@@ -71,10 +73,11 @@ def import_compiled(name: str) -> ModuleType:
     """Import a module of dancebox's own numba kernels under the compile lock, once per process.
 
     Such a module gives every kernel an explicit signature, so that numba compiles it (or loads it
-    from its on-disk cache) during the import: the same race as librosa's kernels, the same lock.
+    from its on-disk cache) during the import: the same race as librosa's kernels. Its own lock,
+    though: its cache files are not librosa's, and a build need not wait for a song's analysis.
     """
     module = sys.modules.get(name)
     if module is None:
-        with compile_lock():
+        with compile_lock("numba-compile-" + name.rsplit(".", 1)[-1].strip("_")):
             module = importlib.import_module(name)
     return module
