@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 from appliance.errors import AnalysisError, BvhError, DanceboxError
 
-from .motion_analysis import AnalysedClip, MotionSettings, analyse_file
+from .motion_analysis import AnalysedClip, MotionSettings, analyse_file, cached_analysis
 
 Progress = Callable[[int, int, str], None]  # (files done, files in all, name of the last one)
 
@@ -191,6 +191,15 @@ def load_library(folders: Sequence[str | os.PathLike], settings: MotionSettings 
         if progress is not None:
             progress(len(results), len(paths), Path(item[0]).name)
 
+    if jobs > 1 and use_cache:  # cached files are read here: worker processes cost more to start than that
+        misses = []
+        for job in work:
+            clip = cached_analysis(job[0], settings)
+            if clip is None:
+                misses.append(job)
+            else:
+                record((job[0], clip, None))
+        work = misses
     if jobs > 1 and len(work) > 1:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing

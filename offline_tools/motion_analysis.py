@@ -38,7 +38,8 @@ The analysis of each file, together with the motion itself prepared for the data
 analysis rate), is cached on disk keyed by the file's SHA-256 and a hash of the settings: a rebuild
 for a new song does not parse or analyse the library again. Cache folder: ``$DANCEBOX_CACHE`` or
 ``$XDG_CACHE_HOME/dancebox`` (``~/.cache/dancebox`` when unset); ``DANCEBOX_CACHE=off`` (or ``use_cache=False``, ``--no-cache``) disables it.
-Entries are ``.npz`` files read with ``allow_pickle=False``.
+Entries are ``.npz`` files read with ``allow_pickle=False``: a JSON ``meta`` (with the layout) and
+every array packed into one byte array ``blob`` (one read instead of a dozen).
 """
 
 from __future__ import annotations
@@ -471,8 +472,7 @@ def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSetti
     """
     path = str(path)
     sha = file_digest(path)
-    folder = cache_dir() if use_cache else None
-    entry = folder / f"motion-{sha[:32]}-{settings.digest()}.npz" if folder else None
+    entry = _motion_entry(sha, settings) if use_cache else None
     if entry is not None and entry.exists():
         cached = _read_entry(entry, path)
         if cached is not None:
@@ -492,6 +492,23 @@ def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSetti
     return clip
 
 
+ENTRY_SUFFIX = ".packed.npz"  # an entry's arrays packed into one (the unpacked layout was 12 slow reads)
+
+
+def cached_analysis(path: str | os.PathLike, settings: MotionSettings = MotionSettings()) -> AnalysedClip | None:
+    """The file's cached :func:`analyse_file` result, or None (not cached, unreadable, cache off)."""
+    try:
+        entry = _motion_entry(file_digest(path), settings)
+    except BvhError:
+        return None
+    return _read_entry(entry, str(path)) if entry is not None and entry.exists() else None
+
+
+def _motion_entry(sha: str, settings: MotionSettings) -> Path | None:
+    folder = cache_dir()
+    return folder / f"motion-{sha[:32]}-{settings.digest()}{ENTRY_SUFFIX}" if folder else None
+
+
 def _write_entry(entry: Path, clip: AnalysedClip) -> None:
     m, a = clip.motion, clip.analysis
     meta = {"sha256": clip.sha256, "family": clip.family, "source_fps": clip.source_fps,
@@ -499,39 +516,69 @@ def _write_entry(entry: Path, clip: AnalysedClip) -> None:
             "rotation_orders": m.rotation_orders, "frame_time": m.frame_time, "name": m.name,
             "fps": a.fps, "rhythm_sigma": a.rhythm_sigma}
     arrays = dict(
-        meta=np.array(json.dumps(meta)), parents=m.parents, offsets=m.offsets,
+        parents=m.parents, offsets=m.offsets,
         rotations=m.rotations.astype(np.float32), root=m.root_translation,
         end_site_parents=m.end_site_parents, end_site_offsets=m.end_site_offsets,
         joint_weights=a.joint_weights, weight_effort=a.weight_effort, smoothed=a.smoothed,
         keyframes=a.keyframes, intensity=a.intensity)
     if m.translations is not None:
         arrays["translations"] = m.translations.astype(np.float32)
+    meta["layout"], blob = _pack(arrays)
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
         tmp = entry.with_suffix(f".tmp{os.getpid()}.npz")
-        np.savez(tmp, **arrays)
+        np.savez(tmp, meta=np.array(json.dumps(meta)), blob=blob)
         os.replace(tmp, entry)
     except OSError:
         pass  # a read-only or full cache only costs speed next time, never the build
 
 
+def _pack(arrays: dict[str, np.ndarray]) -> tuple[dict[str, list], np.ndarray]:
+    """Arrays as one byte array and their layout ``{name: [dtype, shape, offset]}`` (16-byte aligned).
+
+    numpy reads each array of an ``.npz`` through its own zip member and header parse: for the
+    library's dozens of entries that cost more than the whole candidate search.
+    """
+    layout, parts, offset = {}, [], 0
+    for name, value in arrays.items():
+        value = np.ascontiguousarray(value)
+        layout[name] = [value.dtype.str, list(value.shape), offset]
+        padded = -(-value.nbytes // 16) * 16
+        parts.append(np.frombuffer(value.tobytes() + bytes(padded - value.nbytes), dtype=np.uint8))
+        offset += padded
+    return layout, (np.concatenate(parts) if parts else np.zeros(0, np.uint8))
+
+
+def _unpack(blob: np.ndarray, layout: dict[str, list]) -> dict[str, np.ndarray]:
+    """The arrays of :func:`_pack`, as views of ``blob`` (writable, like ``np.load``'s)."""
+    out = {}
+    for name, (dtype, shape, offset) in layout.items():
+        dtype = np.dtype(dtype)
+        count = int(np.prod(shape, dtype=np.int64))
+        if dtype.hasobject or offset < 0 or offset + count * dtype.itemsize > len(blob):
+            raise ValueError(f"cache entry array {name} lies outside its data")
+        out[name] = blob[offset:offset + count * dtype.itemsize].view(dtype).reshape(shape)
+    return out
+
+
 def _read_entry(entry: Path, path: str) -> AnalysedClip | None:
     """The cached clip, or None when the entry is unreadable (then it is simply recomputed)."""
     try:
-        with np.load(entry, allow_pickle=False) as data:
-            meta = json.loads(str(data["meta"]))
-            motion = Motion(
-                joint_names=list(meta["joint_names"]), parents=data["parents"], offsets=data["offsets"],
-                rotations=data["rotations"].astype(np.float64), root_translation=data["root"],
-                frame_time=float(meta["frame_time"]),
-                translations=data["translations"].astype(np.float64) if "translations" in data else None,
-                end_site_parents=data["end_site_parents"], end_site_offsets=data["end_site_offsets"],
-                rotation_orders=list(meta["rotation_orders"]), name=meta["name"])
-            analysis = MotionAnalysis(
-                fps=float(meta["fps"]), joint_weights=data["joint_weights"],
-                weight_effort=data["weight_effort"], smoothed=data["smoothed"],
-                keyframes=data["keyframes"], intensity=data["intensity"],
-                rhythm_sigma=float(meta["rhythm_sigma"]))
+        with np.load(entry, allow_pickle=False) as npz:
+            meta = json.loads(str(npz["meta"]))
+            data = _unpack(npz["blob"], meta["layout"])
+        motion = Motion(
+            joint_names=list(meta["joint_names"]), parents=data["parents"], offsets=data["offsets"],
+            rotations=data["rotations"].astype(np.float64), root_translation=data["root"],
+            frame_time=float(meta["frame_time"]),
+            translations=data["translations"].astype(np.float64) if "translations" in data else None,
+            end_site_parents=data["end_site_parents"], end_site_offsets=data["end_site_offsets"],
+            rotation_orders=list(meta["rotation_orders"]), name=meta["name"])
+        analysis = MotionAnalysis(
+            fps=float(meta["fps"]), joint_weights=data["joint_weights"],
+            weight_effort=data["weight_effort"], smoothed=data["smoothed"],
+            keyframes=data["keyframes"], intensity=data["intensity"],
+            rhythm_sigma=float(meta["rhythm_sigma"]))
     except Exception:  # noqa: BLE001 - any damage (a cut zip, a wrong array) only costs a recomputation
         return None
     return AnalysedClip(path=path, sha256=meta["sha256"], family=meta["family"],

@@ -43,8 +43,8 @@ from appliance.errors import AnalysisError
 from appliance.motion import Motion, find_joint
 from appliance.motion import quaternions as quat
 
-from .motion_analysis import (AnalysedClip, MotionSettings, _read_entry, _write_entry, analyse_motion, cache_dir,
-                              is_dance_joint)
+from .motion_analysis import (ENTRY_SUFFIX, AnalysedClip, MotionSettings, _read_entry, _write_entry, analyse_motion,
+                              cache_dir, is_dance_joint)
 
 RETARGET_VERSION = 2  # bump when the mapping changes, so cached retargeted clips are not reused
 
@@ -523,19 +523,29 @@ def retarget_clip(clip: AnalysedClip, target: Target, target_sha256: str, settin
     The result keeps the clip's path, file digest and ``family`` (its source family, which the
     database records); its motion and analysis are the target's.
     """
-    folder = cache_dir() if use_cache else None
-    key = hashlib.sha256(f"{clip.sha256}|{target_sha256}|{settings.digest()}|{RETARGET_VERSION}".encode())
-    entry = folder / f"retarget-{key.hexdigest()[:40]}.npz" if folder else None
-    if entry is not None and entry.exists():
-        cached = _read_entry(entry, clip.path)
-        if cached is not None:
-            return cached
+    cached = cached_retarget(clip, target_sha256, settings, use_cache=use_cache)
+    if cached is not None:
+        return cached
     motion = retarget(clip.motion, target, source_rig)
     motion.rotations = motion.rotations.astype(np.float32).astype(np.float64)  # as the database stores them
     out = replace(clip, motion=motion, analysis=analyse_motion(motion, settings), from_cache=False)
+    entry = _retarget_entry(clip, target_sha256, settings, use_cache)
     if entry is not None:
         _write_entry(entry, out)
     return out
+
+
+def cached_retarget(clip: AnalysedClip, target_sha256: str, settings: MotionSettings, *,
+                    use_cache: bool = True) -> AnalysedClip | None:
+    """The clip as :func:`retarget_clip` made it onto the target clip of that digest, if cached."""
+    entry = _retarget_entry(clip, target_sha256, settings, use_cache)
+    return _read_entry(entry, clip.path) if entry is not None and entry.exists() else None
+
+
+def _retarget_entry(clip: AnalysedClip, target_sha256: str, settings: MotionSettings, use_cache: bool) -> Path | None:
+    folder = cache_dir() if use_cache else None
+    key = hashlib.sha256(f"{clip.sha256}|{target_sha256}|{settings.digest()}|{RETARGET_VERSION}".encode())
+    return folder / f"retarget-{key.hexdigest()[:40]}{ENTRY_SUFFIX}" if folder else None
 
 
 Progress = Callable[[int, int, str], None]
@@ -627,13 +637,23 @@ def onto_one_skeleton(library, family: str | None = None, settings: MotionSettin
     mixed = MixedLibrary(family=name, clips=list(own), errors=[])
     if not others:
         return mixed
-    try:
-        target = Target.of(own[0].motion)
-    except AnalysisError as exc:  # the target's own clips still make a database: list the rest
-        mixed.errors += [(clip.path, f"not retargeted onto {name}: {exc}") for clip in others]
-        return mixed
+    target: Target | None = None  # made at the first clip not in the cache: a warm build needs no rig
     rigs: dict[str, Rig | AnalysisError] = {}
     for done, clip in enumerate(others, 1):
+        moved = cached_retarget(clip, own[0].sha256, settings, use_cache=use_cache)
+        if moved is not None:
+            mixed.clips.append(moved)
+            if all(source.family != clip.family for source, _ in mixed.examples):
+                mixed.examples.append((clip, moved))
+            if progress is not None:
+                progress(done, len(others), Path(clip.path).name)
+            continue
+        if target is None:
+            try:
+                target = Target.of(own[0].motion)
+            except AnalysisError as exc:  # the target's own clips still make a database: list the rest
+                mixed.errors += [(c.path, f"not retargeted onto {name}: {exc}") for c in others[done - 1:]]
+                return mixed
         try:
             if clip.family not in rigs:
                 try:
