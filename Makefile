@@ -37,6 +37,7 @@ venv: .stamp-venv
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[offline,device,test]'
 	$(BIN)/python -m offline_tools.music_analysis  # compiles and caches librosa's numba kernels once
+	$(BIN)/python -c 'from offline_tools.numba_guard import import_compiled as c; c("offline_tools._build_kernels")'  # the build's
 	@touch $@
 
 test: setup
