@@ -123,7 +123,8 @@ def junction_rows(rotations, root, offsets, parents, unturn_end, unturn_start, v
     for i in range(n):
         for f in range(4):
             for j in range(joints):
-                lw, lx, ly, lz = rotations[i, f, j, 0], rotations[i, f, j, 1], rotations[i, f, j, 2], rotations[i, f, j, 3]
+                local = rotations[i, f, j]
+                lw, lx, ly, lz = local[0], local[1], local[2], local[3]
                 p = parents[j]
                 if p < 0:
                     wq[j, 0], wq[j, 1], wq[j, 2], wq[j, 3] = lw, lx, ly, lz
@@ -170,6 +171,34 @@ def junction_rows(rotations, root, offsets, parents, unturn_end, unturn_start, v
                 out[i, base + 2] = np.float32(rz * velocity_factor / root_joints)
 
 
+@njit("float32(float32[:], int64)", cache=True, nogil=True)
+def _kth_smallest(values, k):  # pragma: no cover - compiled
+    """The k-th smallest of ``values`` (0-based; Hoare's selection, reorders ``values``).
+
+    Written out rather than ``np.partition``, whose generic code took numba 14 s to compile.
+    """
+    lo, hi = 0, len(values) - 1
+    while lo < hi:
+        pivot = values[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while values[j] > pivot:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return values[k]
+    return values[k]
+
+
 @njit("int64[:](float32[:, :], float32[:], float32[:], float32, int64, int64[:, :], float32[:, :], uint8[:])",
       cache=True, nogil=True)
 def cheapest_under(products, a_norms, b_norms, threshold, limit, cols, costs, fallback):  # pragma: no cover
@@ -187,6 +216,7 @@ def cheapest_under(products, a_norms, b_norms, threshold, limit, cols, costs, fa
     row_cost = np.empty(width, dtype=np.float32)
     under = np.empty(width, dtype=np.int64)
     best = np.empty(limit, dtype=np.int64)
+    scratch = np.empty(width, dtype=np.float32)
     for r in range(rows):
         found = 0
         nearest = 0
@@ -207,7 +237,9 @@ def cheapest_under(products, a_norms, b_norms, threshold, limit, cols, costs, fa
         fallback[r] = 0
         picked = under[:found]
         if found > limit:  # only the limit cheapest are sorted: those under the limit-th cost, then its ties
-            kth = np.partition(row_cost[picked], limit - 1)[limit - 1]
+            for k in range(found):
+                scratch[k] = row_cost[under[k]]
+            kth = _kth_smallest(scratch[:found], limit - 1)
             chosen = 0
             for k in range(found):
                 if row_cost[under[k]] < kth:
@@ -219,9 +251,17 @@ def cheapest_under(products, a_norms, b_norms, threshold, limit, cols, costs, fa
                     chosen += 1
             picked = best[:chosen]
             found = chosen
-        order = np.argsort(row_cost[picked], kind="mergesort")  # stable: equal costs by column
+        # insertion sort by (cost, column): at most `limit` entries, and what a stable sort by cost gives
+        for k in range(1, found):
+            col = picked[k]
+            value = row_cost[col]
+            m = k - 1
+            while m >= 0 and (row_cost[picked[m]] > value or (row_cost[picked[m]] == value and picked[m] > col)):
+                picked[m + 1] = picked[m]
+                m -= 1
+            picked[m + 1] = col
         for k in range(found):
-            cols[r, k] = picked[order[k]]
-            costs[r, k] = row_cost[picked[order[k]]]
+            cols[r, k] = picked[k]
+            costs[r, k] = row_cost[picked[k]]
         counts[r] = found
     return counts
