@@ -62,7 +62,7 @@ appliance-test: setup
 		$(SUDO) apt-get update -q && \
 		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
 	fi
-	$(SUDO) env PATH="$$PATH" DANCEBOX_DATA="$(DANCEBOX_DATA)" $(abspath $(BIN))/python -m vmtest.run --arch $(ARCH)
+	$(SUDO) env PATH="$$PATH" DANCEBOX_DATA="$(DANCEBOX_DATA)" $(abspath $(BIN))/python -m vmtest.run --arch $(ARCH) $(if $(POWERCUTS),--power-cuts $(POWERCUTS))
 
 clean:
 	rm -rf $(VENV) .stamp-* out .cache

@@ -42,6 +42,9 @@ COMMANDS = ("status", "set", "load", "reload", "calibrate")
 MAX_LINE = 64 * 1024    # longest request; a client never makes the daemon buffer more
 BACKLOG = 128           # connections the kernel queues while the clients before them are served
 MAX_CLIENTS = 32        # client threads at once; the rest wait in the backlog, not in memory
+# `load` opens a whole database on the main loop: seconds on a Pi, a minute on an emulated or
+# busy CPU. Its reply may take this long (the daemon and `ctl` both), the others reply_timeout.
+LOAD_REPLY_S = 120.0
 
 
 class ControlError(DanceboxError):
@@ -201,7 +204,8 @@ class ControlServer:
             return dict(self.status(), ok=True)
         request = Request(message)
         self.requests.put(request)
-        return request.wait(self.reply_timeout)
+        wait = max(self.reply_timeout, LOAD_REPLY_S) if message["cmd"] == "load" else self.reply_timeout
+        return request.wait(wait)
 
 
 def _next_line(conn: socket.socket, buffer: bytearray) -> bytes | None:
@@ -375,7 +379,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--socket", default=os.environ.get("DANCEBOX_SOCKET", DEFAULT_SOCKET),
                         help=f"control socket (default {DEFAULT_SOCKET} or $DANCEBOX_SOCKET)")
     parser.add_argument("--json", action="store_true", help="print the reply as one JSON object")
-    parser.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the reply")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help=f"seconds to wait for the reply (15, or {LOAD_REPLY_S + 10:g} for load)")
     actions = parser.add_subparsers(dest="ctl_command", required=True)
     actions.add_parser("status", help="song, position, fps, sensor, intensities, halted message")
     setting = actions.add_parser("set", help="change a setting (checked like the config file)")
@@ -395,7 +400,9 @@ def _ctl_command(args: argparse.Namespace) -> int:
         message.update(key=args.key, value=parse_setting(args.key, args.value))
     elif args.ctl_command == "load":
         message["path"] = os.path.abspath(args.path)
-    reply = send_command(args.socket, message, args.timeout)
+    timeout = args.timeout if args.timeout is not None else (
+        LOAD_REPLY_S + 10 if args.ctl_command == "load" else 15.0)
+    reply = send_command(args.socket, message, timeout)
     if args.json:
         print(json.dumps(reply))
     elif not reply.get("ok"):

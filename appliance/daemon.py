@@ -30,6 +30,7 @@ import os
 import signal
 import threading
 import time
+from contextlib import nullcontext
 from typing import Any, Callable
 
 import numpy as np
@@ -48,6 +49,10 @@ __all__ = ["Daemon", "FrameStats", "SensorLink", "Session", "open_session"]
 log = logging.getLogger("dancebox.daemon")
 
 STATUS_EVERY_S = 2.0
+# The watchdog's allowance for a known-slow step on the main loop (Notifier.grace): the frames
+# up to the first one with the dancer drawn (shader compilation on a software renderer) and a
+# `ctl load`. A hang there is still caught, after this long instead of WatchdogSec.
+SLOW_STEP_GRACE_S = 300.0
 DEFAULT_STATE_DIR = "/var/lib/dancebox"
 
 # Which part a config section belongs to; [buttons] and [logging] are the daemon's own.
@@ -208,8 +213,11 @@ class Daemon:
         end = None if duration is None else time.monotonic() + duration
         next_tick = time.monotonic()
         try:
+            warm = False
             while not self._stop.is_set():
-                self._guarded("frame", self.step)  # the last line of defence: the loop never ends on a fault
+                with self.notifier.grace(SLOW_STEP_GRACE_S) if not warm else nullcontext():
+                    self._guarded("frame", self.step)  # the last line of defence: the loop never ends on a fault
+                warm = warm or (self.session is not None and self.playlist.last_frame is not None)
                 now = time.monotonic()
                 if end is not None and now >= end:
                     break
@@ -389,7 +397,8 @@ class Daemon:
             new = self.config.with_values({"song.database": path, "song.playlist": []})
         except ConfigError as exc:
             return {"ok": False, "error": str(exc)}
-        reply = self.playlist.load(path, new)
+        with self.notifier.grace(SLOW_STEP_GRACE_S):
+            reply = self.playlist.load(path, new)
         self.config = self.playlist.running(self.config)
         return reply
 

@@ -16,7 +16,8 @@ import os
 import socket
 import sys
 import time
-from typing import Mapping
+from contextlib import contextmanager
+from typing import Iterator, Mapping
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +108,27 @@ class Notifier:
             return False
         self._last_watchdog = now
         return self.notify("WATCHDOG=1")
+
+    @contextmanager
+    def grace(self, seconds: float) -> Iterator[None]:
+        """Widen the watchdog to `seconds` for one known-slow step, then restore it.
+
+        The first frame compiles the shaders (seconds on a software renderer such as llvmpipe)
+        and a ``ctl load`` opens a whole database, both on the main loop: with ``WatchdogSec=10``
+        systemd would kill the daemon in the middle and again after every restart. systemd (236+)
+        takes ``WATCHDOG_USEC=`` at run time; a step that really hangs is still killed, only later.
+        Nothing is sent when no watchdog is set, or when the step fits in the watchdog anyway.
+        """
+        usec = int(round(self.watchdog_interval * 2e6)) if self.watchdog_interval else 0
+        widen = usec > 0 and seconds * 1e6 > usec
+        if widen:
+            self.notify(f"WATCHDOG=1\nWATCHDOG_USEC={int(seconds * 1e6)}")
+        try:
+            yield
+        finally:
+            if widen:
+                self.notify(f"WATCHDOG=1\nWATCHDOG_USEC={usec}")
+                self._last_watchdog = time.monotonic()
 
     def reloading(self) -> bool:
         return self.notify("RELOADING=1")

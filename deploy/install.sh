@@ -67,9 +67,23 @@ if [ ! -f "$REPO/pyproject.toml" ] || [ ! -f "$REPO/deploy/dancebox.service" ]; 
     exit 1
 fi
 
+# The packages not installed yet. apt-get update (minutes on a slow box, and a network it may not
+# have) runs only when something is missing: running install.sh again to upgrade dancebox skips it.
+missing_packages() {
+    local p
+    for p in "$@"; do
+        dpkg-query -W -f='${Status}\n' "$p" 2>/dev/null | grep -q '^install ok installed' || echo "$p"
+    done
+}
+
 if [ "$APT" = 1 ]; then
-    run apt-get update -q
-    run env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "${APT_PACKAGES[@]}"
+    mapfile -t MISSING < <(missing_packages "${APT_PACKAGES[@]}")
+    if [ ${#MISSING[@]} = 0 ]; then
+        echo "Debian packages: all ${#APT_PACKAGES[@]} installed already"
+    else
+        run apt-get update -q
+        run env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "${MISSING[@]}"
+    fi
 fi
 
 # The service user first: the udev rule and the directories name its group.

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
+from appliance.control import LOAD_REPLY_S
 from appliance.errors import DanceboxError
 
 DEFAULT_REMOTE_DIR = "/var/lib/dancebox/songs"
@@ -513,8 +514,10 @@ def _ctl(target: SshTarget, remote_dancebox: str, socket: str | None, what: str,
     DeployError
         The daemon answered with a refusal (its reason is in the message).
     """
+    # `ctl load` may wait up to LOAD_REPLY_S for the daemon to open the database.
+    slow = LOAD_REPLY_S + 10 if args[:1] == ("load",) else 0
     proc = run_remote(target, _ctl_command(remote_dancebox, socket, *args), what=what,
-                      timeout=target.connect_timeout + 60)
+                      timeout=target.connect_timeout + 60 + slow)
     reply = _parse_json(proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else "")
     if proc.returncode == 0 and reply is not None and reply.get("ok", True):
         return reply

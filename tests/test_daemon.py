@@ -195,3 +195,33 @@ def test_command_line_typos_are_reported_before_starting(capsys):
     assert cli.main(["run", "--snapshot-every", "-3", "--duration", "0"]) == 2
     err = capsys.readouterr().err
     assert "command line" in err and "display.snapshot_every" in err and "below the minimum 0" in err
+
+
+def test_the_watchdog_is_widened_until_the_first_dancer_frame_and_for_a_load(tmp_path, dbs):
+    """A software renderer's first frame (shader compilation) outlasts WatchdogSec=10: without
+    the widened watchdog systemd kills the daemon in it, and again after every restart."""
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(str(tmp_path / "notify.sock"))
+    listener.settimeout(2)
+    env = {"NOTIFY_SOCKET": str(tmp_path / "notify.sock"), "WATCHDOG_USEC": "10000000"}
+    daemon = Daemon(None, {**BASE, "song.database": str(dbs[0])}, notifier=Notifier(env))
+    try:
+        daemon.run(duration=0.5)
+        messages = []
+        listener.settimeout(0.2)
+        while True:
+            try:
+                messages.append(listener.recv(4096).decode())
+            except TimeoutError:
+                break
+        widen = [i for i, m in enumerate(messages) if "WATCHDOG_USEC=300000000" in m]
+        restore = [i for i, m in enumerate(messages) if "WATCHDOG_USEC=10000000" in m]
+        # Widened once for the first frame (which has the dancer), restored right after it.
+        assert len(widen) == 1 and len(restore) == 1 and widen[0] < restore[0]
+        assert messages[0].startswith("READY=1") and widen[0] > 0
+        daemon.notifier = Notifier(env)
+        assert daemon.load(str(dbs[1]))["ok"]
+        got = [listener.recv(4096).decode(), listener.recv(4096).decode()]
+        assert "WATCHDOG_USEC=300000000" in got[0] and "WATCHDOG_USEC=10000000" in got[1]
+    finally:
+        listener.close()

@@ -229,6 +229,30 @@ def test_install_script_passes_shellcheck():
     assert proc.returncode == 0, proc.stdout
 
 
+def _fake_dpkg(folder: Path, installed: set[str]) -> dict:
+    """PATH with a dpkg-query that knows exactly `installed` (as dpkg would answer for them)."""
+    script = folder / "dpkg-query"
+    script.write_text("#!/bin/sh\nfor p; do :; done\ncase \" $INSTALLED \" in *\" $p \"*) "
+                      "echo 'install ok installed'; exit 0;; esac\nexit 1\n")
+    script.chmod(0o755)
+    return dict(os.environ, PATH=f"{folder}:{os.environ['PATH']}", INSTALLED=" ".join(sorted(installed)))
+
+
+def test_install_script_runs_apt_only_for_missing_packages(tmp_path):
+    listed = re.search(r"APT_PACKAGES=\((.*?)\)", INSTALL.read_text(), re.S).group(1).split()
+    # Everything present (running install.sh again to upgrade): no apt-get update at all.
+    proc = subprocess.run(["bash", str(INSTALL), "--dry-run"], capture_output=True, text=True,
+                          env=_fake_dpkg(tmp_path, set(listed)))
+    assert proc.returncode == 0, proc.stderr
+    assert "apt-get" not in proc.stdout and f"all {len(listed)} installed already" in proc.stdout
+    # Two missing: the index is refreshed and exactly those two are installed.
+    proc = subprocess.run(["bash", str(INSTALL), "--dry-run"], capture_output=True, text=True,
+                          env=_fake_dpkg(tmp_path, set(listed) - {"bluez", "libhidapi-hidraw0"}))
+    steps = [line[2:] for line in proc.stdout.splitlines() if line.startswith("+ ")]
+    assert steps[0] == "apt-get update -q"
+    assert steps[1].endswith("--no-install-recommends libhidapi-hidraw0 bluez")
+
+
 def test_install_script_dry_run_installs_the_repo_files_in_order():
     env = dict(os.environ, SUDO_USER="pi")
     proc = subprocess.run(["bash", str(INSTALL), "--dry-run"], capture_output=True, text=True, env=env)

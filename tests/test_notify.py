@@ -117,3 +117,23 @@ def test_logging_goes_to_the_journal_under_systemd_and_to_stderr_otherwise():
     finally:
         root.removeHandler(handler)
         root.setLevel(level)
+
+
+def test_grace_widens_the_watchdog_for_one_slow_step_and_restores_it(notify_socket):
+    path, sock = notify_socket
+    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "10000000"})
+    with n.grace(300):
+        assert received(sock) == ["WATCHDOG=1", "WATCHDOG_USEC=300000000"]
+    assert received(sock) == ["WATCHDOG=1", "WATCHDOG_USEC=10000000"]
+    with pytest.raises(RuntimeError):  # a step that fails still gives the watchdog back
+        with n.grace(300):
+            received(sock)
+            raise RuntimeError("slow step failed")
+    assert received(sock) == ["WATCHDOG=1", "WATCHDOG_USEC=10000000"]
+    with n.grace(3):  # fits in the watchdog as it is: nothing to widen
+        pass
+    with Notifier({"NOTIFY_SOCKET": path}).grace(300):  # no watchdog set: nothing at all
+        pass
+    sock.settimeout(0.2)
+    with pytest.raises(TimeoutError):
+        sock.recv(4096)

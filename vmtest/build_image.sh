@@ -28,6 +28,11 @@ PACKAGES=(
     python3 python3-venv
     libegl1 libegl-mesa0 libgles2 libgbm1 libgl1-mesa-dri
     alsa-utils libasound2
+    # The rest of what deploy/install.sh asks apt for, installed here natively: dpkg in the
+    # emulated guest spends minutes on them (apt-get update alone 80 s). install.sh still runs
+    # in full; with them present its apt step is the check that nothing is missing.
+    python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
+    libportaudio2 libsndfile1 libsdl2-2.0-0 libhidapi-hidraw0 libudev1 bluez coreutils
 )
 
 if [ "$(id -u)" != 0 ]; then

@@ -87,7 +87,7 @@ class Box:
             if self.accel == "kvm":
                 argv += ["-cpu", "host"]
         argv += [
-            "-accel", self.accel, "-m", str(self.memory_mb), "-smp", str(self.cpus),
+            "-accel", "tcg,thread=multi" if self.accel == "tcg" else self.accel, "-m", str(self.memory_mb), "-smp", str(self.cpus),
             "-kernel", str(self.image.kernel), "-append", append,
             "-drive", f"file={self.overlay},if=virtio,format=qcow2,cache=writeback",
             "-netdev", f"user,id=net0,hostfwd=tcp:127.0.0.1:{self.port}-:22",

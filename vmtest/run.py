@@ -49,9 +49,11 @@ SONG_DIR = "/var/lib/dancebox/songs"
 STATUS = "dancebox ctl --json status"
 WATCHDOG_SEC = 10
 # Under TCG the first frame (llvmpipe compiling the shaders, on an emulated CPU) takes longer
-# than the unit's 10 s watchdog, and loading a database longer than its 60 s start timeout:
-# the emulated box gets a drop-in with these instead.
-TCG_WATCHDOG_SEC = 90
+# than the unit's 10 s watchdog: the daemon widens its watchdog for that frame and for `ctl load`
+# itself (Notifier.grace). What remains is an emulated CPU shared with other jobs, where an
+# ordinary frame can stall for seconds and opening a database outlasts the 60 s start timeout:
+# the emulated box gets a drop-in with these.
+TCG_WATCHDOG_SEC = 30
 TCG_START_SEC = 600
 
 
@@ -222,6 +224,25 @@ def repo_tarball(path: Path) -> Path:
     return path
 
 
+def install_steps(log: str) -> list[tuple[float, str]]:
+    """install.sh's steps (its ``+ command`` lines) with the seconds each took, slowest first,
+    from the log stamped line by line with the guest's clock."""
+    stamped = []
+    for line in log.splitlines():
+        stamp, _, text = line.partition(" ")
+        try:
+            stamped.append((float(stamp), text))
+        except ValueError:
+            continue
+    steps = []
+    for i, (t, text) in enumerate(stamped):
+        if text.startswith("+ "):
+            following = [u for u, other in stamped[i + 1:] if other.startswith("+ ")]
+            end = following[0] if following else stamped[-1][0]
+            steps.append((round(end - t, 1), text[2:]))
+    return sorted(steps, reverse=True)
+
+
 def read_wav(path: Path) -> tuple[np.ndarray, int]:
     with wave.open(str(path), "rb") as handle:
         rate, channels = handle.getframerate(), handle.getnchannels()
@@ -289,6 +310,8 @@ class ApplianceTest:
             r.check("reboot", self.reboot, critical=False)
             r.check("power_cut_activation", self.power_cut, critical=False)
             r.check("journal", self.journal, critical=False)
+            for n in range(self.args.power_cuts):
+                r.check(f"power_cut_{n + 1:02d}", lambda n=n: self.random_power_cut(n), critical=False)
             r.check("guest_figures", self.figures, critical=False)
         except StopTest as stop:
             say(f"stopping: '{stop}' failed and the rest depends on it")
@@ -331,12 +354,17 @@ class ApplianceTest:
                     f"WatchdogSec={TCG_WATCHDOG_SEC}\\nTimeoutStartSec={TCG_START_SEC}\\nEnvironment=PYTHONFAULTHANDLER=1\\n' | sudo tee "
                     "/etc/systemd/system/dancebox.service.d/emulated-cpu.conf >/dev/null")
         start = time.monotonic()
-        result = box.ssh(f"cd {GUEST_REPO} && sudo deploy/install.sh --start", timeout=2400, check=False)
+        # Every line stamped with the guest's clock, so the log says where the minutes go.
+        result = box.ssh(f"cd {GUEST_REPO} && set -o pipefail && sudo deploy/install.sh --start 2>&1 | "
+                         "while IFS= read -r line; do echo \"$(date +%s.%N) $line\"; done",
+                         timeout=2400, check=False)
         log = result.stdout + result.stderr
         (self.out / "install.log").write_bytes(log)
         assert result.returncode == 0, (f"install.sh exited {result.returncode}:\n"
                                         + "\n".join(log.decode(errors='replace').splitlines()[-25:]))
         seconds = time.monotonic() - start
+        steps = install_steps(log.decode(errors="replace"))
+        self.report.data["install"] = {"seconds": round(seconds, 1), "slowest_steps": steps[:6]}
         compilers = box.out("for c in gcc cc c++ clang; do command -v $c; done; true").split()
         assert not compilers, f"install.sh brought a compiler onto the box: {compilers}"
         state = box.out("systemctl is-enabled dancebox; systemctl is-active dancebox; true").split()
@@ -344,8 +372,9 @@ class ApplianceTest:
         wait_for("the service to be active after install.sh --start",
                  lambda: box.out("systemctl is-active dancebox; true").strip() == "active", 120)
         st = wait_for("ctl status to answer", lambda: status(box), 600, every=5)
-        return (f"install.sh in {seconds:.0f} s, no compiler installed, service enabled and active"
-                f" (halted: {st.get('halted')})")
+        slowest = "; ".join(f"{t:.0f} s {step[:60]}" for t, step in steps[:3])
+        return (f"install.sh in {seconds:.0f} s (slowest: {slowest}), no compiler installed, service"
+                f" enabled and active (halted: {st.get('halted')})")
 
     # -- b: deploy
     def deploy(self) -> str:
@@ -362,6 +391,7 @@ class ApplianceTest:
             return (f"in place in {time.monotonic() - start:.1f} s, but ctl load timed out and the "
                     f"daemon loaded it afterwards: {err.strip().splitlines()[-1][:300]}")
         assert result.returncode == 0, f"dancebox-deploy exited {result.returncode}: {err[-1500:]}"
+        self.report.data["deploy_seconds"] = round(time.monotonic() - start, 1)
         return f"{self.databases[0].name} and {self.songs[0].name} in {time.monotonic() - start:.1f} s"
 
     def database_of(self, st: dict) -> str:
@@ -612,6 +642,75 @@ class ApplianceTest:
         return (f"power cut after the commit; boot plays {name} (sha256 matches the workstation's file),"
                 f" position {position} -> {moved}")
 
+    # -- f: power cuts at random moments (during a deploy and during play)
+    def boot_after_cut(self) -> float:
+        start = self.box.power_on()
+        self.box.wait_ssh(900)
+        seconds = round(time.monotonic() - start, 1)
+        self.report.data["boot_seconds"].append(seconds)
+        return seconds
+
+    def whole_song(self) -> dict:
+        """After a boot: a song plays and advances, the database it plays is byte for byte one the
+        workstation deployed, and no final-named file in the song folder is torn."""
+        st = wait_for("a song to play after the power cut", self.playing(), 900, every=5)
+        name = self.database_of(st)
+        local = {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+                 for p in [*self.databases, *self.songs]}
+        listing = self.box.out(f"cd {SONG_DIR} && for f in *; do [ -f \"$f\" ] && [ ! -L \"$f\" ] && "
+                               "sha256sum \"$f\"; done; readlink current.dbx; true")
+        lines = listing.strip().splitlines()
+        current = Path(lines[-1]).name if lines and len(lines[-1].split()) == 1 else ""
+        torn = [f for digest, f in (line.split(None, 1) for line in lines if len(line.split()) == 2)
+                if f in local and local[f] != digest]
+        assert not torn, f"files torn by the power cut (sha256 differs from the workstation's): {torn}"
+        assert name in local and current == name, f"plays {name}, current.dbx -> {current}"
+        position = st["position"]
+        time.sleep(3)
+        moved = status(self.box)["position"]
+        assert moved != position, f"the song does not advance after the power cut ({position} s)"
+        return {"database": name, "song": st.get("song"), "position": [position, moved]}
+
+    def random_power_cut(self, n: int) -> str:
+        """Cut n: odd ones during play, even ones during a deploy of the other song; the moment is
+        random (seeded: the report names it, so a failure can be replayed with --seed)."""
+        box = self.box
+        rng = np.random.default_rng([self.args.seed, n])
+        st = wait_for("a song to play before the cut", self.playing(), 900, every=5)
+        playing = self.database_of(st)
+        entry: dict = {"n": n + 1, "during": "play" if n % 2 else "deploy", "playing_before": playing}
+        if entry["during"] == "play":
+            entry["after_s"] = round(float(rng.uniform(0, 30)), 2)
+            time.sleep(entry["after_s"])
+            box.power_cut()
+        else:
+            other = 1 if playing == self.databases[0].name else 0
+            # A deploy over this link takes about deploy_seconds: cut anywhere in it, or just after.
+            span = self.report.data.get("deploy_seconds") or 60.0
+            entry["after_s"] = round(float(rng.uniform(0, span * 1.1)), 2)
+            entry["deploying"] = self.databases[other].name
+            log = self.run_dir / f"deploy-cut-{n + 1}.log"
+            with open(log, "wb") as handle:
+                proc = subprocess.Popen(deploy_argv(box, self.databases[other], self.songs[other]),
+                                        stdout=handle, stderr=subprocess.STDOUT)
+                try:
+                    proc.wait(timeout=entry["after_s"])
+                except subprocess.TimeoutExpired:
+                    pass
+                box.power_cut()
+                finished = proc.poll() is not None
+                proc.kill()
+                proc.wait()
+            said = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+            entry["deploy_at_cut"] = "finished" if finished else (said[-1][:160] if said else "starting")
+        entry["boot_s"] = self.boot_after_cut()
+        entry.update(self.whole_song())
+        self.report.data.setdefault("power_cuts", []).append(entry)
+        return (f"cut {entry['after_s']} s into {entry['during']}"
+                + (f" of {entry['deploying']} ({entry['deploy_at_cut']})" if entry["during"] == "deploy" else "")
+                + f"; boot {entry['boot_s']} s; plays {entry['database']} whole, {entry['position'][0]}"
+                f" -> {entry['position'][1]} s")
+
     def journal(self) -> str:
         lines = self.box.out("sudo journalctl -u dancebox --no-pager -o cat | grep -E 'ready:|song ' ; true")
         boots = self.box.out("sudo journalctl --list-boots --no-pager | wc -l").strip()
@@ -640,6 +739,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="try KVM first (falls back to TCG when it does not boot), or TCG only")
     parser.add_argument("--out", default=str(REPO / "out" / "appliance"))
     parser.add_argument("--keep", action="store_true", help="keep the run's disk overlay and logs")
+    parser.add_argument("--power-cuts", type=int, default=0, metavar="N",
+                        help="then N power cuts at random moments, during deploys and during play")
+    parser.add_argument("--seed", type=int, default=int(time.time()) % 100000,
+                        help="the random moments of the power cuts (printed in the report)")
     args = parser.parse_args(argv)
     if args.arch == "arm64":
         # build_image.sh makes the first debootstrap stage for arm64 (--foreign: no binfmt here);
@@ -659,7 +762,10 @@ def main(argv: list[str] | None = None) -> int:
     if not (DATA / SONGS[0]).is_file():
         print(f"vmtest: no shared data at {DATA} (set DANCEBOX_DATA)", file=sys.stderr)
         return 2
+    # dancebox-deploy (a console script of the shared venv) runs this checkout's code.
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
     test = ApplianceTest(args)
+    test.report.data["seed"] = args.seed
     # A CI timeout or Ctrl-C must not leave a QEMU behind: SIGTERM unwinds like Ctrl-C.
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
