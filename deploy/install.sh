@@ -25,7 +25,7 @@ STATE_DIR=/var/lib/dancebox
 # through --system-site-packages, as are numpy, pyserial and soundfile from Debian, compiled
 # already: pip on a Pi builds nothing and fetches only the rest as wheels).
 APT_PACKAGES=(
-    python3 python3-venv python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
+    python3 python3-venv python3-pip python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
     libportaudio2 libsndfile1 alsa-utils
     libegl1 libegl-mesa0 libgles2 libgbm1 libgl1-mesa-dri libsdl2-2.0-0
     libhidapi-hidraw0 libudev1 bluez
@@ -99,9 +99,13 @@ if [ -n "$ADMIN_USER" ] && [ "$ADMIN_USER" != root ]; then
 fi
 
 # A venv owned by root: the service user can run it but not change it. It sees Debian's
-# python3-systemd (an older install without the flag gets it added: venv keeps the packages).
-run python3 -m venv --system-site-packages "$PREFIX"
-run "$PREFIX/bin/python" -m pip install -q --upgrade "${REPO}[device]"
+# python3-systemd (an older install without the flag gets it added: venv keeps the packages),
+# and Debian's pip, compiled already: a venv's own copy of pip takes minutes to unpack and
+# byte-compile on a slow box (5.5 of them on an emulated one).
+run python3 -m venv --system-site-packages --without-pip "$PREFIX"
+# Built with Debian's setuptools and wheel (python3-pip's dependencies): an isolated build would
+# fetch a newer setuptools and byte-compile it first, minutes on a slow box.
+run "$PREFIX/bin/python" -m pip install -q --upgrade --no-build-isolation "${REPO}[device]"
 run ln -sf "$PREFIX/bin/dancebox" /usr/local/bin/dancebox
 run install -D -m 0644 "$REPO/docs/installing.md" "$PREFIX/share/doc/dancebox/installing.md"
 

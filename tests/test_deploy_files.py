@@ -270,6 +270,6 @@ def test_install_script_dry_run_installs_the_repo_files_in_order():
     assert str(RULES) in steps[index("/etc/udev/rules.d/")]
     assert index("systemd-sysusers") < index("/etc/udev/rules.d/") < index("systemctl daemon-reload")
     assert index("systemctl daemon-reload") < index("systemctl enable dancebox.service")
-    pip = steps[index("pip install -q --upgrade " + str(REPO))]
+    pip = steps[index("pip install -q --upgrade --no-build-isolation " + str(REPO))]
     assert pip.endswith(f"{REPO}[device]") and "offline" not in pip  # no librosa on the box
     assert "usermod -aG dancebox pi" in steps

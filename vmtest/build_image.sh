@@ -28,10 +28,14 @@ PACKAGES=(
     python3 python3-venv
     libegl1 libegl-mesa0 libgles2 libgbm1 libgl1-mesa-dri
     alsa-utils libasound2
-    # The rest of what deploy/install.sh asks apt for, installed here natively: dpkg in the
-    # emulated guest spends minutes on them (apt-get update alone 80 s). install.sh still runs
-    # in full; with them present its apt step is the check that nothing is missing.
-    python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
+)
+# The rest of what deploy/install.sh asks apt for, installed here natively by apt in the chroot
+# (debootstrap's own resolver misses virtual packages, e.g. python3-pycparser's python3-ply-lex):
+# dpkg in the emulated guest spent 8 of install.sh's minutes on them (apt-get update 80 s,
+# numpy's byte-compiling 150 s, the venv's own pip 340 s). install.sh still runs in full and
+# checks that nothing is missing.
+BOX_PACKAGES=(
+    python3-pip python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
     libportaudio2 libsndfile1 libsdl2-2.0-0 libhidapi-hidraw0 libudev1 bluez coreutils
 )
 
@@ -57,6 +61,20 @@ INCLUDE=$(IFS=,; echo "${PACKAGES[*]}")
 echo "debootstrap $SUITE $ARCH from $MIRROR"
 debootstrap --arch="$ARCH" --variant=minbase "${FOREIGN[@]}" --include="$INCLUDE" \
     "$SUITE" "$ROOT" "$MIRROR"
+
+if [ ${#FOREIGN[@]} = 0 ]; then
+    mount -t proc proc "$ROOT/proc"
+    mount --bind /dev "$ROOT/dev"
+    # No service starts inside the chroot (bluez's postinst would try).
+    printf '#!/bin/sh\nexit 101\n' > "$ROOT/usr/sbin/policy-rc.d"
+    chmod 0755 "$ROOT/usr/sbin/policy-rc.d"
+    printf 'deb %s %s main\n' "$MIRROR" "$SUITE" > "$ROOT/etc/apt/sources.list"
+    chroot "$ROOT" apt-get update -q
+    chroot "$ROOT" env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends \
+        "${BOX_PACKAGES[@]}"
+    rm -f "$ROOT/usr/sbin/policy-rc.d"
+    umount "$ROOT/dev" "$ROOT/proc"
+fi
 
 # The box's identity, network (QEMU user networking: DHCP on the first Ethernet) and console.
 echo dancebox-vm > "$ROOT/etc/hostname"
