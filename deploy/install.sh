@@ -22,10 +22,11 @@ STATE_DIR=/var/lib/dancebox
 
 # Runtime libraries the device extras load. No compiler: a box has none, and nothing here is
 # built from source (systemd's Python bindings are Debian's python3-systemd, seen by the venv
-# through --system-site-packages, as are numpy, pyserial and soundfile from Debian, compiled
+# through --system-site-packages, as are numpy, pyserial, soundfile and PyOpenGL from Debian, compiled
 # already: pip on a Pi builds nothing and fetches only the rest as wheels).
 APT_PACKAGES=(
     python3 python3-venv python3-pip python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
+    python3-opengl
     libportaudio2 libsndfile1 alsa-utils
     libegl1 libegl-mesa0 libgles2 libgbm1 libgl1-mesa-dri libsdl2-2.0-0
     libhidapi-hidraw0 libudev1 bluez

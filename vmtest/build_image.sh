@@ -35,7 +35,7 @@ PACKAGES=(
 # numpy's byte-compiling 150 s, the venv's own pip 340 s). install.sh still runs in full and
 # checks that nothing is missing.
 BOX_PACKAGES=(
-    python3-pip python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi
+    python3-pip python3-systemd python3-numpy python3-serial python3-soundfile python3-cffi python3-opengl
     libportaudio2 libsndfile1 libsdl2-2.0-0 libhidapi-hidraw0 libudev1 bluez coreutils
 )
 
