@@ -225,3 +225,23 @@ def test_the_watchdog_is_widened_until_the_first_dancer_frame_and_for_a_load(tmp
         assert "WATCHDOG_USEC=300000000" in got[0] and "WATCHDOG_USEC=10000000" in got[1]
     finally:
         listener.close()
+
+
+def test_ctl_load_of_the_file_already_playing_does_not_open_it_again(tmp_path, dbs):
+    """A deploy links current.dbx; the halted box opens it by itself, then the deploy's `ctl load`
+    arrives: the same file is not opened a second time (on a slow box a minute with no sound)."""
+    link = tmp_path / "current.dbx"
+    link.symlink_to(dbs[0])
+    clock = VirtualClock()
+    daemon = make(dbs, clock, **{"song.database": str(link)})
+    try:
+        opens = daemon.playlist.reopens
+        reply = daemon.load(str(link))
+        assert reply["ok"] and reply.get("already_playing") and daemon.playlist.reopens == opens
+        assert daemon.load(str(dbs[0]))["already_playing"]  # the link's target is the same file
+        link.unlink()
+        link.symlink_to(dbs[1])  # the next deploy: a different file behind the same name
+        reply = daemon.load(str(link))
+        assert reply["ok"] and "already_playing" not in reply and daemon.playlist.reopens == opens + 1
+    finally:
+        daemon.close()

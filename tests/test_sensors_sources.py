@@ -71,6 +71,21 @@ def test_null_source_reads_nothing_and_reader_stops_promptly():
     assert reader.state == "stopped"
 
 
+def test_retries_for_a_missing_device_are_logged_once_not_every_backoff(caplog):
+    """No remote for a night: the reader retries every 1.5 s; the journal gets one line, and the
+    main loop still sees every state change."""
+    q = queue.Queue()
+    reader = SensorReader("serial:///dev/ttyUSB-none", q, backoff=(0.01, 0.02), read_timeout=0.05)
+    with caplog.at_level("INFO", logger="appliance.sensors.reader"):
+        reader.start()
+        states = [q.get(timeout=2).state for _ in range(8)]
+        reader.stop()
+    assert states[:2] == ["connecting", "waiting"] and states.count("waiting") >= 3
+    lines = [r.getMessage() for r in caplog.records]
+    assert sum(": waiting (" in line for line in lines) == 1, lines
+    assert sum(": connecting" in line for line in lines) == 1, lines
+
+
 @pytest.mark.parametrize("device,tolerance", [("wiimote", 0.012), ("witmotion", 0.0005),
                                               ("csv", 0.0001)])
 def test_whole_take_decodes_to_what_was_simulated(tmp_path, device, tolerance):

@@ -116,6 +116,16 @@ def _song_file(cfg: Config, database: str, song: dict, find_song_file) -> str | 
         raise
 
 
+def _identity(path: str) -> tuple | None:
+    """The file behind `path` (symlinks such as current.dbx followed) and its signature."""
+    try:
+        real = os.path.realpath(path)
+    except (OSError, ValueError):
+        return None
+    signature = file_signature(real)
+    return None if signature is None else (real, signature)
+
+
 def file_signature(path: str) -> tuple | None:
     try:
         st = os.stat(path)
@@ -152,6 +162,7 @@ class Playlist(Part):
         self.waiting_for_start = False
         self.sensor_present = False
         self.reopens = 0
+        self._opened: tuple | None = None  # (real path, signature) of the database playing
         self.notes: list[str] = []             # for the daemon's recent notes
         self._retry_at = 0.0
         self._engine_retry_at: float | None = None
@@ -224,6 +235,7 @@ class Playlist(Part):
     def _install(self, session: Session) -> None:
         if self.session is not None:
             self.session.close()
+        self._opened = _identity(session.database)
         self.session, self.error, self.last_frame = session, None, None
         self._engine_retry_at = None
         self._watched.clear()
@@ -268,6 +280,12 @@ class Playlist(Part):
 
     def load(self, path: str, config: Config) -> dict:
         """``ctl load``: switch to `path` (with `config`); a bad one is refused, the song plays on."""
+        if self.session is not None and self._opened == _identity(path) is not None:
+            # The very file already playing (a halted box picks up a deployed current.dbx by
+            # itself before the deploy's `ctl load` arrives): opening it again blocked the loop
+            # for a minute on a slow box while the sound card ran dry.
+            self.config = config
+            return {"ok": True, "song": self.session.name, "database": path, "already_playing": True}
         if self.session is not None:
             try:
                 session = open_session(config, path, clock=self.clock)

@@ -48,13 +48,19 @@ class SensorReader(threading.Thread):
         self.state = "idle"
         self.detail = ""
         self.reconnects = 0
+        self._logged: tuple[str, str] | None = None
         self._stop_event = threading.Event()
 
     def _set_state(self, state: str, detail: str = "") -> None:
         if state != self.state or detail != self.detail:
+            # A retry (waiting -> connecting -> waiting for the same reason) is not news: logged
+            # every 1.5 s while no remote is there, it filled the journal of a box left overnight.
+            retry = state == "connecting" and self.state == "waiting"
             self.state, self.detail = state, detail
-            log.info("sensor %s: %s%s", self.source.describe(), state,
-                     f" ({detail})" if detail else "")
+            if not retry and (state, detail) != self._logged:
+                self._logged = (state, detail)
+                log.info("sensor %s: %s%s", self.source.describe(), state,
+                         f" ({detail})" if detail else "")
             self.out_queue.put(SensorState(time.monotonic(), state, detail))
 
     def stop(self, timeout: float = 2.0) -> None:
