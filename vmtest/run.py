@@ -48,6 +48,7 @@ SONG_DIR = "/var/lib/dancebox/songs"
 # `dancebox ctl status --json` is refused by the CLI: --json belongs to `ctl`, before the command.
 STATUS = "dancebox ctl --json status"
 WATCHDOG_SEC = 10
+GUEST_AUDIO_DEVICE = "hw:CARD=Loopback,DEV=0"
 # Under TCG the first frame (llvmpipe compiling the shaders, on an emulated CPU) takes longer
 # than the unit's 10 s watchdog: the daemon widens its watchdog for that frame and for `ctl load`
 # itself (Notifier.grace). What remains is an emulated CPU shared with other jobs, where an
@@ -349,6 +350,13 @@ class ApplianceTest:
         box.ssh("echo snd-aloop | sudo tee /etc/modules-load.d/dancebox-test-audio.conf >/dev/null"
                 " && sudo modprobe snd-aloop"
                 " && echo 'blacklist hid_wiimote' | sudo tee /etc/modprobe.d/dancebox-wiimote.conf >/dev/null")
+        # The sound device as docs/installing.md says to set it: the card's `hw:` name, no ALSA
+        # plugin. Through `default` (plug) every underrun of the emulated box aborted the daemon
+        # in alsa-lib 1.2.8 (pcm_plugin.c: snd_pcm_plugin_status: Assertion `status->appl_ptr ==
+        # *pcm->appl.ptr' failed), a restart loop. install.sh keeps a config that is there.
+        box.ssh(f"sudo install -D -m 0644 {GUEST_REPO}/deploy/config.toml /etc/dancebox/config.toml && "
+                f"sudo sed -i 's/^device = \"\"$/device = \"{GUEST_AUDIO_DEVICE}\"/' /etc/dancebox/config.toml && "
+                f"grep -q '^device = \"{GUEST_AUDIO_DEVICE}\"' /etc/dancebox/config.toml")
         if box.accel == "tcg":
             box.ssh("sudo mkdir -p /etc/systemd/system/dancebox.service.d && printf '[Service]\\n"
                     f"WatchdogSec={TCG_WATCHDOG_SEC}\\nTimeoutStartSec={TCG_START_SEC}\\nEnvironment=PYTHONFAULTHANDLER=1\\n' | sudo tee "
