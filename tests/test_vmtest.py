@@ -86,3 +86,12 @@ def test_buttons_only_mode_drops_the_accelerometer():
 
 def test_image_key_changes_with_the_architecture():
     assert recipe_hash("amd64") != recipe_hash("arm64")
+
+
+def test_install_steps_are_timed_from_the_stamped_log_slowest_first():
+    from vmtest.run import install_steps
+    log = "\n".join(["100.0 + apt-get update -q", "101.5 Get:1 http://deb.debian.org bookworm InRelease",
+                     "180.0 + python3 -m venv /opt/dancebox", "185.0 + pip install dancebox",
+                     "not stamped", "200.5 done"])
+    assert install_steps(log) == [(80.0, "apt-get update -q"), (15.5, "pip install dancebox"),
+                                  (5.0, "python3 -m venv /opt/dancebox")]
