@@ -48,7 +48,8 @@ SONG_DIR = "/var/lib/dancebox/songs"
 # `dancebox ctl status --json` is refused by the CLI: --json belongs to `ctl`, before the command.
 STATUS = "dancebox ctl --json status"
 WATCHDOG_SEC = 10
-GUEST_AUDIO_DEVICE = "hw:CARD=Loopback,DEV=0"
+# PortAudio names ALSA cards "Loopback: PCM (hw:0,0)": the daemon matches a part of that name.
+GUEST_AUDIO_DEVICE = "hw:0,0"
 # Under TCG the first frame (llvmpipe compiling the shaders, on an emulated CPU) takes longer
 # than the unit's 10 s watchdog: the daemon widens its watchdog for that frame and for `ctl load`
 # itself (Notifier.grace). What remains is an emulated CPU shared with other jobs, where an
