@@ -438,7 +438,8 @@ class ApplianceTest:
                   f"sudo arecord -q -D plughw:CARD=Loopback,DEV=1 -f S16_LE -c 1 -r {rate} -d {seconds}"
                   f" /tmp/capture.wav & sleep 0.05; date +%s.%N > /tmp/t1; wait; "
                   f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json; echo; cat /tmp/t0 /tmp/t1; cat /tmp/st1.json")
-        lines = box.out(script, timeout=60).splitlines()
+        # Two `ctl status` (a Python start each) and arecord: minutes on a loaded emulated CPU.
+        lines = box.out(script, timeout=300).splitlines()
         st0, t0, t1 = json.loads(lines[0]), float(lines[1]), float(lines[2])
         box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
         shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
