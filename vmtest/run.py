@@ -503,7 +503,7 @@ class ApplianceTest:
         box, unit = self.box, "dancebox-test-wiimote"
         self.start_remote(unit)
         node = wait_for("a hidraw node for the uhid remote", lambda: box.out(
-            "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 30)
+            "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 240)
         assert "dancebox" in node and "crw-rw----" in node, f"the udev rule did not apply: {node}"
         link = box.out("readlink -f /dev/dancebox-wiimote; true").strip()
         assert link.startswith("/dev/hidraw"), f"no /dev/dancebox-wiimote symlink: {node}"
@@ -529,6 +529,9 @@ class ApplianceTest:
         time.sleep(5)
         try:
             self.start_remote(unit)
+            # The fake's Python starts slowly on a loaded emulated CPU: wait for its HID device.
+            wait_for("the uhid remote's HID device", lambda: box.out(
+                "ls /sys/bus/hid/devices/ | grep -i ':057E:'; true").strip(), 240)
             time.sleep(8)
             driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
             inputs = box.out("grep -h '^N: Name=' /proc/bus/input/devices | grep -i nintendo; true").strip()
