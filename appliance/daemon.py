@@ -461,6 +461,9 @@ class Daemon:
             "config": self._config_source(),
             "state_dir": self.state_dir,
             "uptime": round(time.monotonic() - self.started, 1),
+            # When this status was made (wall clock): on a slow box it can be a frame old, and
+            # `position` is the song's place at this moment, not at the moment it is read.
+            "published_at": round(time.time(), 3),
             "rss_mb": _rss_mb(),
         })
         status.update(self.installation.status())  # health, schedule, osc_input, storage, screen, bluetooth

@@ -452,7 +452,8 @@ class ApplianceTest:
         score, offset = locate(capture[skip:], song)
         assert score > 0.6, f"the capture is not the song (best normalised correlation {score:.2f})"
         # Where the song should have been when the capture began, from the daemon's position.
-        expected = (st0["position"] + (t1 - t0)) % (len(song) / rate)
+        # (The status is as old as the frame that made it: seconds, on a loaded emulated CPU.)
+        expected = (st0["position"] + (t1 - st0.get("published_at", t0))) % (len(song) / rate)
         lag = (offset - skip) / rate - expected
         lag = (lag + len(song) / rate / 2) % (len(song) / rate) - len(song) / rate / 2
         self.report.data["audio"] = {"correlation": round(score, 3), "lag_s": round(lag, 3),
