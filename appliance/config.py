@@ -149,6 +149,27 @@ class Path(String):
         return os.path.expanduser(text) if text else text
 
 
+class SensorUrl(String):
+    """A sensor URL (appliance/sensors/sources.py), its kind and options checked when the file is
+    read: an unknown kind or a typo in an option is a config error on its line, not a sensor that
+    silently never connects."""
+
+    def __init__(self):
+        super().__init__(optional=False)
+        self.kind = "a sensor URL (hid://, hidraw://, serial://, replay:// or none)"
+
+    def parse(self, raw: Any) -> str:
+        from .errors import SensorError
+        from .sensors.sources import check_url  # lazily: the sensor code is not needed to read a config
+
+        text = super().parse(raw)
+        try:
+            check_url(text)
+        except SensorError as exc:
+            raise ValueError(str(exc)) from None
+        return text
+
+
 class List(Value):
     """A list of `item`; a single item is accepted as a list of one (``url = "hid://..."``)."""
 
@@ -255,7 +276,7 @@ SCHEMA: dict[str, dict[str, Option]] = {
         "force_on": O(Boolean(), True, "with a mode: the output on even when no screen answers (video=...D)"),
     },
     "sensor": {
-        "url": O(List(String(optional=False), max_length=8), ["hid://057e:0306"],
+        "url": O(List(SensorUrl(), max_length=8), ["hid://057e:0306"],
                  "sensor URL(s): hid://, hidraw://, serial://, replay://, none"),
     },
     # [engine] is filled from the engine's own EngineSettings (one source of truth for its ranges).

@@ -35,6 +35,8 @@ class DecodedAudio:
         Channels in the file.
     sha256 : str
         Hex SHA-256 of the file's bytes (identifies the song in the database).
+    warnings : tuple of str
+        What decoded but looks wrong (a file cut short), one sentence each.
     """
 
     samples: np.ndarray
@@ -42,6 +44,7 @@ class DecodedAudio:
     source_rate: int
     channels: int
     sha256: str
+    warnings: tuple[str, ...] = ()
 
     @property
     def duration(self) -> float:
@@ -82,11 +85,63 @@ def load_audio(path: str | os.PathLike, *, sr: int = 22050) -> DecodedAudio:
         raise AnalysisError(f"{path}: decodes to no samples at all; expected a {SUPPORTED_FORMATS} song")
     if not np.all(np.isfinite(samples)):
         raise AnalysisError(f"{path}: decoded samples contain NaN or infinity; the file is corrupt")
+    notes = _truncation_warning(path, data, samples.size / source_rate)
     if source_rate != sr:
         import librosa  # heavy; only needed when rates differ
 
         samples = librosa.resample(samples, orig_sr=source_rate, target_sr=sr)
-    return DecodedAudio(np.ascontiguousarray(samples, dtype=np.float32), sr, source_rate, channels, digest)
+    return DecodedAudio(np.ascontiguousarray(samples, dtype=np.float32), sr, source_rate, channels, digest, notes)
+
+
+def _truncation_warning(path: str, data: bytes, decoded_seconds: float) -> tuple[str, ...]:
+    """A warning when the file's header promises more audio than decodes: a copy or download cut
+    off. The decoders read what is there without a word, and the dance would end early."""
+    declared = declared_seconds(data)
+    if declared is None or decoded_seconds >= declared - max(0.5, 0.02 * declared):
+        return ()
+    return (f"{path}: the file's header says {declared:.1f} s of audio but only the first "
+            f"{decoded_seconds:.1f} s decode: the file was cut off (an interrupted copy or download?)",)
+
+
+def declared_seconds(data: bytes) -> float | None:
+    """The length in seconds a song file's header declares, or None when it declares none.
+
+    WAV: the ``data`` chunk's size (0 or 0xFFFFFFFF, as streaming recorders write, mean unknown);
+    FLAC: STREAMINFO's total samples; other formats: libsndfile's reading of the header (an mp3's
+    Xing/Info frame count), when it can read one.
+    """
+    if data[:4] == b"RIFF" and data[8:12] == b"WAVE":
+        return _wav_declared_seconds(data)
+    if data[:4] == b"fLaC" and len(data) >= 26 and data[4] & 0x7F == 0:  # STREAMINFO comes first
+        info = data[8:26]
+        rate = (info[10] << 12) | (info[11] << 4) | (info[12] >> 4)
+        total = ((info[13] & 0x0F) << 32) | int.from_bytes(info[14:18], "big")
+        return total / rate if rate and total else None
+    try:
+        import soundfile
+
+        with _quiet_stderr():
+            info = soundfile.info(io.BytesIO(data))
+    except Exception:  # no header libsndfile knows: nothing declared
+        return None
+    return info.frames / info.samplerate if 0 < info.frames < 2**62 and info.samplerate else None
+
+
+def _wav_declared_seconds(data: bytes) -> float | None:
+    """Seconds a RIFF/WAVE header declares (``(block_align, rate)`` from ``fmt ``, size from ``data``)."""
+    import struct
+
+    at, block_align, rate = 12, 0, 0
+    while at + 8 <= len(data):
+        chunk, size = data[at:at + 4], struct.unpack_from("<I", data, at + 4)[0]
+        if chunk == b"fmt " and at + 20 <= len(data):
+            rate, block_align = struct.unpack_from("<I", data, at + 12)[0], struct.unpack_from("<H", data, at + 20)[0]
+        elif chunk == b"data":
+            if not (block_align and rate) or size in (0, 0xFFFFFFFF):
+                return None
+            return size // block_align / rate
+        at += 8 + size + (size & 1)  # chunks are padded to an even length
+    return None
 
 
 def _read_bytes(path: str) -> bytes:

@@ -390,6 +390,7 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
     result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings)
     result.summary["library_errors"] = [e.as_dict() for e in library.errors] + [
         {"path": p, "error": e, "where": p} for p, e in mixed.errors]
+    result.summary["music_warnings"] = list(getattr(music, "warnings", []))
     if report_dir is not None:
         clock = time.perf_counter()
         from .report import write_report
@@ -561,6 +562,8 @@ def _cmd_music(args: Any) -> int:
     given = _given_beats(args)
     music = analyse_music(args.song, progress=_stage_bar("music analysis", _progress_enabled()), given_beats=given)
     info = music.to_dict()
+    for warning in music.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     # the pieces `db` will cut the phrases into (at the default cap; a library of shorter clips cuts more)
     cap = BuildSettings.max_segment_seconds
     pieces, piece_energy = split_long_segments(music.segments, music.segment_energy, music.bars, music.beats, cap)
@@ -639,4 +642,6 @@ def _cmd_db(args: Any) -> int:
                   f"one, so the dance can always go on (see dancebox-build db --help)")
         for error in result.summary["library_errors"]:
             print(f"warning: skipped {error['path']}: {error['error']}", file=sys.stderr)
+    for warning in result.summary["music_warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
     return 0

@@ -75,6 +75,8 @@ class MusicAnalysis:
         Seconds spent per stage.
     beats_source : str
         Where the beats came from: "tracked", or what the user gave (`GivenBeats.source`).
+    warnings : list of str
+        What analysed but looks wrong (a song file cut short), one sentence each, for the user.
     """
 
     path: str
@@ -95,6 +97,7 @@ class MusicAnalysis:
     segment_energy: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
     beats_source: str = "tracked"
+    warnings: list[str] = field(default_factory=list)
 
     def rhythm_feature(
         self, start: float, end: float, rate: float, *, kind: str = "beats", smoothing: float = 0.05, normalize: bool = False
@@ -177,6 +180,7 @@ class MusicAnalysis:
             "cqt": {"hop_length": self.hop_length, "fmin": self.cqt_fmin, "n_bins": int(self.cqt_db.shape[0]),
                     "bins_per_octave": CQT_BINS_PER_OCTAVE},
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
+            "warnings": list(self.warnings),
         }
 
     def to_json(self, *, indent: int | None = None) -> str:
@@ -215,7 +219,15 @@ def analyse_music(path: str | os.PathLike, *, sr: int = 22050, progress: Progres
     clock = _StageClock(progress, n_stages=6)
     audio = load_audio(path, sr=sr)
     clock.done("decode")
-    return analyse_samples(audio.samples, sr, name=path, sha256=audio.sha256, clock=clock, given_beats=given_beats)
+    try:
+        music = analyse_samples(audio.samples, sr, name=path, sha256=audio.sha256, clock=clock, given_beats=given_beats)
+    except AnalysisError as exc:
+        if not audio.warnings:
+            raise
+        # "too short" or "no beat" of a file cut off: say that the file is cut off, the real cause
+        raise AnalysisError(f"{exc}; {' '.join(w.removeprefix(path + ': ') for w in audio.warnings)}") from None
+    music.warnings.extend(audio.warnings)
+    return music
 
 
 def analyse_samples(y: np.ndarray, sr: int, *, name: str = "<samples>", sha256: str = "",

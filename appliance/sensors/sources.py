@@ -435,6 +435,19 @@ def replay_path(url_or_path: str) -> tuple[str, dict[str, str]]:
     return path, _options(url_or_path, "replay", parts.query)
 
 
+def check_url(url: str) -> None:
+    """Raise SensorError when ``url`` is malformed (unknown kind, option or value), as
+    :func:`open_source` would, but open no device and read no take: the config is checked when it
+    is read, and a device or a take may appear later."""
+    if url.strip().startswith("replay:"):
+        _, opts = replay_path(url.strip())
+        _number(url, opts, "speed", 1.0, low=0.0)
+        if "axes" in opts:
+            parse_axes(opts["axes"])
+        return
+    open_source(url)  # builds the source without opening it
+
+
 def open_source(url: str) -> SensorSource:
     """The source for a sensor URL (see module docstring); not opened yet. Raises SensorError
     for a malformed URL or options, before touching any device."""
