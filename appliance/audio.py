@@ -82,12 +82,22 @@ def decode_song(path: str | os.PathLike) -> Song:
     except ImportError:
         return _decode_ffmpeg(path)
     try:
-        data, rate = soundfile.read(path, dtype="int16", always_2d=True)
+        data, rate = _read_int16(soundfile, path)
     except RuntimeError as exc:  # soundfile.LibsndfileError derives from RuntimeError
         if shutil.which("ffmpeg"):
             return _decode_ffmpeg(path)
         raise AudioError(f"{path}: cannot decode the song: {exc}") from None
     return Song(np.ascontiguousarray(data), int(rate), path)
+
+
+def _read_int16(soundfile, path: str) -> tuple[np.ndarray, int]:
+    """``(frames, channels)`` int16 and the rate. libsndfile hands float samples (a 32-bit float
+    WAV, the default export of many editors) to an int16 read unscaled, as -1, 0 or 1: silence.
+    Those are read as float and scaled here; everything else straight as int16 (half the memory)."""
+    if soundfile.info(path).subtype in ("FLOAT", "DOUBLE"):
+        data, rate = soundfile.read(path, dtype="float32", always_2d=True)
+        return (np.clip(data, -1.0, 1.0) * 32767.0).astype(np.int16), rate
+    return soundfile.read(path, dtype="int16", always_2d=True)
 
 
 def _decode_wav(path: str) -> Song:

@@ -115,6 +115,28 @@ def test_24_bit_mono_at_96_khz_and_stereo_float_at_8_khz_dance_to_the_same_beats
         assert music.meter == clean.meter
 
 
+@pytest.mark.parametrize("subtype", SUBTYPES + ("DOUBLE",))
+def test_the_box_plays_every_sample_format_at_full_level(subtype, drums, tmp_path):
+    """The box decodes the song itself (appliance/audio.py, int16 for the sound card): a float WAV,
+    the default export of many editors, once came out as silence (libsndfile hands float samples
+    to an int16 read unscaled). Every format plays the song at its level; float above full scale
+    is clipped, not wrapped."""
+    from appliance.audio import decode_song
+
+    expected = np.round(np.clip(drums, -1, 1) * 32767)
+    for gain in (1.0, 4.0) if subtype in ("FLOAT", "DOUBLE") else (1.0,):
+        path = tmp_path / f"{subtype}_{gain}.wav"
+        soundfile.write(path, np.stack([drums, drums], axis=1) * gain, SR, subtype=subtype)
+        song = decode_song(path)
+        assert song.rate == SR and song.samples.shape == (len(drums), 2) and song.samples.dtype == np.int16
+        got = song.samples[:, 0].astype(float)
+        if gain == 1.0:
+            step = 256 if subtype == "PCM_U8" else 2  # 8 bits: a step of 1/128
+            assert np.abs(got - expected).max() <= step, subtype
+        else:
+            assert np.abs(got).max() >= 32766 and np.corrcoef(got, np.clip(drums * gain, -1, 1))[0, 1] > 0.999
+
+
 def _containers(drums: np.ndarray, folder: Path) -> dict[str, Path]:
     """The drum track as FLAC, OGG and (with ffmpeg) MP3, and two of them under a wrong extension."""
     out = {"flac": folder / "s.flac", "ogg": folder / "s.ogg"}
