@@ -42,6 +42,14 @@ _METER_TAU_S = 0.25
 _CHUNK_S = 0.25                                     # eq. 2's window is averaged in decades per this much
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
 _CAPACITY = 1 << 14                                  # samples of history (160 s at 100 Hz)
+# Gravity is tracked slowly (gravity_tau_s) while the hand moves, since a moving hand's mean
+# reading is not gravity; but when the reading's magnitude stays within about 0.1 g of 1 g for a
+# tenth of a second the hand is held still, and whatever it reads then is gravity. Without this,
+# a visitor who stops dancing with the remote turned another way than its dancing average read
+# as energetic for 1.5-2 s (the tracker's error decaying), and the dance calmed a bar late.
+_STILL_BAND_G = 0.1                                  # | |a| - 1 g | under this ...
+_STILL_FOR_S = 0.1                                   # ... for this long: the hand is still
+_STILL_TAU_S = 0.1                                   # gravity's time constant while still
 
 
 class UserIntensity:
@@ -57,6 +65,7 @@ class UserIntensity:
         self.present = True
         self._gravity: np.ndarray | None = None
         self._magnitude_mean = 1.0
+        self._moved_t: float | None = None           # last sample whose magnitude was off 1 g
         self._last_sample_t: float | None = None
         self._meter = None                           # short exponential average of energy
         self._times = np.empty(_CAPACITY)
@@ -103,11 +112,17 @@ class UserIntensity:
         out = np.empty(len(samples))
         last_t = self._last_sample_t
         for i, (t, a) in enumerate(zip(samples[:, 0], accel)):
-            k = 1.0 if last_t is None else 1.0 - math.exp(-max(t - last_t, 0.0) / tau)
+            dt = 0.0 if last_t is None else max(t - last_t, 0.0)
+            k = 1.0 if last_t is None else 1.0 - math.exp(-dt / tau)
             last_t = t
             if mode == "track":
                 if self._gravity is None:
                     self._gravity = a.copy()
+                if abs(math.sqrt(float(a @ a)) - 1.0) > _STILL_BAND_G or self._moved_t is None:
+                    self._moved_t = t
+                elif t - self._moved_t >= _STILL_FOR_S:
+                    # Held nearly still: the reading is gravity, wherever the hand turned it.
+                    k = max(k, 1.0 - math.exp(-dt / _STILL_TAU_S))
                 self._gravity += k * (a - self._gravity)
                 dyn = a - self._gravity
                 out[i] = float(dyn @ dyn)
@@ -155,6 +170,13 @@ class UserIntensity:
         level = _decades(energy)
         self._learn(level, max(length, self.settings.window_min_s))
         return self.normalize(level)
+
+    def level(self, t_end: float, length: float) -> float:
+        """Like :meth:`window_intensity` but without learning: a look at the visitor now."""
+        if not self.sensing(t_end):
+            return self.settings.neutral_intensity
+        energy = self.window(t_end, length)
+        return self.settings.neutral_intensity if energy is None else self.normalize(_decades(energy))
 
     def meter(self, t: float) -> float:
         """Instantaneous intensity in [0, 1] for a display meter (no learning)."""
