@@ -42,7 +42,8 @@ DEAD_BAND = math.radians(15.0)   # heading error left alone
 MAX_TURN = math.radians(90.0)    # largest extra turn at one transition
 # Radians per second, the slow turn between joins. Chosen on the salsa x blues/classical GTZAN pairs
 # (45 -> 90 deg/s: mean angle 40 -> 28 deg, worst 46 -> 36, no joint jumps), reported on the other
-# pairs by bench/bench_facing.py; salsa's spins and half turns outpace a slower one.
+# 76 pairs by bench/bench_facing.py (all under 45 deg but jazz.00069 x salsa, 45.8); salsa's spins
+# and half turns outpace a slower one.
 DRIFT_SPEED = math.radians(90.0)
 DRIFT_LOOK_S = 1.5               # seconds of the segment ahead the slow turn looks at
 PIVOT_S = 0.2                    # seconds a planted foot's position is reused as the pivot
