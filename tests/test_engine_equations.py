@@ -293,6 +293,17 @@ def test_forward_kinematics_matches_the_motion_core(salsa_bvh, modern_bvh):
             np.testing.assert_allclose(got, expected[f], atol=1e-6 * np.abs(expected).max())
 
 
+def test_batched_forward_kinematics_matches_the_motion_core(salsa_bvh, modern_bvh):
+    # The batch form (rotations and translations apart, no world rotation for leaves) must place
+    # every joint, leaves included, where the motion core does, on both skeleton families.
+    for path in (salsa_bvh, modern_bvh):
+        motion = load_bvh(path).slice(100, 140)
+        fk = ForwardKinematics(motion.parents, motion.offsets)
+        expected = motion.world_positions()
+        got = fk.positions_batch(motion.rotations, motion.root_translation)
+        np.testing.assert_allclose(got, expected, atol=1e-6 * np.abs(expected).max())
+
+
 # ------------------------------------------------------------------------------ eq. 4 on the window seen
 def test_eq4_forecast_scores_the_window_as_played_and_trims_d_towards_the_target(synthetic_db):
     from appliance.engine.selection import Window

@@ -644,20 +644,37 @@ class ForwardKinematics:
         for k in range(1, int(depth.max()) + 1 if len(depth) else 1):
             lo, hi = np.searchsorted(sorted_depth, [k, k + 1])
             self.blocks.append((int(lo), int(hi), position[parents[self.order[lo:hi]]]))
+        self._has_children = np.zeros(len(parents), dtype=bool)   # depth order
+        for _, _, parent in self.blocks:
+            self._has_children[parent] = True
         self._local = np.zeros((len(parents), 4, 4))
         self._local[:, 3, 3] = 1.0
         self._local[:, :3, 3] = np.asarray(offsets, dtype=np.float64)[self.order]
 
     def positions_batch(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
-        """World positions ``(F, J, 3)`` of many frames ``(F, J, 4)``, roots ``(F, 3)``."""
+        """World positions ``(F, J, 3)`` of many frames ``(F, J, 4)``, roots ``(F, 3)``.
+
+        Rotations and translations are carried apart (3x3 products and one matrix-vector product
+        per level, not 4x4 products), and a joint with no children gets no world rotation at all:
+        half the work of the 4x4 form on the 100-joint skeleton, whose fingers are mostly leaves.
+        This runs over every pool frame when a database is written."""
         frames, joints = rotations.shape[:2]
-        world = np.broadcast_to(self._local, (frames,) + self._local.shape).copy()
-        world[..., :3, :3] = quat.to_matrix(rotations[:, self.order])
-        world[:, : self.roots, :3, 3] = root[:, None, :]
+        local = quat.to_matrix(rotations[:, self.order])       # (F, J, 3, 3), depth order
+        offsets = self._local[:, :3, 3]                         # (J, 3), depth order
+        world = np.empty_like(local)
+        world[:, : self.roots] = local[:, : self.roots]
+        position = np.empty((frames, joints, 3))
+        position[:, : self.roots] = root[:, None, :]
         for lo, hi, parent in self.blocks:
-            world[:, lo:hi] = world[:, parent] @ world[:, lo:hi]
+            above = world[:, parent]
+            position[:, lo:hi] = position[:, parent] + np.einsum("fjab,jb->fja", above, offsets[lo:hi])
+            inner = np.flatnonzero(self._has_children[lo:hi])
+            if len(inner) == hi - lo:
+                world[:, lo:hi] = above @ local[:, lo:hi]
+            elif len(inner):
+                world[:, lo + inner] = above[:, inner] @ local[:, lo + inner]
         out = np.empty((frames, joints, 3))
-        out[:, self.order] = world[..., :3, 3]
+        out[:, self.order] = position
         return out
 
     def positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
