@@ -33,10 +33,9 @@ import math
 
 import numpy as np
 
-from ..motion import quaternions as quat
 from ..motion.skeleton import find_joint
 from .blending import RootAlignment
-from .foot_contact import LEASH
+from .foot_contact import LEASH, JointChain
 
 DEAD_BAND = math.radians(15.0)   # heading error left alone
 MAX_TURN = math.radians(90.0)    # largest extra turn at one transition
@@ -92,35 +91,6 @@ def wrap(angle: float | np.ndarray) -> float | np.ndarray:
     return (np.asarray(angle) + math.pi) % (2.0 * math.pi) - math.pi
 
 
-class _Chain:
-    """Forward kinematics of just the joints facing needs (root to thighs and upper arms)."""
-
-    def __init__(self, parents: np.ndarray, offsets: np.ndarray, wanted: list[int]):
-        needed: set[int] = set()
-        for joint in wanted:
-            while joint >= 0:
-                needed.add(int(joint))
-                joint = int(parents[joint])
-        self.joints = np.array(sorted(needed), dtype=np.int64)   # parents come first in a skeleton
-        slot = {int(j): k for k, j in enumerate(self.joints)}
-        self.parent_slot = [slot.get(int(parents[j]), -1) for j in self.joints]
-        self.offsets = np.asarray(offsets, dtype=np.float64)[self.joints]
-        self.slot = slot
-
-    def positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
-        """World positions ``(F, K, 3)`` of the chain for frames ``(F, J, 4)``, roots ``(F, 3)``."""
-        sub = np.asarray(rotations[:, self.joints], dtype=np.float64)
-        world_q = np.empty_like(sub)
-        world_p = np.empty(sub.shape[:2] + (3,))
-        for k, p in enumerate(self.parent_slot):
-            if p < 0:
-                world_q[:, k], world_p[:, k] = sub[:, k], roots
-            else:
-                world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
-                world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], self.offsets[k])
-        return world_p
-
-
 class FacingSteer:
     """Extra yaw at each transition that keeps the dancer facing the viewer on average.
 
@@ -149,7 +119,7 @@ class FacingSteer:
             return
         self.left, self.right = sides
         self.contacts = list(contacts)
-        self._chain = _Chain(np.asarray(db.parents), np.asarray(db.offsets), self.left + self.right + self.contacts)
+        self._chain = JointChain(db.parents, db.offsets, self.left + self.right + self.contacts)
         slots = self._chain.slot
         self._left_slots = [slots[j] for j in self.left]
         self._right_slots = [slots[j] for j in self.right]

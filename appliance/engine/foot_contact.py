@@ -139,6 +139,42 @@ def _ancestors(parents: np.ndarray, joint: int) -> list[int]:
     return chain
 
 
+class JointChain:
+    """Forward kinematics of only the joints from the root to ``wanted`` (legs, hips, shoulders).
+
+    The joints are ordered by depth, so one pass over them computes every one from its parent.
+
+    Parameters
+    ----------
+    parents : np.ndarray [shape=(J,)]
+    offsets : np.ndarray [shape=(J, 3)]
+    wanted : list of int
+        Joints whose positions are needed; their ancestors are included.
+    """
+
+    def __init__(self, parents: np.ndarray, offsets: np.ndarray, wanted: list[int]):
+        parents = np.asarray(parents)
+        needed = sorted({j for joint in wanted for j in _ancestors(parents, joint)},
+                        key=lambda j: (len(_ancestors(parents, j)), j))
+        self.joints = np.array(needed, dtype=np.int64)
+        self.slot = {j: k for k, j in enumerate(needed)}
+        self.parent_slot = [self.slot.get(int(parents[j]), -1) for j in needed]
+        self.offsets = np.asarray(offsets, dtype=np.float64)[self.joints].reshape(len(needed), 3)
+
+    def positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
+        """World positions ``(F, K, 3)`` of the chain for frames ``(F, J, 4)``, roots ``(F, 3)``."""
+        sub = np.asarray(rotations[:, self.joints], dtype=np.float64)
+        world_q = np.empty_like(sub)
+        world_p = np.empty(sub.shape[:2] + (3,))
+        for k, p in enumerate(self.parent_slot):
+            if p < 0:
+                world_q[:, k], world_p[:, k] = sub[:, k], roots
+            else:
+                world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
+                world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], self.offsets[k])
+        return world_p
+
+
 def _toe_offset(skeleton: Motion, foot: int) -> tuple:
     """Offset of the foot's longest child (toe joint or End Site), in the foot's frame."""
     offsets = [np.asarray(skeleton.offsets[j]) for j in np.flatnonzero(np.asarray(skeleton.parents) == foot)]
@@ -170,15 +206,10 @@ class FootLock:
         self.floor = float(floor)
         self.step_speed = float(step_speed) if step_speed else DEFAULT_STEP_SPEED * self.height
         self.legs = find_legs(skeleton)
-        parents = np.asarray(skeleton.parents)
-        needed = sorted({j for leg in self.legs for j in _ancestors(parents, leg.contact)})
-        # Parents come before children in the list, so one pass computes the chains' kinematics.
-        needed.sort(key=lambda j: len(_ancestors(parents, j)))
-        self._joints = np.array(needed, dtype=np.int64)
-        slot = {j: k for k, j in enumerate(needed)}
-        self._slot = slot
-        self._parent_slot = [slot.get(int(parents[j]), -1) for j in needed]
-        self._offsets = [tuple(float(v) for v in skeleton.offsets[j]) for j in needed]
+        self._chain = JointChain(skeleton.parents, skeleton.offsets, [leg.contact for leg in self.legs])
+        self._joints, self._slot, self._parent_slot = self._chain.joints, self._chain.slot, self._chain.parent_slot
+        # Plain tuples for the per-frame solve, which runs on Python floats (no array overhead).
+        self._offsets = [tuple(float(v) for v in o) for o in self._chain.offsets]
         self._state = [_Contact() for _ in self.legs]
         self._last_t: float | None = None
         self._root_shift = (0.0, 0.0)   # x, z added to the root: the body follows its planted feet
@@ -226,16 +257,7 @@ class FootLock:
 
     def chain_positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
         """World positions ``(F, K, 3)`` of the leg chains' joints (root to contact joints)."""
-        sub = rotations[:, self._joints]
-        world_q = np.empty_like(sub)
-        world_p = np.empty(sub.shape[:2] + (3,))
-        for k, p in enumerate(self._parent_slot):
-            if p < 0:
-                world_q[:, k], world_p[:, k] = sub[:, k], roots
-            else:
-                world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
-                world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], np.asarray(self._offsets[k]))
-        return world_p
+        return self._chain.positions(rotations, roots)
 
     def reset(self) -> None:
         """Forget every contact (the clock jumped): the next frame is taken as it comes."""
