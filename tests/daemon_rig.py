@@ -23,16 +23,16 @@ from appliance.control import ControlError, send_command
 REPO = Path(__file__).resolve().parents[1]
 
 
-class Notifications:
-    """A NOTIFY_SOCKET that keeps the arrival time of every READY=1 and WATCHDOG=1."""
+class NotifyListener:
+    """A NOTIFY_SOCKET: collects (arrival time, message) and wakes waiters on each datagram."""
 
     def __init__(self, path: Path):
         self.path = str(path)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(self.path)
         self.sock.settimeout(0.2)
-        self.ready: list[float] = []
-        self.watchdog: list[float] = []
+        self.messages: list[tuple[float, str]] = []
+        self.changed = threading.Condition()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -40,28 +40,44 @@ class Notifications:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                data = self.sock.recv(65536).decode(errors="replace")
+                data = self.sock.recv(65536)
             except (TimeoutError, OSError):
                 continue
-            now = time.monotonic()
-            if "READY=1" in data:
-                self.ready.append(now)
-            if "WATCHDOG=1" in data:
-                self.watchdog.append(now)
+            with self.changed:
+                for line in data.decode(errors="replace").splitlines():
+                    self.messages.append((time.monotonic(), line))
+                self.changed.notify_all()
+
+    def wait_for(self, predicate: Callable[[str], bool], timeout: float) -> tuple[float, str]:
+        """The first message satisfying `predicate`, waiting for it (AssertionError on timeout)."""
+        deadline = time.monotonic() + timeout
+        with self.changed:
+            while True:
+                for when, line in self.messages:
+                    if predicate(line):
+                        return when, line
+                left = deadline - time.monotonic()
+                assert left > 0, f"no such sd_notify message within {timeout} s; got {self.lines()}"
+                self.changed.wait(left)
+
+    def lines(self) -> list[str]:
+        return [line for _, line in self.messages]
+
+    def times(self, message: str) -> list[float]:
+        """Arrival times of every ``message`` (``READY=1``, ``WATCHDOG=1``)."""
+        with self.changed:
+            return [when for when, line in self.messages if line == message]
 
     def wait_ready(self, timeout: float = 20.0) -> float:
         """Arrival time of the first READY=1, waiting for it."""
-        deadline = time.monotonic() + timeout
-        while not self.ready:
-            assert time.monotonic() < deadline, f"no READY=1 within {timeout} s"
-            time.sleep(0.02)
-        return self.ready[0]
+        return self.wait_for(lambda line: line == "READY=1", timeout)[0]
 
     def longest_watchdog_gap(self) -> float:
         """Longest silence of the watchdog from the first READY=1 to now (0 before READY)."""
-        if not self.ready:
+        ready = self.times("READY=1")
+        if not ready:
             return 0.0
-        times = [self.ready[0]] + [t for t in self.watchdog if t >= self.ready[0]] + [time.monotonic()]
+        times = [ready[0]] + [t for t in self.times("WATCHDOG=1") if t >= ready[0]] + [time.monotonic()]
         return max(b - a for a, b in zip(times, times[1:]))
 
     def close(self) -> None:
@@ -78,7 +94,7 @@ class DaemonProcess:
         self.config = self.folder / "config.toml"
         self.socket = str(self.folder / "ctl.sock")
         self.config.write_text(config_text)
-        self.notify = Notifications(self.folder / "notify.sock")
+        self.notify = NotifyListener(self.folder / "notify.sock")
         env = dict(os.environ, NOTIFY_SOCKET=self.notify.path, WATCHDOG_USEC="2000000", PYTHONUNBUFFERED="1",
                    STATE_DIRECTORY=str(self.folder))
         env.pop("JOURNAL_STREAM", None)

@@ -13,7 +13,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daemon_rig import NotifyListener
 from display_helpers import decode_png, figure_mask
 from engine_fixtures import real_database
 
@@ -31,52 +31,6 @@ pytestmark = [pytest.mark.hil, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[2]
 TAKE = REPO / "tests" / "data" / "wiimote_wrist_gap.jsonl"
 PYTHON = sys.executable
-
-
-class NotifyListener:
-    """A NOTIFY_SOCKET: collects (arrival time, message) and wakes waiters on each datagram."""
-
-    def __init__(self, path: Path):
-        self.path = str(path)
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(self.path)
-        self.sock.settimeout(0.2)
-        self.messages: list[tuple[float, str]] = []
-        self.changed = threading.Condition()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
-                continue
-            with self.changed:
-                for line in data.decode().splitlines():
-                    self.messages.append((time.monotonic(), line))
-                self.changed.notify_all()
-
-    def wait_for(self, predicate, timeout: float) -> tuple[float, str]:
-        """The first message satisfying `predicate`, waiting for it (AssertionError on timeout)."""
-        deadline = time.monotonic() + timeout
-        with self.changed:
-            while True:
-                for when, line in self.messages:
-                    if predicate(line):
-                        return when, line
-                left = deadline - time.monotonic()
-                assert left > 0, f"no such sd_notify message within {timeout} s; got {self.lines()}"
-                self.changed.wait(left)
-
-    def lines(self) -> list[str]:
-        return [line for _, line in self.messages]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2)
-        self.sock.close()
 
 
 class LogWatcher:
