@@ -129,7 +129,8 @@ def _pad(n: int) -> int:
 
 
 # ---------------------------------------------------------------------------------- writing
-def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> str:
+def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict[str, np.ndarray], *,
+                   pool_frames: Any = None) -> str:
     """Write a song database atomically (temporary file, then rename).
 
     Parameters
@@ -141,6 +142,9 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
     arrays : dict of np.ndarray
         Every array named in :data:`SCHEMA`, cast to its dtype. Those of :data:`ENGINE_SCHEMA` are
         computed from them here (any given are computed afresh, so they always match the pool).
+    pool_frames : appliance.engine.precompute.FrameKinematics, optional
+        The pool's per-frame kinematics, when the caller has them (the builder, from its cache):
+        the engine arrays are computed from them instead of the pool's kinematics, the same bits.
 
     Returns
     -------
@@ -161,7 +165,7 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
             raise DatabaseError(f"cannot write {path}: array {name} has {array.ndim} dimensions, expected {ndim}")
         prepared[name] = array
     _check_consistency(prepared, header, str(path))
-    prepared.update(_engine_arrays(prepared, header, str(path)))
+    prepared.update(_engine_arrays(prepared, header, str(path), pool_frames))
 
     table, offset = {}, 0
     for name, array in prepared.items():
@@ -198,12 +202,13 @@ def write_database(path: str | os.PathLike, header: dict[str, Any], arrays: dict
     return digest.hexdigest()
 
 
-def _engine_arrays(prepared: dict[str, np.ndarray], header: dict, path: str) -> dict[str, np.ndarray]:
+def _engine_arrays(prepared: dict[str, np.ndarray], header: dict, path: str,
+                   frames: Any = None) -> dict[str, np.ndarray]:
     """The arrays of :data:`ENGINE_SCHEMA` for the database about to be written, cast to their dtypes."""
     from .engine.precompute import engine_arrays  # the engine imports this module: import when writing
 
     try:
-        derived = engine_arrays(SongDatabase(path=path, header=header, arrays=prepared, sha256=""))
+        derived = engine_arrays(SongDatabase(path=path, header=header, arrays=prepared, sha256=""), frames)
     except Exception as exc:  # contents the writer's checks let through but no engine can read
         raise DatabaseError(f"cannot write {path}: the engine's analysis of the pool failed "
                             f"({type(exc).__name__}: {exc})") from exc

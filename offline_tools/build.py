@@ -101,7 +101,7 @@ def split_long_segments(segments: np.ndarray, energy: np.ndarray, bars: np.ndarr
 # ------------------------------------------------------------------------------- the build
 def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out: str | os.PathLike,
                         settings: BuildSettings = BuildSettings(), *, progress: bool = False,
-                        timings: dict[str, float] | None = None) -> BuildResult:
+                        timings: dict[str, float] | None = None, use_cache: bool = True) -> BuildResult:
     """Candidates, connectivity and the database file, from an analysed song and analysed clips.
 
     Parameters
@@ -118,6 +118,8 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
         Progress bars on stderr.
     timings : dict, optional
         Seconds of earlier stages, merged into the result's timings.
+    use_cache : bool
+        Read and write the clips' per-frame kinematics in the cache (:mod:`offline_tools.frame_cache`).
 
     Raises
     ------
@@ -168,13 +170,33 @@ def build_from_analyses(music: Any, clips: list[AnalysedClip], family: str, out:
     }
     from appliance.database import write_database
 
-    digest = write_database(out, header, arrays)
+    frames = _pool_frames(header, arrays, clips, root_scale, candidates, use_cache)
+    digest = write_database(out, header, arrays, pool_frames=frames)
     timings["write"] = time.perf_counter() - clock
     summary = _summary(music, segments, candidates, transitions, clips, arrays, digest, out, family, timings)
     summary["segment_cap_seconds"] = round(float(max_seconds), 2)  # phrases are cut to at most this
     summary["skeleton_mix"] = _skeleton_mix(clips, family, candidates)
     return BuildResult(summary=summary, segments=segments, segment_energy=energy, candidates=candidates,
                        transitions=transitions, clips=clips, timings=timings)
+
+
+def _pool_frames(header: dict, arrays: dict[str, np.ndarray], clips: list[AnalysedClip], root_scale: np.ndarray,
+                 candidates: Candidates, use_cache: bool) -> Any:
+    """The pool's per-frame kinematics the database writer's engine analysis reads, from the clips'
+    cached ones (:mod:`offline_tools.frame_cache`): the same arrays, without kinematics of the pool."""
+    from appliance.database import SCHEMA, SongDatabase
+    from appliance.engine.precompute import PoolKinematics
+
+    from .frame_cache import pool_frames, skeleton_key
+
+    names = ("parents", "offsets", "end_site_parents", "end_site_offsets")
+    stored = {name: np.asarray(arrays[name]).astype(SCHEMA[name][0]) for name in names}  # as the file holds them
+    kinematics = PoolKinematics(SongDatabase(path="", header=header, arrays=stored, sha256=""))
+    _, _, group_clip, group_lo, group_hi = merged_ranges(candidates.clip, candidates.start, candidates.frames)
+    return pool_frames(kinematics, clips, root_scale, (group_clip, group_lo, group_hi),
+                       np.asarray(arrays["pool_rotations"], dtype=np.float32),
+                       np.asarray(arrays["pool_root"], dtype=np.float32),
+                       skeleton_key(stored, header), use_cache=use_cache)
 
 
 def _root_scales(clips: list[AnalysedClip], height: float) -> np.ndarray:
@@ -401,7 +423,8 @@ def build_database(song: str | os.PathLike, library_dirs: list[str], out: str | 
     music = analyse_music(song, progress=_stage_bar("music analysis", progress), given_beats=given_beats)
     timings["music"] = time.perf_counter() - clock
 
-    result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings)
+    result = build_from_analyses(music, clips, family, out, settings, progress=progress, timings=timings,
+                                 use_cache=use_cache)
     result.summary["library_errors"] = [e.as_dict() for e in library.errors] + [
         {"path": p, "error": e, "where": p} for p, e in mixed.errors]
     result.summary["music_warnings"] = list(getattr(music, "warnings", []))

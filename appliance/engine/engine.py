@@ -689,8 +689,8 @@ class ForwardKinematics:
         return out
 
 
-def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
-                 chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+def analyse_pool(db: SongDatabase, max_warp: float = 0.0, chunk: int = 4096, steps: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """Motion beats, violent frames, fastest joint step per frame and its 99.9th percentile.
 
     Returns ``(K,)`` pool positions (fractional frames), ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
@@ -705,7 +705,9 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     a viewer (and the Bailando beat measure) sees as the motion's beat is where the joints'
     *positions* stop, which can be a tenth of a second away. Computed once per database, in chunks
     so memory stays small: forward kinematics of every pool frame, the speed smoothed by a
-    Gaussian of 1/12 s, minima kept at least 0.15 s apart.
+    Gaussian of 1/12 s, minima kept at least 0.15 s apart. ``steps`` ``(P - 1, J)``, when given,
+    are every joint's displacement from each pool frame to the next as that kinematics gives them
+    (the builder has them from its per-clip cache, :mod:`.precompute`); they replace it.
     """
     fk = ForwardKinematics(db.parents, db.offsets)
     rotations, roots = db.pool_rotations, db.pool_root
@@ -720,17 +722,20 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0,
     previous = None
     for lo in range(0, len(rotations), chunk):
         hi = min(lo + chunk, len(rotations))
-        positions = fk.positions_batch(np.asarray(rotations[lo:hi], dtype=np.float64),
-                                       np.asarray(roots[lo:hi], dtype=np.float64))
-        if previous is not None:
-            positions = np.concatenate([previous, positions])
-        steps = np.linalg.norm(np.diff(positions, axis=0), axis=2)
-        motion = covered[hi - len(steps):hi]
-        samples.append(steps[motion][::stride].ravel().astype(np.float32))
-        samples_all.append(steps[::stride].ravel().astype(np.float32))
-        speed[lo + (0 if previous is not None else 1): hi] = steps.mean(axis=1)
-        fastest[lo + (0 if previous is not None else 1): hi] = steps.max(axis=1)
-        previous = positions[-1:]
+        if steps is not None:   # the steps into frames lo..hi-1 (from lo - 1 but for the first)
+            step = steps[max(lo - 1, 0):hi - 1]
+        else:
+            positions = fk.positions_batch(np.asarray(rotations[lo:hi], dtype=np.float64),
+                                           np.asarray(roots[lo:hi], dtype=np.float64))
+            if previous is not None:
+                positions = np.concatenate([previous, positions])
+            step = np.linalg.norm(np.diff(positions, axis=0), axis=2)
+            previous = positions[-1:]
+        motion = covered[hi - len(step):hi]
+        samples.append(step[motion][::stride].ravel().astype(np.float32))
+        samples_all.append(step[::stride].ravel().astype(np.float32))
+        speed[hi - len(step): hi] = step.mean(axis=1)
+        fastest[hi - len(step): hi] = step.max(axis=1)
     speed[0] = speed[1] if len(speed) > 1 else 0.0
     sigma = db.fps / 12.0
     radius = max(int(3 * sigma), 1)
@@ -808,8 +813,8 @@ def _stop_times(smooth: np.ndarray, minima: np.ndarray) -> np.ndarray:
     return np.maximum(minima + np.clip(shift, -0.5, 0.5) - 0.5, 0.0)
 
 
-def unscaled_effort(db: SongDatabase, chunk: int = 4096,
-                    max_joint_speed: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float = 25.0,
+                    speeds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The part of each pool frame's Weight Effort that displacement mapping leaves alone ``(P,)``,
     and eq. 1's joint weights alpha ``(J,)``.
 
@@ -819,7 +824,8 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096,
     joint weights alpha; they are read back from it by least squares over the pool (W is linear in
     the joints' angular speeds, capped at the builder's 25 rad/s), with the normal equations
     summed chunk by chunk so memory stays small. Frames across the seam of two clips stored side
-    by side are left out of the fit.
+    by side are left out of the fit. ``speeds`` ``(P - 1, J)``, when given, are
+    :func:`joint_speeds` of each pool frame to the next (the builder's per-clip cache).
     """
     rotations = db.pool_rotations
     effort = np.asarray(db.pool_weight_effort, dtype=np.float64)
@@ -833,13 +839,8 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096,
     normal, rhs = np.zeros((joints, joints)), np.zeros(joints)
     for lo in range(0, len(rotations) - 1, chunk):
         hi = min(lo + chunk, len(rotations) - 1)
-        a = np.asarray(rotations[lo:hi], dtype=np.float64)
-        b = np.asarray(rotations[lo + 1:hi + 1], dtype=np.float64)
-        # The angle of a^-1 b for unit quaternions, 4 atan2(|a - b|, |a + b|) on the shorter arc:
-        # exact, and without the quaternion products.
-        b *= np.where(np.einsum("fjk,fjk->fj", a, b) < 0.0, -1.0, 1.0)[..., None]
-        angle = 4.0 * np.arctan2(np.linalg.norm(a - b, axis=2), np.linalg.norm(a + b, axis=2))
-        speed = np.minimum(angle * db.fps, max_joint_speed)
+        speed = speeds[lo:hi] if speeds is not None else joint_speeds(
+            rotations[lo:hi], rotations[lo + 1:hi + 1], db.fps, max_joint_speed)
         root_speed[lo + 1:hi + 1] = speed[:, 0]
         keep = ~seam[lo + 1:hi + 1]
         normal += speed[keep].T @ speed[keep]
@@ -848,6 +849,18 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096,
     alpha = np.linalg.lstsq(normal + 1e-9 * np.eye(joints), rhs, rcond=None)[0]
     alpha = np.maximum(alpha, 0.0)
     return float(alpha[0]) * root_speed, alpha
+
+
+def joint_speeds(a: np.ndarray, b: np.ndarray, fps: float, max_joint_speed: float = 25.0) -> np.ndarray:
+    """Every joint's rotational speed ``(F, J)`` from local rotations ``a`` to ``b`` ``(F, J, 4)``
+    one frame apart, rad/s, capped at ``max_joint_speed`` (eq. 1's, as the builder caps it)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.array(b, dtype=np.float64)
+    # The angle of a^-1 b for unit quaternions, 4 atan2(|a - b|, |a + b|) on the shorter arc:
+    # exact, and without the quaternion products.
+    b *= np.where(np.einsum("fjk,fjk->fj", a, b) < 0.0, -1.0, 1.0)[..., None]
+    angle = 4.0 * np.arctan2(np.linalg.norm(a - b, axis=2), np.linalg.norm(a + b, axis=2))
+    return np.minimum(angle * fps, max_joint_speed)
 
 
 def candidate_peaks(db: SongDatabase, fastest: np.ndarray) -> np.ndarray:

@@ -217,7 +217,8 @@ class FootLock:
         self._gate = 1.0
 
     @classmethod
-    def for_database(cls, db, sample_frames: int = 20000, stored: bool = True) -> "FootLock":
+    def for_database(cls, db, sample_frames: int = 20000, stored: bool = True,
+                     frames: tuple[np.ndarray, np.ndarray] | None = None) -> "FootLock":
         """A foot lock for ``db``'s skeleton, the floor taken from its own frames.
 
         The floor is the ``FLOOR_PERCENTILE``-th percentile of the contact joints' heights over
@@ -225,7 +226,10 @@ class FootLock:
         ``STEP_PERCENTILE``-th percentile speed of the leg joints from one pool frame to the next
         (the few pairs that straddle two clips do not move a percentile this high). With
         ``stored``, both are read from the database's ``foot_lock_levels`` when it has them
-        (written with it, see :mod:`.precompute`): no kinematics of the pool at start.
+        (written with it, see :mod:`.precompute`): no kinematics of the pool at start. ``frames``,
+        when given, are the contact heights ``(P, L)`` of every pool frame and the leg chains' joint
+        steps ``(P - 1, K)`` from each to the next, as :meth:`contact_heights` and
+        :meth:`chain_positions` give them (the builder's per-clip cache): they replace that kinematics.
         """
         skeleton = db.skeleton()
         height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0) or figure_height(skeleton)
@@ -236,15 +240,18 @@ class FootLock:
         if lock.legs:
             count = len(db.pool_rotations)
             step = max(1, count // sample_frames)
-            heights = lock.contact_heights(np.asarray(db.pool_rotations[::step], dtype=np.float64),
-                                           np.asarray(db.pool_root[::step], dtype=np.float64))
+            heights = frames[0][::step] if frames is not None else lock.contact_heights(
+                np.asarray(db.pool_rotations[::step], dtype=np.float64), np.asarray(db.pool_root[::step], dtype=np.float64))
             lock.floor = float(np.percentile(heights, FLOOR_PERCENTILE))
             first = np.arange(0, count - 1, step)
-            if len(first):
+            if len(first) and frames is not None:
+                steps = frames[1][first]
+            elif len(first):
                 pairs = np.stack([first, first + 1], axis=1).ravel()
                 now = lock.chain_positions(np.asarray(db.pool_rotations[pairs], dtype=np.float64),
                                            np.asarray(db.pool_root[pairs], dtype=np.float64))
                 steps = np.linalg.norm(now[1::2] - now[0::2], axis=2)
+            if len(first):
                 speed = float(np.percentile(steps, STEP_PERCENTILE)) * float(db.fps)
                 if speed > 0.0:
                     lock.step_speed = speed

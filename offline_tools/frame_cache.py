@@ -1,0 +1,140 @@
+"""The engine's per-frame kinematics of each library clip, cached beside the clip's motion analysis.
+
+Writing a database runs the engine's analysis of its frame pool (:mod:`appliance.engine.precompute`),
+and most of that is kinematics of single frames and of steps between neighbouring frames: on the
+69-minute library it was most of a warm build. The pool is the library's own motion cut into
+ranges, so those figures are computed once per clip over all its frames
+(:class:`~appliance.engine.precompute.PoolKinematics`), cached, and gathered into the pool's for
+each song; only the steps across the seams between ranges are computed per build.
+
+A clip's figures depend on its frames as the pool stores them (float32 rotations, the root scaled
+to the database's figure), on the database skeleton and frame rate, and on the code computing
+them. The entry is keyed by a hash of all of that: of those frames' bytes, of the skeleton's
+arrays, of the source of the engine modules the kinematics runs through and of numpy's version.
+So a changed clip, another target skeleton, another scale or an updated engine never reads a
+stale entry. Entries live in the motion analysis's cache folder
+(:func:`offline_tools.motion_analysis.cache_dir`) as ``frames-<key>.packed.npz``, read with
+``allow_pickle=False``; a damaged one is computed again.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from appliance.engine.precompute import FrameKinematics, PoolKinematics
+
+from .motion_analysis import AnalysedClip, _pack, _unpack, cache_dir
+
+FRAME_CACHE_VERSION = 1  # bump when the entry layout changes
+# The modules whose code computes the figures: any change to them gives new keys.
+_SOURCES = ("appliance/engine/precompute.py", "appliance/engine/engine.py", "appliance/engine/foot_contact.py",
+            "appliance/engine/facing.py", "appliance/motion/quaternions.py", "appliance/engine/_quat.py")
+
+
+def pool_frames(kinematics: PoolKinematics, clips: list[AnalysedClip], root_scale: np.ndarray,
+                ranges: tuple[np.ndarray, np.ndarray, np.ndarray], rotations: np.ndarray, roots: np.ndarray,
+                skeleton_key: bytes, *, use_cache: bool = True) -> FrameKinematics:
+    """The pool's per-frame kinematics, from its clips' (cached) and the steps across its seams.
+
+    Parameters
+    ----------
+    kinematics : PoolKinematics
+        On the database skeleton.
+    clips : list of AnalysedClip
+        The library, as the builder numbers it.
+    root_scale : np.ndarray [shape=(N,)]
+        Each clip's root scale (the builder's).
+    ranges : tuple of np.ndarray [shape=(G,)]
+        Clip, first frame and end frame of each of the pool's ranges, in pool order.
+    rotations, roots : np.ndarray [shape=(P, J, 4), (P, 3), dtype=float32]
+        The pool as the database stores it.
+    skeleton_key : bytes
+        Identifies the database skeleton and frame rate (part of every entry's key).
+    use_cache : bool
+        Read and write entries (else every clip is computed).
+    """
+    per_clip: dict[int, FrameKinematics] = {}
+    shared: dict[tuple, FrameKinematics] = {}   # the same motion arrays (a library repeated) once
+    folder = cache_dir() if use_cache else None
+    pieces = []
+    for c, lo, hi in zip(*(np.asarray(r).tolist() for r in ranges)):
+        if c not in per_clip:
+            motion = clips[c].motion
+            same = (id(motion.rotations), id(motion.root_translation), float(root_scale[c]))
+            if same not in shared:
+                shared[same] = _clip_frames(kinematics, clips[c], float(root_scale[c]), skeleton_key, folder)
+            per_clip[c] = shared[same]
+        pieces.append((per_clip[c], lo, hi))
+    return kinematics.gather(pieces, rotations, roots)
+
+
+def skeleton_key(arrays: dict[str, np.ndarray], header: dict) -> bytes:
+    """Bytes identifying the database skeleton (its arrays as stored, joint names) and frame rate."""
+    digest = hashlib.blake2b(digest_size=16)
+    for name in ("parents", "offsets", "end_site_parents", "end_site_offsets"):
+        digest.update(np.ascontiguousarray(arrays[name]).tobytes())
+    digest.update(json.dumps([header["skeleton"]["joint_names"], float(header["fps"])]).encode())
+    return digest.digest()
+
+
+def _clip_frames(kinematics: PoolKinematics, clip: AnalysedClip, scale: float, skeleton: bytes,
+                 folder: Path | None) -> FrameKinematics:
+    """One clip's kinematics over all its frames, as the pool stores them, through the cache."""
+    rotations = clip.motion.rotations.astype(np.float32)
+    roots = (clip.motion.root_translation * scale).astype(np.float32)
+    entry = None
+    if folder is not None:
+        digest = hashlib.blake2b(digest_size=20)
+        for part in (_code_key(), skeleton, rotations.tobytes(), roots.tobytes()):
+            digest.update(part)
+        entry = folder / f"frames-{digest.hexdigest()}.packed.npz"
+        cached = _read(entry, kinematics, len(rotations), rotations.shape[1])
+        if cached is not None:
+            return cached
+    frames = kinematics.run(rotations, roots)
+    if entry is not None:
+        _write(entry, frames)
+    return frames
+
+
+@functools.lru_cache(maxsize=1)
+def _code_key() -> bytes:
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.blake2b(f"{FRAME_CACHE_VERSION}|numpy {np.__version__}".encode(), digest_size=16)
+    for name in _SOURCES:
+        digest.update((root / name).read_bytes())
+    return digest.digest()
+
+
+def _read(entry: Path, kinematics: PoolKinematics, frames: int, joints: int) -> FrameKinematics | None:
+    """The cached kinematics, or None when absent or not of this clip's shape (then recomputed)."""
+    if not entry.exists():
+        return None
+    try:
+        with np.load(entry, allow_pickle=False) as npz:
+            meta = json.loads(str(npz["meta"]))
+            data = _unpack(npz["blob"], meta["layout"])
+        out = FrameKinematics(has_facing=bool(meta["has_facing"]), **data)
+        out.check(frames, joints, kinematics.chain_joints, kinematics.contact_joints)
+        if out.has_facing != kinematics.has_facing or out.facing.dtype != np.float32:
+            return None
+    except Exception:  # noqa: BLE001 - any damage (a cut zip, a wrong array) only costs a recomputation
+        return None
+    return out
+
+
+def _write(entry: Path, frames: FrameKinematics) -> None:
+    layout, blob = _pack(frames.arrays())
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        tmp = entry.with_suffix(f".tmp{os.getpid()}.npz")
+        np.savez(tmp, meta=np.array(json.dumps({"layout": layout, "has_facing": frames.has_facing})), blob=blob)
+        os.replace(tmp, entry)
+    except OSError:
+        pass  # a read-only or full cache only costs speed next time, never the build
