@@ -208,3 +208,84 @@ def test_compiled_pieces_equal_the_numpy_ones_on_edge_cases():
     frames = rng.integers(1, 40, size=60)
     for got, want in zip(build.merged_ranges(clip, start, frames), reference_merged_ranges(clip, start, frames)):
         np.testing.assert_array_equal(got, want)
+
+
+# ================================================ the pool's kinematics from the clips' cached ones
+def _bare(db):
+    """``db`` without its stored engine arrays: the engine computes them from the pool's kinematics."""
+    from appliance.database import SCHEMA
+
+    return replace(db, arrays={name: db.arrays[name] for name in SCHEMA})
+
+
+def test_cached_clip_kinematics_write_the_engine_arrays_of_the_pool_itself(mixed_library, music, tmp_path,
+                                                                          monkeypatch):
+    from appliance.database import ENGINE_SCHEMA, load_database
+    from appliance.engine import precompute
+    from appliance.engine.precompute import engine_arrays
+
+    family, clips = mixed_library
+    monkeypatch.setenv("DANCEBOX_CACHE", str(tmp_path / "cache"))
+    runs = []
+    real_run = precompute.PoolKinematics.run
+    monkeypatch.setattr(precompute.PoolKinematics, "run", lambda self, r, t: runs.append(len(r)) or real_run(self, r, t))
+    cold = build_from_analyses(music, clips, family, tmp_path / "cold.dbx")
+    # once per distinct clip the pool uses (the library holds each three times), over all its frames
+    distinct = len(SALSA) + len(MODERN)
+    used = sorted(set((cold.candidates.clip % distinct).tolist()))
+    assert len(used) >= 3 and sorted(runs) == sorted(clips[c].motion.num_frames for c in used)
+    assert len(list((tmp_path / "cache").glob("frames-*.packed.npz"))) == len(used)
+    runs.clear()
+    warm = build_from_analyses(music, clips, family, tmp_path / "warm.dbx")
+    assert runs == []   # every clip's kinematics came from the cache
+    uncached = build_from_analyses(music, clips, family, tmp_path / "uncached.dbx", use_cache=False)
+    assert cold.summary["sha256"] == warm.summary["sha256"] == uncached.summary["sha256"]
+
+    db = load_database(tmp_path / "warm.dbx")
+    c = cold.candidates
+    _, _, group_clip, group_lo, group_hi = build.merged_ranges(c.clip, c.start, c.frames)
+    whole = (group_lo == 0) & (group_hi == np.array([clips[k].motion.num_frames for k in group_clip]))
+    assert len(group_clip) > 1 and not whole.all()   # seams, and ranges that are parts of their clips
+    fresh = engine_arrays(_bare(db))   # forward kinematics, speeds, leg chains and headings of the pool itself
+    for name, (dtype, _) in ENGINE_SCHEMA.items():
+        np.testing.assert_array_equal(getattr(db, name), np.asarray(fresh[name]).astype(dtype), err_msg=name)
+
+
+def test_a_changed_clip_or_a_damaged_entry_is_computed_again(mixed_library, music, tmp_path, monkeypatch):
+    family, clips = mixed_library
+    clips = clips[:len(SALSA) + len(MODERN)]
+    monkeypatch.setenv("DANCEBOX_CACHE", str(tmp_path / "cache"))
+    first = build_from_analyses(music, clips, family, tmp_path / "a.dbx")
+    for entry in (tmp_path / "cache").glob("frames-*.packed.npz"):
+        entry.write_bytes(entry.read_bytes()[:100])   # cut short
+    again = build_from_analyses(music, clips, family, tmp_path / "b.dbx")
+    assert again.summary["sha256"] == first.summary["sha256"]
+    turned = replace(clips[0].motion, rotations=clips[0].motion.rotations[:, :, [0, 2, 1, 3]] * [1.0, 1.0, 1.0, -1.0])
+    changed = [replace(clips[0], motion=turned)] + clips[1:]
+    other = build_from_analyses(music, changed, family, tmp_path / "c.dbx")
+    assert other.summary["sha256"] != first.summary["sha256"]
+    uncached = build_from_analyses(music, changed, family, tmp_path / "d.dbx", use_cache=False)
+    assert other.summary["sha256"] == uncached.summary["sha256"]   # not the first clip's stale entry
+
+
+def test_gathered_ranges_give_the_kinematics_of_the_whole_run(shared_data, tmp_path):
+    """Any cut of a run into ranges, gathered with the steps across the cuts, is the run's own."""
+    from appliance.database import load_database
+    from appliance.engine.precompute import PoolKinematics, engine_arrays
+    from engine_fixtures import real_database
+
+    files = sorted((shared_data / "mocap" / "cmu_005_modern_dance").glob("*.bvh"))[:2]
+    db = load_database(real_database(tmp_path / "modern.dbx", files, seconds=16.0, max_frames=900))
+    rotations, roots = np.asarray(db.pool_rotations), np.asarray(db.pool_root)
+    kinematics = PoolKinematics(db, chunk=97)   # batches that cut the run too
+    whole = kinematics.run(rotations, roots)
+    cuts = [0, 1, 2, 150, 151, 400, len(rotations)]
+    gathered = kinematics.gather([(whole, lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:])], rotations, roots)
+    for name, value in whole.arrays().items():
+        np.testing.assert_array_equal(getattr(gathered, name), value, err_msg=name)
+    assert whole.has_facing and whole.chain_steps.shape[1] > whole.contact_heights.shape[1] == 2
+    with_frames, without = engine_arrays(_bare(db), whole), engine_arrays(_bare(db))
+    for name, value in without.items():
+        np.testing.assert_array_equal(np.asarray(with_frames[name]), np.asarray(value), err_msg=name)
+    with pytest.raises(ValueError, match="joint_steps"):
+        engine_arrays(_bare(db), kinematics.run(rotations[:-1], roots[:-1]))
