@@ -289,3 +289,24 @@ def test_gathered_ranges_give_the_kinematics_of_the_whole_run(shared_data, tmp_p
         np.testing.assert_array_equal(np.asarray(with_frames[name]), np.asarray(value), err_msg=name)
     with pytest.raises(ValueError, match="joint_steps"):
         engine_arrays(_bare(db), kinematics.run(rotations[:-1], roots[:-1]))
+
+
+def reference_candidate_peaks(db, fastest):
+    """The pass over every candidate's frames that ``engine.candidate_peaks`` replaced."""
+    starts = np.asarray(db.cand_start, dtype=np.int64) + 1
+    stops = np.maximum(starts + np.asarray(db.cand_frames, dtype=np.int64) - 1, starts + 1)
+    bounds = np.stack([starts, np.minimum(stops, len(fastest))], axis=1).ravel()
+    return np.maximum.reduceat(np.append(fastest, 0.0), np.minimum(bounds, len(fastest)))[::2]
+
+
+def test_candidate_peaks_from_the_table_of_maxima_equal_a_pass_over_each_candidate():
+    from appliance.engine.engine import candidate_peaks
+
+    rng = np.random.default_rng(3)
+    for trial in range(400):   # candidates of 0, 1, 2... frames, past the pool's end, at its last frame
+        pool = int(rng.integers(1, 80))
+        count = int(rng.integers(0, 25))
+        db = SimpleNamespace(cand_start=rng.integers(0, pool + 3, count), cand_frames=rng.integers(0, 70, count))
+        fastest = np.round(rng.random(pool), 1)   # equal values
+        np.testing.assert_array_equal(candidate_peaks(db, fastest), reference_candidate_peaks(db, fastest),
+                                      err_msg=str(trial))

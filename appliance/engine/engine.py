@@ -865,10 +865,23 @@ def joint_speeds(a: np.ndarray, b: np.ndarray, fps: float, max_joint_speed: floa
 
 def candidate_peaks(db: SongDatabase, fastest: np.ndarray) -> np.ndarray:
     """Fastest joint step ``(C,)`` inside each candidate, from the pool's per-frame ``fastest (P,)``."""
-    starts = np.asarray(db.cand_start, dtype=np.int64) + 1
+    values = np.append(np.asarray(fastest, dtype=np.float64), 0.0)
+    starts = np.minimum(np.asarray(db.cand_start, dtype=np.int64) + 1, len(fastest))
     stops = np.maximum(starts + np.asarray(db.cand_frames, dtype=np.int64) - 1, starts + 1)
-    bounds = np.stack([starts, np.minimum(stops, len(fastest))], axis=1).ravel()
-    return np.maximum.reduceat(np.append(fastest, 0.0), np.minimum(bounds, len(fastest)))[::2]
+    stops = np.maximum(np.minimum(stops, len(fastest)), starts + 1)   # an empty range: the value at its start
+    # The maximum over [start, stop) as that of two overlapping power-of-two spans, from a table of
+    # maxima over 1, 2, 4... frames (a maximum is exact, so the same values as a pass over each
+    # candidate's frames, which took 0.1-0.2 s for the 17k candidates of a 91 s song).
+    level = np.floor(np.log2(stops - starts)).astype(np.int64) if len(starts) else np.zeros(0, np.int64)
+    out = np.empty(len(starts))
+    table = values
+    for k in range(int(level.max()) + 1 if len(level) else 0):
+        if k:
+            span = 1 << (k - 1)
+            table = np.maximum(table[:-span], table[span:])   # table[i] = max of values[i:i + 2^k]
+        here = np.flatnonzero(level == k)
+        out[here] = np.maximum(table[starts[here]], table[stops[here] - (1 << k)])
+    return out
 
 
 def _speed_caps(peak: np.ndarray, limit: float, max_warp: float) -> np.ndarray:
