@@ -39,7 +39,9 @@ analysis rate), is cached on disk keyed by the file's SHA-256 and a hash of the 
 for a new song does not parse or analyse the library again. Cache folder: ``$DANCEBOX_CACHE`` or
 ``$XDG_CACHE_HOME/dancebox`` (``~/.cache/dancebox`` when unset); ``DANCEBOX_CACHE=off`` (or ``use_cache=False``, ``--no-cache``) disables it.
 Entries are ``.npz`` files read with ``allow_pickle=False``: a JSON ``meta`` (with the layout) and
-every array packed into one byte array ``blob`` (one read instead of a dozen).
+every array packed into one byte array ``blob`` (one read instead of a dozen). The files' digests
+are remembered by their stat in ``digests.json`` there (:func:`known_digest`): a warm build does not
+read the whole library to hash it (82 MB for the shared one).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ import hashlib
 import json
 import os
 import re
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -459,6 +462,59 @@ def file_digest(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
+_RACY_S = 2.0   # a file modified this recently may change again within its timestamp's tick
+
+
+def known_digest(path: str | os.PathLike, folder: Path | None) -> str:
+    """:func:`file_digest` of ``path``, remembered in ``folder``'s ``digests.json`` by the file's
+    device, inode, size and modification time, so a warm build does not read the whole library.
+
+    A file whose stat is unchanged is taken as unchanged (as git and rsync take it); a digest is
+    only remembered for a file last modified at least ``_RACY_S`` seconds before it was read, so
+    an edit within one timestamp tick of the hashing is never missed. Without a folder (cache
+    off) the file is hashed.
+    """
+    if folder is None:
+        return file_digest(path)
+    try:
+        st = os.stat(path)
+    except OSError:
+        return file_digest(path)   # raises the clear error
+    key, stamp = os.path.realpath(path), [st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns]
+    memo = _digest_memo(folder)
+    known = memo.get(key)
+    if isinstance(known, list) and len(known) == 2 and known[0] == stamp and isinstance(known[1], str):
+        return known[1]
+    digest = file_digest(path)
+    if time.time() - st.st_mtime >= _RACY_S:
+        memo[key] = [stamp, digest]
+        _save_digest_memo(folder, memo)
+    return digest
+
+
+_DIGEST_MEMOS: dict[Path, dict] = {}
+
+
+def _digest_memo(folder: Path) -> dict:
+    if folder not in _DIGEST_MEMOS:
+        try:
+            memo = json.loads((folder / "digests.json").read_text())
+        except (OSError, ValueError):
+            memo = {}
+        _DIGEST_MEMOS[folder] = memo if isinstance(memo, dict) else {}
+    return _DIGEST_MEMOS[folder]
+
+
+def _save_digest_memo(folder: Path, memo: dict) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f"digests.json.tmp{os.getpid()}"
+        tmp.write_text(json.dumps(memo))
+        os.replace(tmp, folder / "digests.json")
+    except OSError:
+        pass  # a read-only cache only costs reading the files again
+
+
 def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSettings(), *,
                  use_cache: bool = True) -> AnalysedClip:
     """Load, prepare and analyse one BVH file, through the on-disk cache.
@@ -471,7 +527,7 @@ def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSetti
         The file holds fewer than 2 frames.
     """
     path = str(path)
-    sha = file_digest(path)
+    sha = known_digest(path, cache_dir() if use_cache else None)
     entry = _motion_entry(sha, settings) if use_cache else None
     if entry is not None and entry.exists():
         cached = _read_entry(entry, path)
@@ -498,7 +554,7 @@ ENTRY_SUFFIX = ".packed.npz"  # an entry's arrays packed into one (the unpacked 
 def cached_analysis(path: str | os.PathLike, settings: MotionSettings = MotionSettings()) -> AnalysedClip | None:
     """The file's cached :func:`analyse_file` result, or None (not cached, unreadable, cache off)."""
     try:
-        entry = _motion_entry(file_digest(path), settings)
+        entry = _motion_entry(known_digest(path, cache_dir()), settings)
     except BvhError:
         return None
     return _read_entry(entry, str(path)) if entry is not None and entry.exists() else None

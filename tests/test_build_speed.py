@@ -310,3 +310,32 @@ def test_candidate_peaks_from_the_table_of_maxima_equal_a_pass_over_each_candida
         fastest = np.round(rng.random(pool), 1)   # equal values
         np.testing.assert_array_equal(candidate_peaks(db, fastest), reference_candidate_peaks(db, fastest),
                                       err_msg=str(trial))
+
+
+
+def test_a_file_digest_is_remembered_by_its_stat_and_a_changed_file_hashed_again(tmp_path, monkeypatch):
+    import hashlib
+    import os
+
+    from offline_tools import motion_analysis
+    from offline_tools.motion_analysis import known_digest
+
+    hashed = []
+    real = motion_analysis.file_digest
+    monkeypatch.setattr(motion_analysis, "file_digest", lambda p: hashed.append(p) or real(p))
+    motion_analysis._DIGEST_MEMOS.clear()
+    cache, clip = tmp_path / "cache", tmp_path / "take.bvh"
+    clip.write_bytes(b"HIERARCHY one")
+    assert known_digest(clip, cache) == hashlib.sha256(b"HIERARCHY one").hexdigest()
+    assert known_digest(clip, cache) and len(hashed) == 2   # just written: not trusted to its stat yet
+    os.utime(clip, (1_700_000_000, 1_700_000_000))
+    known_digest(clip, cache)
+    motion_analysis._DIGEST_MEMOS.clear()   # another process: it reads digests.json
+    assert known_digest(clip, cache) == hashlib.sha256(b"HIERARCHY one").hexdigest() and len(hashed) == 3
+    clip.write_bytes(b"HIERARCHY two")   # the same size, another modification time
+    os.utime(clip, (1_700_000_100, 1_700_000_100))
+    assert known_digest(clip, cache) == hashlib.sha256(b"HIERARCHY two").hexdigest() and len(hashed) == 4
+    (cache / "digests.json").write_text("{not json")
+    motion_analysis._DIGEST_MEMOS.clear()
+    assert known_digest(clip, cache) == hashlib.sha256(b"HIERARCHY two").hexdigest()   # a damaged memo: hashed
+    assert known_digest(clip, None) and len(hashed) == 6   # no cache folder: always hashed
