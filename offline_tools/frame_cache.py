@@ -13,8 +13,8 @@ them. The entry is keyed by a hash of all of that: of those frames' bytes, of th
 arrays, of the source of the engine modules the kinematics runs through and of numpy's version.
 So a changed clip, another target skeleton, another scale or an updated engine never reads a
 stale entry. Entries live in the motion analysis's cache folder
-(:func:`offline_tools.motion_analysis.cache_dir`) as ``frames-<key>.packed.npz``, read with
-``allow_pickle=False``; a damaged one is computed again.
+(:func:`offline_tools.motion_analysis.cache_dir`) as ``frames-<key>.entry``
+(:func:`~offline_tools.motion_analysis.write_packed`); a damaged one is computed again.
 """
 
 from __future__ import annotations
@@ -22,14 +22,13 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from appliance.engine.precompute import FrameKinematics, PoolKinematics
 
-from .motion_analysis import AnalysedClip, _pack, _unpack, cache_dir
+from .motion_analysis import ENTRY_SUFFIX, AnalysedClip, cache_dir, read_packed, write_packed
 
 FRAME_CACHE_VERSION = 1  # bump when the entry layout changes
 # The modules whose code computes the figures: any change to them gives new keys.
@@ -93,7 +92,7 @@ def _clip_frames(kinematics: PoolKinematics, clip: AnalysedClip, scale: float, s
         digest = hashlib.blake2b(digest_size=20)
         for part in (_code_key(), skeleton, rotations.tobytes(), roots.tobytes()):
             digest.update(part)
-        entry = folder / f"frames-{digest.hexdigest()}.packed.npz"
+        entry = folder / f"frames-{digest.hexdigest()}{ENTRY_SUFFIX}"
         cached = _read(entry, kinematics, len(rotations), rotations.shape[1])
         if cached is not None:
             return cached
@@ -117,9 +116,7 @@ def _read(entry: Path, kinematics: PoolKinematics, frames: int, joints: int) -> 
     if not entry.exists():
         return None
     try:
-        with np.load(entry, allow_pickle=False) as npz:
-            meta = json.loads(str(npz["meta"]))
-            data = _unpack(npz["blob"], meta["layout"])
+        meta, data = read_packed(entry)
         out = FrameKinematics(has_facing=bool(meta["has_facing"]), **data)
         out.check(frames, joints, kinematics.chain_joints, kinematics.contact_joints)
         if out.has_facing != kinematics.has_facing or out.facing.dtype != np.float32:
@@ -130,11 +127,4 @@ def _read(entry: Path, kinematics: PoolKinematics, frames: int, joints: int) -> 
 
 
 def _write(entry: Path, frames: FrameKinematics) -> None:
-    layout, blob = _pack(frames.arrays())
-    try:
-        entry.parent.mkdir(parents=True, exist_ok=True)
-        tmp = entry.with_suffix(f".tmp{os.getpid()}.npz")
-        np.savez(tmp, meta=np.array(json.dumps({"layout": layout, "has_facing": frames.has_facing})), blob=blob)
-        os.replace(tmp, entry)
-    except OSError:
-        pass  # a read-only or full cache only costs speed next time, never the build
+    write_packed(entry, {"has_facing": frames.has_facing}, frames.arrays())

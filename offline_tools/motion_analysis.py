@@ -38,8 +38,8 @@ The analysis of each file, together with the motion itself prepared for the data
 analysis rate), is cached on disk keyed by the file's SHA-256 and a hash of the settings: a rebuild
 for a new song does not parse or analyse the library again. Cache folder: ``$DANCEBOX_CACHE`` or
 ``$XDG_CACHE_HOME/dancebox`` (``~/.cache/dancebox`` when unset); ``DANCEBOX_CACHE=off`` (or ``use_cache=False``, ``--no-cache``) disables it.
-Entries are ``.npz`` files read with ``allow_pickle=False``: a JSON ``meta`` (with the layout) and
-every array packed into one byte array ``blob`` (one read instead of a dozen). The files' digests
+Entries (``.entry``) are one file each: a JSON header (with the layout) and every array packed into
+one blob after it (one read; no pickle, no zip layer checking a CRC of every byte). The files' digests
 are remembered by their stat in ``digests.json`` there (:func:`known_digest`): a warm build does not
 read the whole library to hash it (82 MB for the shared one).
 """
@@ -50,9 +50,11 @@ import hashlib
 import json
 import os
 import re
+import struct
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -548,7 +550,11 @@ def analyse_file(path: str | os.PathLike, settings: MotionSettings = MotionSetti
     return clip
 
 
-ENTRY_SUFFIX = ".packed.npz"  # an entry's arrays packed into one (the unpacked layout was 12 slow reads)
+# An entry: its arrays packed into one blob after a JSON header (write_packed). Formerly an .npz,
+# whose zip layer checked a CRC-32 of every byte read: a third of a warm build's cache reading.
+ENTRY_SUFFIX = ".entry"
+_ENTRY_MAGIC = b"DBXENTRY"
+_ENTRY_PREAMBLE = struct.Struct("<8sQ")   # magic, header length
 
 
 def cached_analysis(path: str | os.PathLike, settings: MotionSettings = MotionSettings()) -> AnalysedClip | None:
@@ -579,14 +585,50 @@ def _write_entry(entry: Path, clip: AnalysedClip) -> None:
         keyframes=a.keyframes, intensity=a.intensity)
     if m.translations is not None:
         arrays["translations"] = m.translations.astype(np.float32)
-    meta["layout"], blob = _pack(arrays)
+    write_packed(entry, meta, arrays)
+
+
+def write_packed(entry: Path, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """Write a cache entry atomically: ``meta`` (JSON, with the arrays' layout added) and the
+    arrays packed into one 16-byte aligned blob. A failure to write is ignored (a read-only or
+    full cache only costs speed next time, never the build)."""
+    layout, blob = _pack(arrays)
+    header = json.dumps(dict(meta, layout=layout)).encode()
+    header += b" " * (-(len(header) + _ENTRY_PREAMBLE.size) % 16)
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
-        tmp = entry.with_suffix(f".tmp{os.getpid()}.npz")
-        np.savez(tmp, meta=np.array(json.dumps(meta)), blob=blob)
+        tmp = entry.with_name(f"{entry.name}.tmp{os.getpid()}")
+        with open(tmp, "wb") as handle:
+            handle.write(_ENTRY_PREAMBLE.pack(_ENTRY_MAGIC, len(header)))
+            handle.write(header)
+            handle.write(memoryview(blob))
         os.replace(tmp, entry)
     except OSError:
-        pass  # a read-only or full cache only costs speed next time, never the build
+        pass
+
+
+def read_packed(entry: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The ``meta`` and the arrays (writable views of one buffer) of a :func:`write_packed` entry.
+
+    Raises
+    ------
+    OSError, ValueError
+        Unreadable, not an entry, or cut short.
+    """
+    with open(entry, "rb") as handle:
+        data = bytearray(os.fstat(handle.fileno()).st_size)
+        if handle.readinto(data) != len(data):
+            raise ValueError(f"{entry}: read short")
+    if len(data) < _ENTRY_PREAMBLE.size:
+        raise ValueError(f"{entry}: cut short")
+    magic, length = _ENTRY_PREAMBLE.unpack_from(data)
+    start = _ENTRY_PREAMBLE.size + length
+    if magic != _ENTRY_MAGIC or start > len(data):
+        raise ValueError(f"{entry}: not a cache entry")
+    meta = json.loads(bytes(data[_ENTRY_PREAMBLE.size:start]))
+    if not isinstance(meta, dict):
+        raise ValueError(f"{entry}: not a cache entry")
+    return meta, _unpack(np.frombuffer(data, dtype=np.uint8, offset=start), meta["layout"])
 
 
 def _pack(arrays: dict[str, np.ndarray]) -> tuple[dict[str, list], np.ndarray]:
@@ -606,7 +648,7 @@ def _pack(arrays: dict[str, np.ndarray]) -> tuple[dict[str, list], np.ndarray]:
 
 
 def _unpack(blob: np.ndarray, layout: dict[str, list]) -> dict[str, np.ndarray]:
-    """The arrays of :func:`_pack`, as views of ``blob`` (writable, like ``np.load``'s)."""
+    """The arrays of :func:`_pack`, as views of ``blob`` (writable when ``blob`` is)."""
     out = {}
     for name, (dtype, shape, offset) in layout.items():
         dtype = np.dtype(dtype)
@@ -620,9 +662,7 @@ def _unpack(blob: np.ndarray, layout: dict[str, list]) -> dict[str, np.ndarray]:
 def _read_entry(entry: Path, path: str) -> AnalysedClip | None:
     """The cached clip, or None when the entry is unreadable (then it is simply recomputed)."""
     try:
-        with np.load(entry, allow_pickle=False) as npz:
-            meta = json.loads(str(npz["meta"]))
-            data = _unpack(npz["blob"], meta["layout"])
+        meta, data = read_packed(entry)
         motion = Motion(
             joint_names=list(meta["joint_names"]), parents=data["parents"], offsets=data["offsets"],
             rotations=data["rotations"].astype(np.float64), root_translation=data["root"],

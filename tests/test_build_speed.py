@@ -234,7 +234,7 @@ def test_cached_clip_kinematics_write_the_engine_arrays_of_the_pool_itself(mixed
     distinct = len(SALSA) + len(MODERN)
     used = sorted(set((cold.candidates.clip % distinct).tolist()))
     assert len(used) >= 3 and sorted(runs) == sorted(clips[c].motion.num_frames for c in used)
-    assert len(list((tmp_path / "cache").glob("frames-*.packed.npz"))) == len(used)
+    assert len(list((tmp_path / "cache").glob("frames-*.entry"))) == len(used)
     runs.clear()
     warm = build_from_analyses(music, clips, family, tmp_path / "warm.dbx")
     assert runs == []   # every clip's kinematics came from the cache
@@ -256,7 +256,7 @@ def test_a_changed_clip_or_a_damaged_entry_is_computed_again(mixed_library, musi
     clips = clips[:len(SALSA) + len(MODERN)]
     monkeypatch.setenv("DANCEBOX_CACHE", str(tmp_path / "cache"))
     first = build_from_analyses(music, clips, family, tmp_path / "a.dbx")
-    for entry in (tmp_path / "cache").glob("frames-*.packed.npz"):
+    for entry in (tmp_path / "cache").glob("frames-*.entry"):
         entry.write_bytes(entry.read_bytes()[:100])   # cut short
     again = build_from_analyses(music, clips, family, tmp_path / "b.dbx")
     assert again.summary["sha256"] == first.summary["sha256"]
@@ -339,3 +339,20 @@ def test_a_file_digest_is_remembered_by_its_stat_and_a_changed_file_hashed_again
     motion_analysis._DIGEST_MEMOS.clear()
     assert known_digest(clip, cache) == hashlib.sha256(b"HIERARCHY two").hexdigest()   # a damaged memo: hashed
     assert known_digest(clip, None) and len(hashed) == 6   # no cache folder: always hashed
+
+
+def test_a_damaged_motion_entry_is_analysed_again(tmp_path, monkeypatch, salsa_bvh):
+    from offline_tools.motion_analysis import analyse_file
+
+    monkeypatch.setenv("DANCEBOX_CACHE", str(tmp_path / "cache"))
+    fresh = analyse_file(salsa_bvh)
+    (entry,) = (tmp_path / "cache").glob("motion-*.entry")
+    whole = entry.read_bytes()
+    for damaged in (whole[:len(whole) // 2], b"DBXENTRY" + whole[8:16] + b"{]" + whole[18:], b"", b"x" * 64):
+        entry.write_bytes(damaged)
+        again = analyse_file(salsa_bvh)
+        assert not again.from_cache
+        np.testing.assert_array_equal(again.analysis.keyframes, fresh.analysis.keyframes)
+    cached = analyse_file(salsa_bvh)   # the last recomputation wrote a good entry again
+    assert cached.from_cache and entry.read_bytes() == whole
+    np.testing.assert_array_equal(cached.motion.rotations, fresh.motion.rotations)

@@ -106,13 +106,13 @@ def test_cache_round_trip_and_switch(tmp_path, monkeypatch, modern_bvh):
     fresh = analyse_file(modern_bvh)
     again = analyse_file(modern_bvh)
     assert not fresh.from_cache and again.from_cache
-    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    assert len(list((tmp_path / "cache").glob("motion-*.entry"))) == 1
     np.testing.assert_array_equal(fresh.analysis.keyframes, again.analysis.keyframes)
     np.testing.assert_allclose(fresh.analysis.weight_effort, again.analysis.weight_effort)
     np.testing.assert_allclose(fresh.motion.rotations, again.motion.rotations)
     assert again.family == fresh.family and again.motion.joint_names == fresh.motion.joint_names
     # Other settings are another entry; the switch turns the cache off entirely.
     analyse_file(modern_bvh, MotionSettings(fps=25.0))
-    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2
+    assert len(list((tmp_path / "cache").glob("motion-*.entry"))) == 2
     monkeypatch.setenv("DANCEBOX_CACHE", "off")
     assert not analyse_file(modern_bvh).from_cache
