@@ -58,19 +58,27 @@ def pool_frames(kinematics: PoolKinematics, clips: list[AnalysedClip], root_scal
     use_cache : bool
         Read and write entries (else every clip is computed).
     """
-    per_clip: dict[int, FrameKinematics] = {}
-    shared: dict[tuple, FrameKinematics] = {}   # the same motion arrays (a library repeated) once
     folder = cache_dir() if use_cache else None
-    pieces = []
-    for c, lo, hi in zip(*(np.asarray(r).tolist() for r in ranges)):
-        if c not in per_clip:
-            motion = clips[c].motion
-            same = (id(motion.rotations), id(motion.root_translation), float(root_scale[c]))
-            if same not in shared:
-                shared[same] = _clip_frames(kinematics, clips[c], float(root_scale[c]), skeleton_key, folder)
-            per_clip[c] = shared[same]
-        pieces.append((per_clip[c], lo, hi))
-    return kinematics.gather(pieces, rotations, roots)
+    rows = list(zip(*(np.asarray(r).tolist() for r in ranges)))
+
+    def same(c: int) -> tuple:   # clips sharing their motion arrays (a library repeated) are read once
+        return id(clips[c].motion.rotations), id(clips[c].motion.root_translation), float(root_scale[c])
+
+    last_use = {same(c): k for k, (c, _, _) in enumerate(rows)}
+
+    def pieces():
+        # The pool holds each clip's ranges together: one clip's kinematics in memory at a time
+        # (and those of motions still to come again).
+        held: dict[tuple, FrameKinematics] = {}
+        for k, (c, lo, hi) in enumerate(rows):
+            key = same(c)
+            if key not in held:
+                held[key] = _clip_frames(kinematics, clips[c], float(root_scale[c]), skeleton_key, folder)
+            yield held[key], lo, hi
+            if last_use[key] == k:
+                del held[key]
+
+    return kinematics.gather(pieces(), rotations, roots)
 
 
 def skeleton_key(arrays: dict[str, np.ndarray], header: dict) -> bytes:

@@ -24,6 +24,7 @@ the pool analysis's own, so the gathered pool gives the same arrays to the bit
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -220,7 +221,7 @@ class PoolKinematics:
         return (np.linalg.norm(b - a, axis=2), self._speeds(rot_a, rot_b),
                 np.linalg.norm(chain_b - chain_a, axis=2))
 
-    def gather(self, pieces: list[tuple[FrameKinematics, int, int]], rotations: np.ndarray,
+    def gather(self, pieces: Iterable[tuple[FrameKinematics, int, int]], rotations: np.ndarray,
                roots: np.ndarray) -> FrameKinematics:
         """The pool's kinematics from its ranges' clips: ``pieces`` are, in pool order, each range's
         clip kinematics and its frames ``[lo, hi)`` in that clip; ``rotations (P, J, 4)`` and
