@@ -127,9 +127,11 @@ def _read(entry: Path, kinematics: PoolKinematics, frames: int, joints: int) -> 
         meta, data = read_packed(entry)
         out = FrameKinematics(has_facing=bool(meta["has_facing"]), **data)
         out.check(frames, joints, kinematics.chain_joints, kinematics.contact_joints)
-        if out.has_facing != kinematics.has_facing or out.facing.dtype != np.float32:
+        wide = (out.joint_steps, out.joint_speeds, out.chain_steps, out.contact_heights)
+        if out.has_facing != kinematics.has_facing or out.facing.dtype != np.float32 or any(
+                a.dtype != np.float64 for a in wide):
             return None
-    except Exception:  # noqa: BLE001 - any damage (a cut zip, a wrong array) only costs a recomputation
+    except Exception:  # noqa: BLE001 - any damage (a cut file, a wrong array) only costs a recomputation
         return None
     return out
 

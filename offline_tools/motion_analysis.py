@@ -675,7 +675,7 @@ def _read_entry(entry: Path, path: str) -> AnalysedClip | None:
             weight_effort=data["weight_effort"], smoothed=data["smoothed"],
             keyframes=data["keyframes"], intensity=data["intensity"],
             rhythm_sigma=float(meta["rhythm_sigma"]))
-    except Exception:  # noqa: BLE001 - any damage (a cut zip, a wrong array) only costs a recomputation
+    except Exception:  # noqa: BLE001 - any damage (a cut file, a wrong array) only costs a recomputation
         return None
     return AnalysedClip(path=path, sha256=meta["sha256"], family=meta["family"],
                         source_fps=float(meta["source_fps"]), source_frames=int(meta["source_frames"]),

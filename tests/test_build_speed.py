@@ -228,7 +228,8 @@ def test_cached_clip_kinematics_write_the_engine_arrays_of_the_pool_itself(mixed
     monkeypatch.setenv("DANCEBOX_CACHE", str(tmp_path / "cache"))
     runs = []
     real_run = precompute.PoolKinematics.run
-    monkeypatch.setattr(precompute.PoolKinematics, "run", lambda self, r, t: runs.append(len(r)) or real_run(self, r, t))
+    monkeypatch.setattr(precompute.PoolKinematics, "run",
+                        lambda self, r, t: runs.append(len(r)) or real_run(self, r, t))
     cold = build_from_analyses(music, clips, family, tmp_path / "cold.dbx")
     # once per distinct clip the pool uses (the library holds each three times), over all its frames
     distinct = len(SALSA) + len(MODERN)

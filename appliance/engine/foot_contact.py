@@ -241,7 +241,8 @@ class FootLock:
             count = len(db.pool_rotations)
             step = max(1, count // sample_frames)
             heights = frames[0][::step] if frames is not None else lock.contact_heights(
-                np.asarray(db.pool_rotations[::step], dtype=np.float64), np.asarray(db.pool_root[::step], dtype=np.float64))
+                np.asarray(db.pool_rotations[::step], dtype=np.float64),
+                np.asarray(db.pool_root[::step], dtype=np.float64))
             lock.floor = float(np.percentile(heights, FLOOR_PERCENTILE))
             first = np.arange(0, count - 1, step)
             if len(first) and frames is not None:
