@@ -301,24 +301,26 @@ def _assemble(music: Any, segments: np.ndarray, energy: np.ndarray, candidates: 
     group_pool = np.concatenate([[0], np.cumsum(group_hi - group_lo)]).astype(np.int64)
     cand_pool_start = np.empty(candidates.num_candidates, dtype=np.int64)
     cand_pool_start[order] = candidates.start[order] - group_lo[group] + group_pool[group]
-    pool_rot, pool_root, pool_w, pool_keys = [], [], [], []
-    for c, lo, hi, pool_size in zip(group_clip.tolist(), group_lo.tolist(), group_hi.tolist(), group_pool.tolist()):
+    joints, frames = reference.num_joints, int(group_pool[-1])
+    # Written in place (cast to float32 on assignment, as astype rounds): one pass over the pool
+    # instead of a float32 copy per range and their concatenation.
+    pool_rotations = np.empty((frames, joints, 4), np.float32)
+    pool_root = np.empty((frames, 3), np.float32)
+    pool_weight_effort = np.empty(frames, np.float32)
+    pool_keys = []
+    for c, lo, hi, at in zip(group_clip.tolist(), group_lo.tolist(), group_hi.tolist(), group_pool.tolist()):
         motion, analysis = clips[c].motion, clips[c].analysis
-        pool_rot.append(motion.rotations[lo:hi].astype(np.float32))
-        pool_root.append((motion.root_translation[lo:hi] * root_scale[c]).astype(np.float32))
-        pool_w.append(analysis.weight_effort[lo:hi].astype(np.float32))
+        pool_rotations[at:at + hi - lo] = motion.rotations[lo:hi]
+        pool_root[at:at + hi - lo] = motion.root_translation[lo:hi] * root_scale[c]
+        pool_weight_effort[at:at + hi - lo] = analysis.weight_effort[lo:hi]
         keys = analysis.keyframes[(analysis.keyframes >= lo) & (analysis.keyframes < hi)]
-        pool_keys.append(keys - lo + pool_size)
-    joints = reference.num_joints
-    pool_weight_effort = np.concatenate(pool_w) if pool_w else np.zeros(0, np.float32)
+        pool_keys.append(keys - lo + at)
     sums = np.concatenate([[0.0], np.cumsum(pool_weight_effort, dtype=np.float64)])
     intensity = (sums[cand_pool_start + candidates.frames] - sums[cand_pool_start]) / np.maximum(candidates.frames, 1)
     arrays = {
         "parents": reference.parents, "offsets": reference.offsets,
         "end_site_parents": reference.end_site_parents, "end_site_offsets": reference.end_site_offsets.reshape(-1, 3),
-        "pool_rotations": np.concatenate(pool_rot) if pool_rot else np.zeros((0, joints, 4), np.float32),
-        "pool_root": np.concatenate(pool_root) if pool_root else np.zeros((0, 3), np.float32),
-        "pool_weight_effort": pool_weight_effort,
+        "pool_rotations": pool_rotations, "pool_root": pool_root, "pool_weight_effort": pool_weight_effort,
         "pool_keyframes": np.concatenate(pool_keys) if pool_keys else np.zeros(0, np.int64),
         "beats": music.beats, "beat_in_bar": music.beat_in_bar, "segments": segments,
         "segment_energy": energy, "segment_cand_offsets": candidates.segment_offsets,
