@@ -152,7 +152,7 @@ class FacingSteer:
         """
         if not self.enabled:
             return align
-        chain = self._chain.positions(np.asarray(shown_rot)[None], np.asarray(shown_root, dtype=np.float64)[None])[0]
+        chain = self._chain.pose_positions(shown_rot, shown_root)
         planted = list(self.foot_lock.planted) if self.foot_lock is not None else []
         return self.steer(align, start, frames, chain[self._contact_slots], planted)
 

@@ -160,6 +160,7 @@ class JointChain:
         self.slot = {j: k for k, j in enumerate(needed)}
         self.parent_slot = [self.slot.get(int(parents[j]), -1) for j in needed]
         self.offsets = np.asarray(offsets, dtype=np.float64)[self.joints].reshape(len(needed), 3)
+        self._offset_list: list | None = None
 
     def positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
         """World positions ``(F, K, 3)`` of the chain for frames ``(F, J, 4)``, roots ``(F, 3)``."""
@@ -173,6 +174,26 @@ class JointChain:
                 world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
                 world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], self.offsets[k])
         return world_p
+
+    def pose_positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
+        """World positions ``(K, 3)`` of the chain for one pose ``(J, 4)``, root ``(3,)``.
+
+        The products of :meth:`positions` in the same order, on Python floats: for one pose the
+        per-joint numpy calls of the batch form cost milliseconds (a facing turn at every join).
+        """
+        local = np.asarray(rotations, dtype=np.float64)[self.joints].tolist()
+        if self._offset_list is None:
+            self._offset_list = self.offsets.tolist()
+        root = [float(v) for v in root]
+        world_q, world_p = [], []
+        for q, p, offset in zip(local, self.parent_slot, self._offset_list):
+            if p < 0:
+                world_q.append(q)
+                world_p.append(root)
+            else:
+                world_q.append(_qmul(world_q[p], q))
+                world_p.append(_add(world_p[p], _qrot_as_numpy(world_q[p], offset)))
+        return np.array(world_p)
 
 
 def _toe_offset(skeleton: Motion, foot: int) -> tuple:
@@ -477,6 +498,15 @@ def _qrot(q, v):
     vx, vy, vz = v
     tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
     return (vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx)
+
+
+def _qrot_as_numpy(q, v):
+    """:func:`_qrot` summed in the order of ``quaternions.qrot`` (``v + w t + u x t``), so that
+    :meth:`JointChain.pose_positions` gives the batch form's very numbers."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
 
 
 def _axis_angle(axis, angle):
