@@ -26,15 +26,25 @@ def _product_table() -> np.ndarray:
 _PRODUCT = _product_table()
 
 
+def _pair_table() -> np.ndarray:
+    """``(16, 4)`` table P with ``a * b = (a outer b).ravel() @ P`` (the same Hamilton product)."""
+    table = _PRODUCT.reshape(4, 4, 4)   # [j, i, k]: coefficient of a_j b_k in component i
+    return np.ascontiguousarray(table.transpose(0, 2, 1)).reshape(16, 4)
+
+
+_PAIR = _pair_table()
+
+
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton products ``a * b`` of ``(J, 4)`` arrays (either may be a single ``(4,)``).
 
-    Two matrix products instead of sixteen elementwise ones: the per-call overhead of numpy is
-    what costs at these sizes.
+    For two ``(J, 4)`` arrays: one outer product per joint and one plain matrix product with a
+    constant table (numpy's stacked product of J small matrices costs several times as much);
+    the per-call overhead of numpy is what costs at these sizes.
     """
     if a.ndim == 1:
         return (a @ _PRODUCT).reshape(4, 4) @ b.T if b.ndim == 1 else ((a @ _PRODUCT).reshape(4, 4) @ b.T).T
-    return ((a @ _PRODUCT).reshape(-1, 4, 4) @ b[:, :, None])[:, :, 0]
+    return (a[:, :, None] * b[:, None, :]).reshape(len(a), 16) @ _PAIR
 
 
 def qconj(q: np.ndarray) -> np.ndarray:
@@ -65,11 +75,16 @@ def qlog(q: np.ndarray) -> np.ndarray:
 
 def nlerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
     """Normalized lerp ``(J, 4)`` along the shorter arc: slerp within 1e-4 rad between neighbouring frames."""
-    a = a.astype(np.float64)
-    b = b.astype(np.float64)
-    flip = np.einsum("ij,ij->i", a, b) < 0.0
-    b[flip] *= -1.0
-    q = a + t * (b - a)
+    return nlerp_pair(np.array([a, b], dtype=np.float64), t)
+
+
+def nlerp_pair(pair: np.ndarray, t: float) -> np.ndarray:
+    """:func:`nlerp` of ``pair[0]`` to ``pair[1]`` (``(2, J, 4)``, any float type): one conversion,
+    and the shorter arc's sign folded into the weight of the second pose."""
+    a, b = pair.astype(np.float64, copy=False)
+    t = float(t)
+    weight = np.where(np.einsum("ij,ij->i", a, b) < 0.0, -t, t)
+    q = (1.0 - t) * a + weight[:, None] * b
     return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
 
 

@@ -78,6 +78,14 @@ class Blend:
     offset: np.ndarray        # (J, 3) rotation vectors of o = shown * incoming^-1
     root_offset: np.ndarray   # (3,)
 
+    def __post_init__(self) -> None:
+        # Per frame exp(w * offset) is (cos(w a / 2), sin(w a / 2) axis): keep a / 2 and the axis
+        # (zero where the offset is), so a frame's fade costs two elementwise calls, no norm.
+        offset = np.asarray(self.offset, dtype=np.float64)
+        angle = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+        object.__setattr__(self, "_half", 0.5 * angle)
+        object.__setattr__(self, "_axis", offset * (1.0 / np.maximum(angle, 1e-300))[:, None])
+
     @classmethod
     def between(cls, t0: float, duration: float, shown: np.ndarray, shown_root: np.ndarray,
                 incoming: np.ndarray, incoming_root: np.ndarray) -> "Blend":
@@ -98,7 +106,11 @@ class Blend:
         w = self.weight(t)
         if w <= 0.0:
             return rotations, root
-        return _quat.qmul(_quat.qexp(w * self.offset), rotations), root + w * self.root_offset
+        half = w * self._half
+        fade = np.empty((len(half), 4))
+        fade[:, 0] = np.cos(half)
+        fade[:, 1:] = np.sin(half)[:, None] * self._axis
+        return _quat.qmul(fade, rotations), root + w * self.root_offset
 
 
 def _yaw(q: np.ndarray) -> float:

@@ -40,21 +40,22 @@ class SegmentLine:
     root_end: np.ndarray
 
     def __post_init__(self) -> None:
-        # Per frame the line is start * (cos(u h), sin(u h) axis): keep h, the axis and start's
-        # product matrix, so a frame spends three numpy calls on it, not a dozen.
+        # Per frame the line is start * (cos(u h), sin(u h) axis) = cos(u h) start + sin(u h) side
+        # with side = start * (0, axis): keep h, start and side, so a frame spends a few
+        # elementwise numpy calls on it and no quaternion product.
         step = np.asarray(self.step, dtype=np.float64)
         half = 0.5 * np.sqrt(np.einsum("ij,ij->i", step, step))
+        axis = np.zeros((len(half), 4))
+        axis[:, 1:] = step * (0.5 / np.maximum(half, 1e-300))[:, None]
+        start = np.asarray(self.start, dtype=np.float64)
         object.__setattr__(self, "_half", half)
-        object.__setattr__(self, "_axis", step * (0.5 / np.maximum(half, 1e-300))[:, None])
-        object.__setattr__(self, "_left", (np.asarray(self.start, dtype=np.float64) @ _quat._PRODUCT).reshape(-1, 4, 4))
+        object.__setattr__(self, "_start", start)
+        object.__setattr__(self, "_side", _quat.qmul(start, axis))
 
     def along(self, u: float) -> np.ndarray:
         """Rotations ``(J, 4)`` of the line at fraction ``u`` (one pose; see :meth:`at`)."""
         h = u * self._half
-        e = np.empty((len(h), 4))
-        e[:, 0] = np.cos(h)
-        e[:, 1:] = self._axis * np.sin(h)[:, None]
-        return (self._left @ e[:, :, None])[:, :, 0]
+        return np.cos(h)[:, None] * self._start + np.sin(h)[:, None] * self._side
 
     @classmethod
     def between(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
@@ -156,11 +157,15 @@ def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: Segme
     v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
     vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
     half = np.arctan2(vnorm, np.abs(q[:, 0]))          # half the deviation's angle
-    x = np.minimum(np.maximum((np.pi - 2.0 * half) * (1.0 / (np.pi - _TAPER_FROM)), 0.0), 1.0)
-    factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
-    factor[0] = 1.0
+    x_least = (np.pi - 2.0 * float(half[1:].max(initial=0.0))) * (1.0 / (np.pi - _TAPER_FROM))
+    if x_least >= 1.0:   # no joint near pi from its line: the taper's factor is d (at x = 1) for all
+        half[1:] *= 1.0 + (d - 1.0)
+    else:
+        x = np.minimum(np.maximum((np.pi - 2.0 * half) * (1.0 / (np.pi - _TAPER_FROM)), 0.0), 1.0)
+        factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
+        factor[0] = 1.0
+        half *= factor
     # exp(factor * log q) written out: the scaled half angle's cosine and sine along q's axis.
-    half *= factor
     scaled = np.empty_like(q)
     scaled[:, 0] = np.cos(half)
     scaled[:, 1:] = v * (np.sin(half) / np.maximum(vnorm, 1e-300))[:, None]

@@ -590,7 +590,7 @@ class DanceEngine:
             rotations = np.asarray(self._rotations[base], dtype=np.float64)
             root = np.asarray(self._roots[base], dtype=np.float64)
         else:
-            rotations = _quat.nlerp(self._rotations[base], self._rotations[base + 1], a)
+            rotations = _quat.nlerp_pair(self._rotations[base:base + 2], a)
             root = (1.0 - a) * self._roots[base].astype(np.float64) + a * self._roots[base + 1]
         if self._d == 1.0:
             return rotations, root
@@ -650,6 +650,40 @@ class ForwardKinematics:
         self._local = np.zeros((len(parents), 4, 4))
         self._local[:, 3, 3] = 1.0
         self._local[:, :3, 3] = np.asarray(offsets, dtype=np.float64)[self.order]
+        self._single_pose_plan(parents, depth, np.asarray(offsets, dtype=np.float64))
+
+    def _single_pose_plan(self, parents: np.ndarray, depth: np.ndarray, offsets: np.ndarray) -> None:
+        """What :meth:`positions` walks: the joints with children by depth, the leaves apart.
+
+        A leaf needs no world transform, only its position, so the leaves are placed after the
+        walk in one product; a level whose parents are consecutive reads them as a slice.
+        """
+        has_children = np.zeros(len(parents), dtype=bool)
+        has_children[parents[parents >= 0]] = True
+        inner = [int(j) for j in np.argsort(depth, kind="stable") if has_children[j] or parents[j] < 0]
+        slot = {j: k for k, j in enumerate(inner)}
+        self._inner = np.array(inner, dtype=np.int64)
+        self._leaves = np.array([j for j in range(len(parents)) if not has_children[j] and parents[j] >= 0],
+                                dtype=np.int64)
+        inner_depth = depth[self._inner]
+        self._inner_roots = int(np.sum(inner_depth == 0))
+        self._levels = []
+        for k in range(1, int(inner_depth.max()) + 1 if len(inner_depth) else 1):
+            lo, hi = (int(v) for v in np.searchsorted(inner_depth, [k, k + 1]))
+            if hi <= lo:
+                continue
+            above = np.array([slot[int(parents[j])] for j in inner[lo:hi]], dtype=np.int64)
+            if np.all(above == above[0]) or np.all(np.diff(above) == 1):
+                self._levels.append((lo, hi, slice(int(above[0]), int(above[-1]) + 1)))
+            else:
+                self._levels.append((lo, hi, above))
+        self._inner_local = np.zeros((len(inner), 4, 4))
+        self._inner_local[:, 3, 3] = 1.0
+        self._inner_local[:, :3, 3] = offsets[self._inner]
+        self._inner_world = np.empty((len(inner), 4, 4))
+        self._leaf_parent = np.array([slot[int(parents[j])] for j in self._leaves], dtype=np.int64)
+        self._leaf_offset = np.ones((len(self._leaves), 4, 1))
+        self._leaf_offset[:, :3, 0] = offsets[self._leaves]
 
     def positions_batch(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
         """World positions ``(F, J, 3)`` of many frames ``(F, J, 4)``, roots ``(F, 3)``.
@@ -678,14 +712,23 @@ class ForwardKinematics:
         return out
 
     def positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
-        """World positions ``(J, 3)`` of local rotations ``(J, 4)`` with the root at ``root (3,)``."""
-        world = self._local.copy()
-        _quat.to_matrix_into(rotations[self.order], world)
-        world[: self.roots, :3, 3] = root
-        for lo, hi, parent in self.blocks:
-            world[lo:hi] = world[parent] @ world[lo:hi]
+        """World positions ``(J, 3)`` of local rotations ``(J, 4)`` with the root at ``root (3,)``.
+
+        Per displayed frame (and again for a frame the governor holds back): two numpy calls per
+        level of the joints that have children, and one product for all the leaves (41 of the
+        100-joint skeleton's joints), into buffers kept from frame to frame.
+        """
+        local, world = self._inner_local, self._inner_world
+        _quat.to_matrix_into(rotations.take(self._inner, axis=0), local)
+        roots = self._inner_roots
+        world[:roots] = local[:roots]
+        world[:roots, :3, 3] = root
+        for lo, hi, above in self._levels:
+            np.matmul(world[above] if type(above) is slice else world.take(above, axis=0), local[lo:hi],
+                      out=world[lo:hi])
         out = np.empty((len(rotations), 3))
-        out[self.order] = world[:, :3, 3]
+        out[self._inner] = world[:, :3, 3]
+        out[self._leaves] = (world.take(self._leaf_parent, axis=0) @ self._leaf_offset)[:, :3, 0]
         return out
 
 
