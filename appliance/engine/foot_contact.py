@@ -80,6 +80,11 @@ class Leg:
     contact: int                 # the joint that touches the floor: toe if any, else the foot
     toe_offset: tuple            # (3,) a point ahead of the ankle in the foot's frame, or zeros
 
+    @property
+    def joints(self) -> list[int]:
+        """Thigh, shin and foot: the joints the IK writes."""
+        return [self.thigh, self.shin, self.foot]
+
 
 @dataclass
 class _Contact:
@@ -231,6 +236,11 @@ class FootLock:
         self._joints, self._slot, self._parent_slot = self._chain.joints, self._chain.slot, self._chain.parent_slot
         # Plain tuples for the per-frame solve, which runs on Python floats (no array overhead).
         self._offsets = [tuple(float(v) for v in o) for o in self._chain.offsets]
+        # Per leg: the chain slots of thigh, shin and foot, then of their parents.
+        self._leg_slots = {}
+        for leg in self.legs:
+            slots = [self._slot[j] for j in (leg.thigh, leg.shin, leg.foot)]
+            self._leg_slots[leg.side] = tuple(slots + [self._parent_slot[k] for k in slots])
         self._state = [_Contact() for _ in self.legs]
         self._last_t: float | None = None
         self._root_shift = (0.0, 0.0)   # x, z added to the root: the body follows its planted feet
@@ -342,11 +352,12 @@ class FootLock:
         with the motion: fully while the legs move, hardly at all while they stand. The legs' own
         correction is not gated (it moves one leg, and a slow slide must still be caught).
         """
-        raw = [(p[0] - shift[0], p[1], p[2] - shift[1]) for p in world_p]
+        sx, sz = shift
+        raw = [(x - sx, y, z - sz) for x, y, z in world_p]
         last, self._last_chain = self._last_chain, raw
         if dt is None or dt <= 0.0 or last is None:
             return 1.0
-        moved = sum(math.dist(a, b) for a, b in zip(raw, last)) / max(len(raw), 1)
+        moved = sum(map(math.dist, raw, last)) / max(len(raw), 1)
         return min(max(moved / (GATE_SHARE * self.step_speed * dt), GATE_FLOOR), 1.0)
 
     def _shift_root(self, dt: float | None) -> None:
@@ -440,19 +451,27 @@ class FootLock:
     def _forward(self, local: list, root: list) -> tuple[list, list]:
         """World rotations and positions of the leg chains' joints (in slot order), plain floats."""
         world_q, world_p = [], []
-        for q, p, offset in zip(local, self._parent_slot, self._offsets):
+        # _qmul, _qrot and _add written out (the same sums in the same order): this runs every
+        # frame, and the calls cost more than the arithmetic.
+        for q, p, (ox, oy, oz) in zip(local, self._parent_slot, self._offsets):
             if p < 0:
                 world_q.append(q)
                 world_p.append(root)
-            else:
-                world_q.append(_qmul(world_q[p], q))
-                world_p.append(_add(world_p[p], _qrot(world_q[p], offset)))
+                continue
+            aw, ax, ay, az = world_q[p]
+            bw, bx, by, bz = q
+            world_q.append((aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw))
+            tx, ty, tz = 2.0 * (ay * oz - az * oy), 2.0 * (az * ox - ax * oz), 2.0 * (ax * oy - ay * ox)
+            px, py, pz = world_p[p]
+            world_p.append((px + (ox + aw * tx + ay * tz - az * ty), py + (oy + aw * ty + az * tx - ax * tz),
+                            pz + (oz + aw * tz + ax * ty - ay * tx)))
         return world_q, world_p
 
     def _reach(self, leg: Leg, world_q: list, world_p: list, shift: tuple, out: np.ndarray) -> None:
         """Two-joint IK: move the ankle by ``shift`` (x, z), the foot's world rotation kept."""
-        s = self._slot
-        a, b, c = world_p[s[leg.thigh]], world_p[s[leg.shin]], world_p[s[leg.foot]]
+        thigh, shin, foot, thigh_up, shin_up, foot_up = self._leg_slots[leg.side]
+        a, b, c = world_p[thigh], world_p[shin], world_p[foot]
         target = (c[0] + shift[0], c[1], c[2] + shift[1])
         ab, cb, ta = _sub(a, b), _sub(c, b), _sub(target, a)
         lab, lcb, lat = _norm(ab), _norm(cb), _norm(ta)
@@ -461,7 +480,7 @@ class FootLock:
         lat = min(max(lat, abs(lab - lcb) * 1.0005), (lab + lcb) * _REACH)
         # The knee bends in the plane of thigh and shin; a straight leg has no such plane, so the
         # knee is taken a little forward, where the foot points.
-        ahead = _qrot(world_q[s[leg.foot]], leg.toe_offset)
+        ahead = _qrot(world_q[foot], leg.toe_offset)
         flat = math.hypot(ahead[0], ahead[2])
         bias = (ahead[0] / flat * _KNEE_BIAS * lab, 0.0, ahead[2] / flat * _KNEE_BIAS * lab) if flat > 1e-9 else (0.0, 0.0, 0.0)
         knee = _add(b, bias)
@@ -473,12 +492,9 @@ class FootLock:
             bend = _axis_angle(normal, wanted - now)
         c1 = _add(b, _qrot(bend, cb))
         aim = _between(_sub(c1, a), ta)
-        parents = self._parent_slot
-        thigh_w, shin_w, foot_w = world_q[s[leg.thigh]], world_q[s[leg.shin]], world_q[s[leg.foot]]
-        thigh_p, shin_p, foot_p = (world_q[parents[s[j]]] for j in (leg.thigh, leg.shin, leg.foot))
-        out[leg.thigh] = _qmul(_qconj(thigh_p), _qmul(aim, thigh_w))
-        out[leg.shin] = _qmul(_qconj(shin_p), _qmul(bend, shin_w))
-        out[leg.foot] = _qmul(_qconj(foot_p), _qmul(_qconj(_qmul(aim, bend)), foot_w))
+        out[leg.joints] = (_qmul(_qconj(world_q[thigh_up]), _qmul(aim, world_q[thigh])),
+                           _qmul(_qconj(world_q[shin_up]), _qmul(bend, world_q[shin])),
+                           _qmul(_qconj(world_q[foot_up]), _qmul(_qconj(_qmul(aim, bend)), world_q[foot])))
 
 
 # ---------------------------------------------------------------------- float maths (w, x, y, z)
