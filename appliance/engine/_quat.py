@@ -47,6 +47,14 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (a[:, :, None] * b[:, None, :]).reshape(len(a), 16) @ _PAIR
 
 
+_PAIR_CONJ = _PAIR * np.repeat(np.array([1.0, -1.0, -1.0, -1.0]), 4)[:, None]
+
+
+def qmul_conj(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``conj(a) * b`` of two ``(J, 4)`` arrays: :func:`qmul` with the conjugate folded into its table."""
+    return (a[:, :, None] * b[:, None, :]).reshape(len(a), 16) @ _PAIR_CONJ
+
+
 def qconj(q: np.ndarray) -> np.ndarray:
     return q * _CONJ
 

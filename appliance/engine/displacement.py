@@ -51,6 +51,10 @@ class SegmentLine:
         object.__setattr__(self, "_half", half)
         object.__setattr__(self, "_start", start)
         object.__setattr__(self, "_side", _quat.qmul(start, axis))
+        object.__setattr__(self, "_norm2", np.einsum("ij,ij->i", start, start))   # |line(u)|^2, any u
+        object.__setattr__(self, "_root_start", [float(v) for v in np.asarray(self.root_start, dtype=np.float64)])
+        object.__setattr__(self, "_root_step", [float(v) for v in np.asarray(self.root_end, dtype=np.float64)
+                                                - np.asarray(self.root_start, dtype=np.float64)])
 
     def along(self, u: float) -> np.ndarray:
         """Rotations ``(J, 4)`` of the line at fraction ``u`` (one pose; see :meth:`at`)."""
@@ -153,10 +157,10 @@ def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: Segme
     keeps factor 1: scaling it would scale spins and whirl every limb through space.
     """
     along = line.along(u)
-    q = _quat.qmul(along * _quat._CONJ, rotations)
-    v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
-    vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
-    half = np.arctan2(vnorm, np.abs(q[:, 0]))          # half the deviation's angle
+    q = _quat.qmul_conj(along, rotations)              # the deviation line(u)^-1 m
+    q0 = q[:, 0]
+    vnorm = np.sqrt(np.einsum("ij,ij->i", q[:, 1:], q[:, 1:]))
+    half = np.arctan2(vnorm, np.abs(q0))               # half the deviation's angle
     x_least = (np.pi - 2.0 * float(half[1:].max(initial=0.0))) * (1.0 / (np.pi - _TAPER_FROM))
     if x_least >= 1.0:   # no joint near pi from its line: the taper's factor is d (at x = 1) for all
         half[1:] *= 1.0 + (d - 1.0)
@@ -165,12 +169,15 @@ def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: Segme
         factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
         factor[0] = 1.0
         half *= factor
-    # exp(factor * log q) written out: the scaled half angle's cosine and sine along q's axis.
-    scaled = np.empty_like(q)
-    scaled[:, 0] = np.cos(half)
-    scaled[:, 1:] = v * (np.sin(half) / np.maximum(vnorm, 1e-300))[:, None]
-    root_along = line.root_start + u * (line.root_end - line.root_start)
-    return _quat.qmul(along, scaled), root_along + d * (root - root_along)
+    # exp(factor * log q) is (cos h, sigma q_vec) with sigma = sign(q0) sin h / |q_vec| (h the
+    # scaled half angle, on the shorter arc), and since line * q = |line|^2 m, the displaced pose
+    # line * (cos h, sigma q_vec) = (cos h - sigma q0) line + sigma |line|^2 m: no second product.
+    sigma = np.copysign(np.sin(half) / np.maximum(vnorm, 1e-300), q0)
+    out = (np.cos(half) - sigma * q0)[:, None] * along + (sigma * line._norm2)[:, None] * rotations
+    rx, ry, rz = root.tolist()
+    (sx, sy, sz), (ex, ey, ez) = line._root_start, line._root_step
+    ax, ay, az = sx + u * ex, sy + u * ey, sz + u * ez    # the root's line at u
+    return out, np.array([ax + d * (rx - ax), ay + d * (ry - ay), az + d * (rz - az)])
 
 
 def target_d(change: float, settings: EngineSettings) -> float:

@@ -146,6 +146,7 @@ class DanceEngine:
         self.on_decision: Callable[[dict[str, Any]], None] | None = None
         self.last_decision_seconds = 0.0
         self._rotations = db.pool_rotations
+        self._fps = float(db.fps)
         self._roots = db.pool_root
         self._segments = np.asarray(db.segments, dtype=np.float64)
         self._period = float(self._segments[-1, 1])
@@ -170,6 +171,7 @@ class DanceEngine:
         self._effort_sum = self.selector.effort_sum
         self._fixed_sum = self.selector.fixed_sum
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
+        self._clip_memo: dict[int, str] = {}
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
         self._pending: tuple[float, _Playing] | None = None
@@ -264,7 +266,7 @@ class DanceEngine:
             t=t, rotations=rotations, root=root, positions=positions,
             user_intensity=self.user.meter(t), motion_intensity=min(max(playing.intensity, 0.0), 1.0),
             segment=playing.segment, candidate=playing.candidate,
-            clip=self._clip_name(playing.candidate), d=self._d)
+            clip=self._clip_of(playing.candidate), d=self._d)
 
     def _govern(self, t: float, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The displayed pose, held back so that no joint outruns the library's own p99.9 joint step.
@@ -282,8 +284,9 @@ class DanceEngine:
         self._displayed = None
         if last is not None and 0.0 < t - last[0] <= _GOVERN_GAP_S and math.isfinite(self._limit):
             _, last_rot, last_root, last_pos = last
-            cap = _GOVERNOR_SHARE * self._limit * self.db.fps * (t - last[0])
-            far = float(np.max(np.einsum("jk,jk->j", positions - last_pos, positions - last_pos)))
+            cap = _GOVERNOR_SHARE * self._limit * self._fps * (t - last[0])
+            step = positions - last_pos
+            far = float(np.einsum("jk,jk->j", step, step).max())
             if far > cap * cap:
                 self.governed_frames += 1
                 rotations, root, positions = self._held_back(last_rot, last_root, last_pos, rotations, root, cap,
@@ -310,7 +313,8 @@ class DanceEngine:
             rot = _quat.nlerp(last_rot, rotations, w)
             at = last_root + w * (root - last_root)
             pos = self.kinematics.positions(rot, at)
-            step = math.sqrt(float(np.max(np.einsum("jk,jk->j", pos - last_pos, pos - last_pos))))
+            moved_now = pos - last_pos
+            step = math.sqrt(float(np.einsum("jk,jk->j", moved_now, moved_now).max()))
             if step <= cap:
                 low, best, moved_w, moved = w, (rot, at, pos), w, step
                 if step >= _GOVERN_CLOSE * cap:
@@ -612,6 +616,15 @@ class DanceEngine:
             self._d += (self._d_target - self._d) * (1.0 - math.exp(-dt / self.settings.d_ramp_s))
             if abs(self._d - self._d_target) < 1e-3:
                 self._d = self._d_target  # arrived: d = 1 then skips the mapping altogether
+
+    def _clip_of(self, candidate: int) -> str:
+        """:meth:`_clip_name`, remembered per candidate (every frame names its clip)."""
+        name = self._clip_memo.get(candidate)
+        if name is None:
+            if len(self._clip_memo) > 4096:
+                self._clip_memo.clear()
+            name = self._clip_memo[candidate] = self._clip_name(candidate)
+        return name
 
     def _clip_name(self, candidate: int) -> str:
         index = int(self.db.cand_clip[candidate])
