@@ -52,9 +52,9 @@ class SegmentLine:
         object.__setattr__(self, "_start", start)
         object.__setattr__(self, "_side", _quat.qmul(start, axis))
         object.__setattr__(self, "_norm2", np.einsum("ij,ij->i", start, start))   # |line(u)|^2, any u
-        object.__setattr__(self, "_root_start", [float(v) for v in np.asarray(self.root_start, dtype=np.float64)])
-        object.__setattr__(self, "_root_step", [float(v) for v in np.asarray(self.root_end, dtype=np.float64)
-                                                - np.asarray(self.root_start, dtype=np.float64)])
+        root_start = np.asarray(self.root_start, dtype=np.float64)
+        object.__setattr__(self, "_root_start", root_start.tolist())
+        object.__setattr__(self, "_root_step", (np.asarray(self.root_end, dtype=np.float64) - root_start).tolist())
 
     def along(self, u: float) -> np.ndarray:
         """Rotations ``(J, 4)`` of the line at fraction ``u`` (one pose; see :meth:`at`)."""

@@ -172,6 +172,7 @@ class DanceEngine:
         self._fixed_sum = self.selector.fixed_sum
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._clip_memo: dict[int, str] = {}
+        self._record_memo: dict[int, dict[str, Any]] = {}
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
         self._pending: tuple[float, _Playing] | None = None
@@ -496,9 +497,7 @@ class DanceEngine:
         record = {
             "t": round(t, 6), "kind": label,
             "how": choice.how, "music_segment": int(self._segment_of(c, kind)), "candidate": c,
-            "clip": self._clip_name(c), "clip_index": int(self.db.cand_clip[c]),
-            "start_frame": int(self.db.cand_start[c]), "frames": int(self.db.cand_frames[c]),
-            "scale": round(float(self.db.cand_scale[c]), 6),
+            **self._candidate_record(c),
             "I_usr": round(level, 6), "dI_usr": round(change, 6),
             "I_motion": round(float(self.selector.intensity[c] if choice.intensity is None else choice.intensity), 6),
             "target": round(target, 6),
@@ -507,6 +506,18 @@ class DanceEngine:
         self.decisions.append(record)
         if self.on_decision is not None:
             self.on_decision(record)
+
+    def _candidate_record(self, c: int) -> dict[str, Any]:
+        """The decision record's fields that depend on the candidate alone (read once per candidate)."""
+        fields = self._record_memo.get(c)
+        if fields is None:
+            if len(self._record_memo) > 4096:
+                self._record_memo.clear()
+            fields = self._record_memo[c] = {
+                "clip": self._clip_name(c), "clip_index": int(self.db.cand_clip[c]),
+                "start_frame": int(self.db.cand_start[c]), "frames": int(self.db.cand_frames[c]),
+                "scale": round(float(self.db.cand_scale[c]), 6)}
+        return fields
 
     def _segment_of(self, candidate: int, kind: int) -> int:
         if kind == _END and self._pending is not None:
@@ -539,18 +550,20 @@ class DanceEngine:
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
-        line = SegmentLine.of_candidate(self._rotations, self._roots, start, frames, self._line_step(start, frames))
+        line = self._line(start, frames)
         return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f, self._clock), line,
                         float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
 
-    def _line_step(self, start: int, frames: int) -> np.ndarray:
-        """``log(q_s^-1 q_e)`` ``(J, 3)`` of the candidate at pool frames ``start .. start + frames - 1``.
+    def _line(self, start: int, frames: int) -> SegmentLine:
+        """The segment line of the candidate at pool frames ``start .. start + frames - 1``.
 
-        One pose's logarithm (tens of microseconds) when a segment is prepared, rather than every
-        candidate's at start (a (C, J, 3) table: 0.2 s and 17 MB for a 90 s song)."""
-        first = np.asarray(self._rotations[start], dtype=np.float64)
-        last = np.asarray(self._rotations[start + max(frames, 1) - 1], dtype=np.float64)
-        return _quat.qlog(_quat.qmul(_quat.qconj(first), last))
+        One pose's logarithm ``log(q_s^-1 q_e)`` (tens of microseconds) when a segment is prepared,
+        rather than every candidate's at start (a (C, J, 3) table: 0.2 s and 17 MB for a 90 s
+        song); each end pose read from the pool once."""
+        ends = [start, start + max(frames, 1) - 1]
+        first, last = self._rotations[ends].astype(np.float64)
+        root_first, root_last = self._roots[ends].astype(np.float64)
+        return SegmentLine(first, _quat.qlog(_quat.qmul_conj(first, last)), root_first, root_last)
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Make ``incoming`` the playing segment at ``t``, to be joined on the pose now shown.

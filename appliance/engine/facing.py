@@ -173,12 +173,18 @@ class FacingSteer:
             return
         first = playing.start + min(int(playing.warp(t)), playing.frames - 1)
         last = min(first + self._look, playing.start + playing.frames)
-        headings = self.pool_facing[first:last:_STRIDE].astype(np.float64) + _yaw(playing.align.turn) - self.viewer_yaw
-        wrapped = wrap(headings)
-        if not len(wrapped) or float(np.abs(wrapped).mean()) <= DEAD_BAND:
+        # As wrap() and mean() of the headings, in fewer numpy calls (this runs every frame).
+        headings = self.pool_facing[first:last:_STRIDE].astype(np.float64)
+        headings += _yaw(playing.align.turn)
+        headings -= self.viewer_yaw
+        headings += math.pi
+        np.remainder(headings, 2.0 * math.pi, out=headings)
+        headings -= math.pi
+        count = len(headings)
+        if not count or float(np.add.reduce(np.abs(headings))) / count <= DEAD_BAND:
             return
         # The slope of the mean |heading + turn| at no turn: turn against it.
-        slope = float(np.sign(wrapped).mean())
+        slope = float(np.add.reduce(np.sign(headings))) / count
         if abs(slope) < 0.2:
             return
         pivot = playing.align.target

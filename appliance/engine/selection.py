@@ -340,7 +340,7 @@ class Selector:
         if self._swing is not None:
             # A blend this short that swings a limb faster than the library ever moves is a pop:
             # such candidates are taken only when nothing else is left.
-            swing = (angles @ self._swing).max(axis=1) * (1.5 / max(self.settings.blend_s, 1e-6))
+            swing = _single_threaded_product(angles, self._swing).max(axis=1) * (1.5 / max(self.settings.blend_s, 1e-6))
             total = total + _POP_COST * (swing > self._speed_limit)
         ranks = ranks[short]
         window = self._window
@@ -479,6 +479,19 @@ def _undominated(parents: np.ndarray, carry: np.ndarray) -> np.ndarray:
         if joint >= 0 and keep[joint] and np.all(carry[:, child] >= carry[:, joint]):
             keep[joint] = False
     return np.flatnonzero(keep)
+
+
+# OpenBLAS hands a matrix product of more than 4 * 65536 multiply-adds to several threads; for the
+# shortlist's pop test (64 x 99 x 43 on the 100-joint skeleton) waking them costs twice the product.
+_BLAS_THREADS_FROM = 4 * 65536
+
+
+def _single_threaded_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for ``a (n, k)``, ``b (k, m)``, in row blocks each under the BLAS's threading size."""
+    rows = max(1, _BLAS_THREADS_FROM // max(a.shape[1] * b.shape[1], 1))
+    if len(a) <= rows:
+        return a @ b
+    return np.concatenate([a[lo:lo + rows] @ b for lo in range(0, len(a), rows)])
 
 
 def rank_intensity(values: np.ndarray) -> np.ndarray:
