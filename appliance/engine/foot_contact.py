@@ -469,12 +469,21 @@ class FootLock:
         return world_q, world_p
 
     def _reach(self, leg: Leg, world_q: list, world_p: list, shift: tuple, out: np.ndarray) -> None:
-        """Two-joint IK: move the ankle by ``shift`` (x, z), the foot's world rotation kept."""
+        """Two-joint IK: move the ankle by ``shift`` (x, z), the foot's world rotation kept.
+
+        The vector helpers below are written out (the same sums in the same order): a planted
+        foot is solved every frame, and the calls cost more than the arithmetic."""
         thigh, shin, foot, thigh_up, shin_up, foot_up = self._leg_slots[leg.side]
-        a, b, c = world_p[thigh], world_p[shin], world_p[foot]
-        target = (c[0] + shift[0], c[1], c[2] + shift[1])
-        ab, cb, ta = _sub(a, b), _sub(c, b), _sub(target, a)
-        lab, lcb, lat = _norm(ab), _norm(cb), _norm(ta)
+        ax, ay, az = world_p[thigh]
+        bx, by, bz = world_p[shin]
+        cx, cy, cz = world_p[foot]
+        tx, ty, tz = cx + shift[0], cy, cz + shift[1]
+        abx, aby, abz = ax - bx, ay - by, az - bz
+        cbx, cby, cbz = cx - bx, cy - by, cz - bz
+        tax, tay, taz = tx - ax, ty - ay, tz - az
+        lab = math.sqrt(abx * abx + aby * aby + abz * abz)
+        lcb = math.sqrt(cbx * cbx + cby * cby + cbz * cbz)
+        lat = math.sqrt(tax * tax + tay * tay + taz * taz)
         if lab < 1e-9 or lcb < 1e-9 or lat < 1e-9:
             return
         lat = min(max(lat, abs(lab - lcb) * 1.0005), (lab + lcb) * _REACH)
@@ -482,16 +491,23 @@ class FootLock:
         # knee is taken a little forward, where the foot points.
         ahead = _qrot(world_q[foot], leg.toe_offset)
         flat = math.hypot(ahead[0], ahead[2])
-        bias = (ahead[0] / flat * _KNEE_BIAS * lab, 0.0, ahead[2] / flat * _KNEE_BIAS * lab) if flat > 1e-9 else (0.0, 0.0, 0.0)
-        knee = _add(b, bias)
-        normal = _cross(_sub(a, knee), _sub(c, knee))
+        if flat > 1e-9:
+            kx, ky, kz = bx + ahead[0] / flat * _KNEE_BIAS * lab, by + 0.0, bz + ahead[2] / flat * _KNEE_BIAS * lab
+        else:
+            kx, ky, kz = bx + 0.0, by + 0.0, bz + 0.0
+        ux, uy, uz = ax - kx, ay - ky, az - kz
+        vx, vy, vz = cx - kx, cy - ky, cz - kz
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        normal = math.sqrt(nx * nx + ny * ny + nz * nz)
         bend = (1.0, 0.0, 0.0, 0.0)  # no plane to bend in: the hip alone aims the leg
-        if _norm(normal) > 1e-12 * lab * lcb:
-            now = math.acos(_clamp(_dot(ab, cb) / (lab * lcb)))
+        if normal > 1e-12 * lab * lcb:
+            now = math.acos(_clamp((abx * cbx + aby * cby + abz * cbz) / (lab * lcb)))
             wanted = math.acos(_clamp((lab * lab + lcb * lcb - lat * lat) / (2.0 * lab * lcb)))
-            bend = _axis_angle(normal, wanted - now)
-        c1 = _add(b, _qrot(bend, cb))
-        aim = _between(_sub(c1, a), ta)
+            half = 0.5 * (wanted - now)
+            sn = math.sin(half) / normal
+            bend = (math.cos(half), nx * sn, ny * sn, nz * sn)
+        rx, ry, rz = _qrot(bend, (cbx, cby, cbz))
+        aim = _between((bx + rx - ax, by + ry - ay, bz + rz - az), (tax, tay, taz))
         out[leg.joints] = (_qmul(_qconj(world_q[thigh_up]), _qmul(aim, world_q[thigh])),
                            _qmul(_qconj(world_q[shin_up]), _qmul(bend, world_q[shin])),
                            _qmul(_qconj(world_q[foot_up]), _qmul(_qconj(_qmul(aim, bend)), world_q[foot])))
