@@ -113,6 +113,7 @@ def run_one(db_path: Path, take_url: str, seconds: float, fps: float = 60.0) -> 
         "foot_skating_ratio": round(report.get("foot_skating_ratio") or 0.0, 2),
         "correlation_lag1": _r(response["pearson_lag1"]), "correlation_engine": _r(response.get("pearson_engine")),
         "windows": response["windows"],
+        "load_avg_1min": round(os.getloadavg()[0], 2),   # the machine is shared: how busy it was
     }
 
 
@@ -191,14 +192,16 @@ def compare(data: Path, work: Path, baseline: Path, args) -> int:
                 out = subprocess.run([sys.executable, str(REPO / "bench" / "_engine_timing.py"), str(path), take,
                                       str(seconds)], env=env, check=True, capture_output=True, text=True).stdout
                 runs[name].append(json.loads(out.strip().splitlines()[-1]))
-        row = {"db": db_path.name, "joints": runs["this"][0]["joints"], "repeats": len(runs["this"])}
+        row = {"db": db_path.name, "joints": runs["this"][0]["joints"], "repeats": len(runs["this"]),
+               "load_avg_1min": round(os.getloadavg()[0], 2)}
         for key, _ in COMPARED:
             old = float(np.median([r[key] for r in runs["baseline"]]))
             new = float(np.median([r[key] for r in runs["this"]]))
             row[key] = {"baseline": round(old, 4), "this": round(new, 4), "ratio": round(old / new, 2) if new else None}
         results.append(row)
         if not args.json:
-            print(f"{row['db']} (J={row['joints']}, median of {row['repeats']} alternating runs each)", flush=True)
+            print(f"{row['db']} (J={row['joints']}, median of {row['repeats']} alternating runs each, "
+                  f"load average {row['load_avg_1min']:.1f} on {os.cpu_count()} cores)", flush=True)
             for key, label in COMPARED:
                 v = row[key]
                 print(f"    {label:22s} baseline {v['baseline']:9.4f}  this {v['this']:9.4f}  = {v['ratio']}x faster",
@@ -245,7 +248,7 @@ def _line(row: dict) -> str:
             f"jump {row['joint_jump_ratio']:.2f}x lib p99.9 ({row['frames_over_library_p999']} frames) {ok['jump']} | "
             f"skate {row['foot_skating_ratio']:.2f}x lib | "
             f"r(dI_usr, dI_motion) {row['correlation_lag1']} measured, {row['correlation_engine']} engine, "
-            f"{row['windows']} windows {ok['correlation']}")
+            f"{row['windows']} windows {ok['correlation']} | load {row['load_avg_1min']:.1f}")
 
 
 if __name__ == "__main__":

@@ -91,8 +91,11 @@ def nlerp_pair(pair: np.ndarray, t: float) -> np.ndarray:
     and the shorter arc's sign folded into the weight of the second pose."""
     a, b = pair.astype(np.float64, copy=False)
     t = float(t)
-    weight = np.where(np.einsum("ij,ij->i", a, b) < 0.0, -t, t)
-    q = (1.0 - t) * a + weight[:, None] * b
+    dots = np.einsum("ij,ij->i", a, b)
+    if dots.min() >= 0.0:   # the usual case between neighbouring frames: no joint takes the long arc
+        q = (1.0 - t) * a + t * b
+    else:
+        q = (1.0 - t) * a + np.where(dots < 0.0, -t, t)[:, None] * b
     return q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
 
 

@@ -40,10 +40,13 @@ class RootAlignment:
 
     def __post_init__(self) -> None:
         w, x, y, z = (float(v) for v in self.turn)
-        matrix = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                           [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                           [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-        object.__setattr__(self, "matrix", matrix)
+        rows = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+                (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+                (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+        object.__setattr__(self, "matrix", np.array(rows))
+        # For apply(), which runs every frame on one quaternion and one point: plain floats.
+        object.__setattr__(self, "_floats", ((w, x, y, z), rows, tuple(float(v) for v in self.pivot),
+                                             tuple(float(v) for v in self.target)))
 
     @classmethod
     def identity(cls) -> "RootAlignment":
@@ -64,9 +67,15 @@ class RootAlignment:
 
     def apply(self, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Aligned local rotations ``(J, 4)`` (root joint 0 turned) and root ``(3,)``."""
+        (aw, ax, ay, az), (m0, m1, m2), (px, py, pz), (tx, ty, tz) = self._floats
+        bw, bx, by, bz = rotations[0].tolist()
         out = rotations.copy()
-        out[0] = _quat.qmul(self.turn, rotations[0])
-        return out, self.matrix @ (root - self.pivot) + self.target
+        out[0] = (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                  aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+        rx, ry, rz = root.tolist()
+        rx, ry, rz = rx - px, ry - py, rz - pz
+        return out, np.array([m0[0] * rx + m0[1] * ry + m0[2] * rz + tx, m1[0] * rx + m1[1] * ry + m1[2] * rz + ty,
+                              m2[0] * rx + m2[1] * ry + m2[2] * rz + tz])
 
 
 @dataclass(frozen=True)
