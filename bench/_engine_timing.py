@@ -5,7 +5,9 @@ subprocess, with ``PYTHONPATH`` pointing at the code to measure: it imports ``ap
 there, so another checkout of the project is timed on the same machine in the same run. It does
 not touch ``sys.path`` for that reason.
 
-Run: ``PYTHONPATH=CODE python bench/_engine_timing.py DB TAKE SECONDS`` (prints one JSON object).
+Run: ``PYTHONPATH=CODE python bench/_engine_timing.py DB TAKE SECONDS [RUNS]`` (prints one JSON
+object; with RUNS > 1 also ``least_*`` figures: per frame and per decision the least of RUNS
+identical runs, see :func:`least_of`).
 """
 
 from __future__ import annotations
@@ -79,15 +81,35 @@ def summary(times: dict) -> dict:
     return row
 
 
+def least_of(runs: list[dict]) -> dict:
+    """Per frame and per decision, the least time over identical runs (same database, take and
+    seed, so the same frames and decisions in the same order): what the code costs with the other
+    processes' interruptions and cache evictions on a shared machine mostly filtered out."""
+    out = {}
+    for key in ("decision_cpu", "decision_wall", "frame_cpu", "frame_wall"):
+        lengths = {len(r[key]) for r in runs}
+        if len(lengths) != 1:
+            raise RuntimeError(f"runs differ in their number of {key} samples: {sorted(lengths)}")
+        out[key] = np.min(np.array([r[key] for r in runs]), axis=0).tolist() if lengths != {0} else []
+    return out
+
+
 def main() -> int:
     from appliance.engine.render import load_sensor
 
     db_path, take, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    repeats = int(sys.argv[4]) if len(sys.argv) > 4 else 1
     fps = 60.0
-    db, engine, row = start(db_path)
     samples = load_sensor(take)
-    count = int(min(seconds, float(db.segments[-1, 1])) * fps)
-    row.update(summary(drive(engine, samples, count, fps)))
+    runs, row = [], {}
+    for _ in range(max(repeats, 1)):
+        db, engine, started = start(db_path)
+        row = row or started
+        count = int(min(seconds, float(db.segments[-1, 1])) * fps)
+        runs.append(drive(engine, samples, count, fps))
+    row.update(summary(runs[0]))
+    if len(runs) > 1:
+        row.update({f"least_{key}": value for key, value in summary(least_of(runs)).items()})
     row["joints"] = len(db.parents)
     print(json.dumps(row))
     return 0

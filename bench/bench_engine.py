@@ -22,7 +22,11 @@ against this one instead, on the same databases (its copy written as format vers
 older) and the same takes, alternating the two ``--repeats`` times in subprocesses, and prints the
 median of each figure side by side with the ratio: on a shared machine only such ratios mean much.
 
-Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--json] [--baseline DIR [--repeats N]]``
+With ``--least-of K`` each of those runs plays the song K times and also reports, per frame and
+per decision, the least of the K times ("least" rows): the code's own cost, with most of what
+other processes on a shared machine add (interruptions, evicted caches) filtered out.
+
+Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--json] [--baseline DIR [--repeats N] [--least-of K]]``
 """
 
 from __future__ import annotations
@@ -145,6 +149,9 @@ def main() -> int:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--baseline", help="another checkout of the project: time it against this one")
     parser.add_argument("--repeats", type=int, default=3, help="with --baseline: runs of each, alternating")
+    parser.add_argument("--least-of", type=int, default=1,
+                        help="with --baseline: each run also takes, per frame and per decision, the least time of "
+                             "this many identical runs (filters a shared machine's interruptions)")
     args = parser.parse_args()
     data, work = data_dir(), Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -173,6 +180,9 @@ COMPARED = [("start_cpu_s", "start s cpu"), ("start_wall_s", "start s wall"), ("
             ("frame_cpu_ms_p99", "frame p99 ms cpu"), ("frame_wall_ms_p99", "frame p99 ms wall"),
             ("decision_cpu_ms_p50", "decision p50 ms cpu"), ("frame_cpu_ms_p50", "frame p50 ms cpu")]
 
+LEAST = [("least_decision_cpu_ms_p99", "least decision p99 cpu"), ("least_frame_cpu_ms_p99", "least frame p99 cpu"),
+         ("least_decision_cpu_ms_p50", "least decision p50 cpu"), ("least_frame_cpu_ms_p50", "least frame p50 cpu")]
+
 
 def compare(data: Path, work: Path, baseline: Path, args) -> int:
     """Time ``baseline``'s engine against this one's, alternating runs, medians side by side."""
@@ -190,11 +200,13 @@ def compare(data: Path, work: Path, baseline: Path, args) -> int:
             for name, code, path in (("baseline", baseline, old_path), ("this", REPO, db_path)):
                 env = dict(os.environ, PYTHONPATH=str(code))
                 out = subprocess.run([sys.executable, str(REPO / "bench" / "_engine_timing.py"), str(path), take,
-                                      str(seconds)], env=env, check=True, capture_output=True, text=True).stdout
+                                      str(seconds), str(args.least_of)],
+                                     env=env, check=True, capture_output=True, text=True).stdout
                 runs[name].append(json.loads(out.strip().splitlines()[-1]))
         row = {"db": db_path.name, "joints": runs["this"][0]["joints"], "repeats": len(runs["this"]),
                "load_avg_1min": round(os.getloadavg()[0], 2)}
-        for key, _ in COMPARED:
+        compared = COMPARED + (LEAST if args.least_of > 1 else [])
+        for key, _ in compared:
             old = float(np.median([r[key] for r in runs["baseline"]]))
             new = float(np.median([r[key] for r in runs["this"]]))
             row[key] = {"baseline": round(old, 4), "this": round(new, 4), "ratio": round(old / new, 2) if new else None}
@@ -202,7 +214,7 @@ def compare(data: Path, work: Path, baseline: Path, args) -> int:
         if not args.json:
             print(f"{row['db']} (J={row['joints']}, median of {row['repeats']} alternating runs each, "
                   f"load average {row['load_avg_1min']:.1f} on {os.cpu_count()} cores)", flush=True)
-            for key, label in COMPARED:
+            for key, label in compared:
                 v = row[key]
                 print(f"    {label:22s} baseline {v['baseline']:9.4f}  this {v['this']:9.4f}  = {v['ratio']}x faster",
                       flush=True)
