@@ -317,9 +317,11 @@ class FootLock:
             self.reset()
             dt = None
         self._last_t = t
-        local = rotations[self._joints].tolist()
+        local = rotations.take(self._joints, axis=0).tolist()
+        # Python floats from here on: numpy scalars would make every step of the solve slower.
+        rx, ry, rz = (float(v) for v in root)
         before = self._root_shift
-        world_q, world_p = self._forward(local, [root[0] + before[0], root[1], root[2] + before[1]])
+        world_q, world_p = self._forward(local, [rx + before[0], ry, rz + before[1]])
         contacts = [world_p[self._slot[leg.contact]] for leg in self.legs]
         self._gate = self._stillness_gate(world_p, before, dt)
         wanted = [self._update(state, t, dt, p) for state, p in zip(self._state, contacts)]
@@ -339,7 +341,7 @@ class FootLock:
             if out is None:
                 out = np.array(rotations, dtype=np.float64)
             self._reach(leg, world_q, world_p, w, out)
-        shifted = np.array([root[0] + self._root_shift[0], root[1], root[2] + self._root_shift[1]])
+        shifted = np.array([rx + self._root_shift[0], ry, rz + self._root_shift[1]])
         return (rotations if out is None else out), shifted
 
     def _stillness_gate(self, world_p: list, shift: tuple, dt: float | None) -> float:
