@@ -40,10 +40,13 @@ class RootAlignment:
 
     def __post_init__(self) -> None:
         w, x, y, z = (float(v) for v in self.turn)
-        matrix = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                           [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                           [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-        object.__setattr__(self, "matrix", matrix)
+        rows = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+                (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+                (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+        object.__setattr__(self, "matrix", np.array(rows))
+        # For apply(), which runs every frame on one quaternion and one point: plain floats.
+        object.__setattr__(self, "_floats", ((w, x, y, z), rows, tuple(float(v) for v in self.pivot),
+                                             tuple(float(v) for v in self.target)))
 
     @classmethod
     def identity(cls) -> "RootAlignment":
@@ -64,9 +67,15 @@ class RootAlignment:
 
     def apply(self, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Aligned local rotations ``(J, 4)`` (root joint 0 turned) and root ``(3,)``."""
+        (aw, ax, ay, az), (m0, m1, m2), (px, py, pz), (tx, ty, tz) = self._floats
+        bw, bx, by, bz = rotations[0].tolist()
         out = rotations.copy()
-        out[0] = _quat.qmul(self.turn, rotations[0])
-        return out, self.matrix @ (root - self.pivot) + self.target
+        out[0] = (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                  aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+        rx, ry, rz = root.tolist()
+        rx, ry, rz = rx - px, ry - py, rz - pz
+        return out, np.array([m0[0] * rx + m0[1] * ry + m0[2] * rz + tx, m1[0] * rx + m1[1] * ry + m1[2] * rz + ty,
+                              m2[0] * rx + m2[1] * ry + m2[2] * rz + tz])
 
 
 @dataclass(frozen=True)
@@ -77,6 +86,14 @@ class Blend:
     duration: float
     offset: np.ndarray        # (J, 3) rotation vectors of o = shown * incoming^-1
     root_offset: np.ndarray   # (3,)
+
+    def __post_init__(self) -> None:
+        # Per frame exp(w * offset) is (cos(w a / 2), sin(w a / 2) axis): keep a / 2 and the axis
+        # (zero where the offset is), so a frame's fade costs two elementwise calls, no norm.
+        offset = np.asarray(self.offset, dtype=np.float64)
+        angle = np.sqrt(np.einsum("ij,ij->i", offset, offset))
+        object.__setattr__(self, "_half", 0.5 * angle)
+        object.__setattr__(self, "_axis", offset * (1.0 / np.maximum(angle, 1e-300))[:, None])
 
     @classmethod
     def between(cls, t0: float, duration: float, shown: np.ndarray, shown_root: np.ndarray,
@@ -98,7 +115,11 @@ class Blend:
         w = self.weight(t)
         if w <= 0.0:
             return rotations, root
-        return _quat.qmul(_quat.qexp(w * self.offset), rotations), root + w * self.root_offset
+        half = w * self._half
+        fade = np.empty((len(half), 4))
+        fade[:, 0] = np.cos(half)
+        fade[:, 1:] = np.sin(half)[:, None] * self._axis
+        return _quat.qmul(fade, rotations), root + w * self.root_offset
 
 
 def _yaw(q: np.ndarray) -> float:

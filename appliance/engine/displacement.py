@@ -40,21 +40,26 @@ class SegmentLine:
     root_end: np.ndarray
 
     def __post_init__(self) -> None:
-        # Per frame the line is start * (cos(u h), sin(u h) axis): keep h, the axis and start's
-        # product matrix, so a frame spends three numpy calls on it, not a dozen.
+        # Per frame the line is start * (cos(u h), sin(u h) axis) = cos(u h) start + sin(u h) side
+        # with side = start * (0, axis): keep h, start and side, so a frame spends a few
+        # elementwise numpy calls on it and no quaternion product.
         step = np.asarray(self.step, dtype=np.float64)
         half = 0.5 * np.sqrt(np.einsum("ij,ij->i", step, step))
+        axis = np.zeros((len(half), 4))
+        axis[:, 1:] = step * (0.5 / np.maximum(half, 1e-300))[:, None]
+        start = np.asarray(self.start, dtype=np.float64)
         object.__setattr__(self, "_half", half)
-        object.__setattr__(self, "_axis", step * (0.5 / np.maximum(half, 1e-300))[:, None])
-        object.__setattr__(self, "_left", (np.asarray(self.start, dtype=np.float64) @ _quat._PRODUCT).reshape(-1, 4, 4))
+        object.__setattr__(self, "_start", start)
+        object.__setattr__(self, "_side", _quat.qmul(start, axis))
+        object.__setattr__(self, "_norm2", np.einsum("ij,ij->i", start, start))   # |line(u)|^2, any u
+        root_start = np.asarray(self.root_start, dtype=np.float64)
+        object.__setattr__(self, "_root_start", root_start.tolist())
+        object.__setattr__(self, "_root_step", (np.asarray(self.root_end, dtype=np.float64) - root_start).tolist())
 
     def along(self, u: float) -> np.ndarray:
         """Rotations ``(J, 4)`` of the line at fraction ``u`` (one pose; see :meth:`at`)."""
         h = u * self._half
-        e = np.empty((len(h), 4))
-        e[:, 0] = np.cos(h)
-        e[:, 1:] = self._axis * np.sin(h)[:, None]
-        return (self._left @ e[:, :, None])[:, :, 0]
+        return np.cos(h)[:, None] * self._start + np.sin(h)[:, None] * self._side
 
     @classmethod
     def between(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
@@ -152,20 +157,27 @@ def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: Segme
     keeps factor 1: scaling it would scale spins and whirl every limb through space.
     """
     along = line.along(u)
-    q = _quat.qmul(along * _quat._CONJ, rotations)
-    v = q[:, 1:] * np.copysign(1.0, q[:, 0])[:, None]
-    vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
-    half = np.arctan2(vnorm, np.abs(q[:, 0]))          # half the deviation's angle
-    x = np.minimum(np.maximum((np.pi - 2.0 * half) * (1.0 / (np.pi - _TAPER_FROM)), 0.0), 1.0)
-    factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
-    factor[0] = 1.0
-    # exp(factor * log q) written out: the scaled half angle's cosine and sine along q's axis.
-    half *= factor
-    scaled = np.empty_like(q)
-    scaled[:, 0] = np.cos(half)
-    scaled[:, 1:] = v * (np.sin(half) / np.maximum(vnorm, 1e-300))[:, None]
-    root_along = line.root_start + u * (line.root_end - line.root_start)
-    return _quat.qmul(along, scaled), root_along + d * (root - root_along)
+    q = _quat.qmul_conj(along, rotations)              # the deviation line(u)^-1 m
+    q0 = q[:, 0]
+    vnorm = np.sqrt(np.einsum("ij,ij->i", q[:, 1:], q[:, 1:]))
+    half = np.arctan2(vnorm, np.abs(q0))               # half the deviation's angle
+    x_least = (np.pi - 2.0 * float(half[1:].max(initial=0.0))) * (1.0 / (np.pi - _TAPER_FROM))
+    if x_least >= 1.0:   # no joint near pi from its line: the taper's factor is d (at x = 1) for all
+        half[1:] *= 1.0 + (d - 1.0)
+    else:
+        x = np.minimum(np.maximum((np.pi - 2.0 * half) * (1.0 / (np.pi - _TAPER_FROM)), 0.0), 1.0)
+        factor = 1.0 + (d - 1.0) * x * x * (3.0 - 2.0 * x)
+        factor[0] = 1.0
+        half *= factor
+    # exp(factor * log q) is (cos h, sigma q_vec) with sigma = sign(q0) sin h / |q_vec| (h the
+    # scaled half angle, on the shorter arc), and since line * q = |line|^2 m, the displaced pose
+    # line * (cos h, sigma q_vec) = (cos h - sigma q0) line + sigma |line|^2 m: no second product.
+    sigma = np.copysign(np.sin(half) / np.maximum(vnorm, 1e-300), q0)
+    out = (np.cos(half) - sigma * q0)[:, None] * along + (sigma * line._norm2)[:, None] * rotations
+    rx, ry, rz = root.tolist()
+    (sx, sy, sz), (ex, ey, ez) = line._root_start, line._root_step
+    ax, ay, az = sx + u * ex, sy + u * ey, sz + u * ez    # the root's line at u
+    return out, np.array([ax + d * (rx - ax), ay + d * (ry - ay), az + d * (rz - az)])
 
 
 def target_d(change: float, settings: EngineSettings) -> float:

@@ -146,6 +146,7 @@ class DanceEngine:
         self.on_decision: Callable[[dict[str, Any]], None] | None = None
         self.last_decision_seconds = 0.0
         self._rotations = db.pool_rotations
+        self._fps = float(db.fps)
         self._roots = db.pool_root
         self._segments = np.asarray(db.segments, dtype=np.float64)
         self._period = float(self._segments[-1, 1])
@@ -170,6 +171,8 @@ class DanceEngine:
         self._effort_sum = self.selector.effort_sum
         self._fixed_sum = self.selector.fixed_sum
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
+        self._clip_memo: dict[int, str] = {}
+        self._record_memo: dict[int, dict[str, Any]] = {}
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
         self._pending: tuple[float, _Playing] | None = None
@@ -264,7 +267,7 @@ class DanceEngine:
             t=t, rotations=rotations, root=root, positions=positions,
             user_intensity=self.user.meter(t), motion_intensity=min(max(playing.intensity, 0.0), 1.0),
             segment=playing.segment, candidate=playing.candidate,
-            clip=self._clip_name(playing.candidate), d=self._d)
+            clip=self._clip_of(playing.candidate), d=self._d)
 
     def _govern(self, t: float, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The displayed pose, held back so that no joint outruns the library's own p99.9 joint step.
@@ -282,8 +285,9 @@ class DanceEngine:
         self._displayed = None
         if last is not None and 0.0 < t - last[0] <= _GOVERN_GAP_S and math.isfinite(self._limit):
             _, last_rot, last_root, last_pos = last
-            cap = _GOVERNOR_SHARE * self._limit * self.db.fps * (t - last[0])
-            far = float(np.max(np.einsum("jk,jk->j", positions - last_pos, positions - last_pos)))
+            cap = _GOVERNOR_SHARE * self._limit * self._fps * (t - last[0])
+            step = positions - last_pos
+            far = float(np.einsum("jk,jk->j", step, step).max())
             if far > cap * cap:
                 self.governed_frames += 1
                 rotations, root, positions = self._held_back(last_rot, last_root, last_pos, rotations, root, cap,
@@ -310,7 +314,8 @@ class DanceEngine:
             rot = _quat.nlerp(last_rot, rotations, w)
             at = last_root + w * (root - last_root)
             pos = self.kinematics.positions(rot, at)
-            step = math.sqrt(float(np.max(np.einsum("jk,jk->j", pos - last_pos, pos - last_pos))))
+            moved_now = pos - last_pos
+            step = math.sqrt(float(np.einsum("jk,jk->j", moved_now, moved_now).max()))
             if step <= cap:
                 low, best, moved_w, moved = w, (rot, at, pos), w, step
                 if step >= _GOVERN_CLOSE * cap:
@@ -492,9 +497,7 @@ class DanceEngine:
         record = {
             "t": round(t, 6), "kind": label,
             "how": choice.how, "music_segment": int(self._segment_of(c, kind)), "candidate": c,
-            "clip": self._clip_name(c), "clip_index": int(self.db.cand_clip[c]),
-            "start_frame": int(self.db.cand_start[c]), "frames": int(self.db.cand_frames[c]),
-            "scale": round(float(self.db.cand_scale[c]), 6),
+            **self._candidate_record(c),
             "I_usr": round(level, 6), "dI_usr": round(change, 6),
             "I_motion": round(float(self.selector.intensity[c] if choice.intensity is None else choice.intensity), 6),
             "target": round(target, 6),
@@ -503,6 +506,18 @@ class DanceEngine:
         self.decisions.append(record)
         if self.on_decision is not None:
             self.on_decision(record)
+
+    def _candidate_record(self, c: int) -> dict[str, Any]:
+        """The decision record's fields that depend on the candidate alone (read once per candidate)."""
+        fields = self._record_memo.get(c)
+        if fields is None:
+            if len(self._record_memo) > 4096:
+                self._record_memo.clear()
+            fields = self._record_memo[c] = {
+                "clip": self._clip_name(c), "clip_index": int(self.db.cand_clip[c]),
+                "start_frame": int(self.db.cand_start[c]), "frames": int(self.db.cand_frames[c]),
+                "scale": round(float(self.db.cand_scale[c]), 6)}
+        return fields
 
     def _segment_of(self, candidate: int, kind: int) -> int:
         if kind == _END and self._pending is not None:
@@ -535,18 +550,20 @@ class DanceEngine:
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
-        line = SegmentLine.of_candidate(self._rotations, self._roots, start, frames, self._line_step(start, frames))
+        line = self._line(start, frames)
         return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f, self._clock), line,
                         float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
 
-    def _line_step(self, start: int, frames: int) -> np.ndarray:
-        """``log(q_s^-1 q_e)`` ``(J, 3)`` of the candidate at pool frames ``start .. start + frames - 1``.
+    def _line(self, start: int, frames: int) -> SegmentLine:
+        """The segment line of the candidate at pool frames ``start .. start + frames - 1``.
 
-        One pose's logarithm (tens of microseconds) when a segment is prepared, rather than every
-        candidate's at start (a (C, J, 3) table: 0.2 s and 17 MB for a 90 s song)."""
-        first = np.asarray(self._rotations[start], dtype=np.float64)
-        last = np.asarray(self._rotations[start + max(frames, 1) - 1], dtype=np.float64)
-        return _quat.qlog(_quat.qmul(_quat.qconj(first), last))
+        One pose's logarithm ``log(q_s^-1 q_e)`` (tens of microseconds) when a segment is prepared,
+        rather than every candidate's at start (a (C, J, 3) table: 0.2 s and 17 MB for a 90 s
+        song); each end pose read from the pool once."""
+        ends = [start, start + max(frames, 1) - 1]
+        first, last = self._rotations[ends].astype(np.float64)
+        root_first, root_last = self._roots[ends].astype(np.float64)
+        return SegmentLine(first, _quat.qlog(_quat.qmul_conj(first, last)), root_first, root_last)
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Make ``incoming`` the playing segment at ``t``, to be joined on the pose now shown.
@@ -590,7 +607,7 @@ class DanceEngine:
             rotations = np.asarray(self._rotations[base], dtype=np.float64)
             root = np.asarray(self._roots[base], dtype=np.float64)
         else:
-            rotations = _quat.nlerp(self._rotations[base], self._rotations[base + 1], a)
+            rotations = _quat.nlerp_pair(self._rotations[base:base + 2], a)
             root = (1.0 - a) * self._roots[base].astype(np.float64) + a * self._roots[base + 1]
         if self._d == 1.0:
             return rotations, root
@@ -612,6 +629,15 @@ class DanceEngine:
             self._d += (self._d_target - self._d) * (1.0 - math.exp(-dt / self.settings.d_ramp_s))
             if abs(self._d - self._d_target) < 1e-3:
                 self._d = self._d_target  # arrived: d = 1 then skips the mapping altogether
+
+    def _clip_of(self, candidate: int) -> str:
+        """:meth:`_clip_name`, remembered per candidate (every frame names its clip)."""
+        name = self._clip_memo.get(candidate)
+        if name is None:
+            if len(self._clip_memo) > 4096:
+                self._clip_memo.clear()
+            name = self._clip_memo[candidate] = self._clip_name(candidate)
+        return name
 
     def _clip_name(self, candidate: int) -> str:
         index = int(self.db.cand_clip[candidate])
@@ -650,6 +676,40 @@ class ForwardKinematics:
         self._local = np.zeros((len(parents), 4, 4))
         self._local[:, 3, 3] = 1.0
         self._local[:, :3, 3] = np.asarray(offsets, dtype=np.float64)[self.order]
+        self._single_pose_plan(parents, depth, np.asarray(offsets, dtype=np.float64))
+
+    def _single_pose_plan(self, parents: np.ndarray, depth: np.ndarray, offsets: np.ndarray) -> None:
+        """What :meth:`positions` walks: the joints with children by depth, the leaves apart.
+
+        A leaf needs no world transform, only its position, so the leaves are placed after the
+        walk in one product; a level whose parents are consecutive reads them as a slice.
+        """
+        has_children = np.zeros(len(parents), dtype=bool)
+        has_children[parents[parents >= 0]] = True
+        inner = [int(j) for j in np.argsort(depth, kind="stable") if has_children[j] or parents[j] < 0]
+        slot = {j: k for k, j in enumerate(inner)}
+        self._inner = np.array(inner, dtype=np.int64)
+        self._leaves = np.array([j for j in range(len(parents)) if not has_children[j] and parents[j] >= 0],
+                                dtype=np.int64)
+        inner_depth = depth[self._inner]
+        self._inner_roots = int(np.sum(inner_depth == 0))
+        self._levels = []
+        for k in range(1, int(inner_depth.max()) + 1 if len(inner_depth) else 1):
+            lo, hi = (int(v) for v in np.searchsorted(inner_depth, [k, k + 1]))
+            if hi <= lo:
+                continue
+            above = np.array([slot[int(parents[j])] for j in inner[lo:hi]], dtype=np.int64)
+            if np.all(above == above[0]) or np.all(np.diff(above) == 1):
+                self._levels.append((lo, hi, slice(int(above[0]), int(above[-1]) + 1)))
+            else:
+                self._levels.append((lo, hi, above))
+        self._inner_local = np.zeros((len(inner), 4, 4))
+        self._inner_local[:, 3, 3] = 1.0
+        self._inner_local[:, :3, 3] = offsets[self._inner]
+        self._inner_world = np.empty((len(inner), 4, 4))
+        self._leaf_parent = np.array([slot[int(parents[j])] for j in self._leaves], dtype=np.int64)
+        self._leaf_offset = np.ones((len(self._leaves), 4, 1))
+        self._leaf_offset[:, :3, 0] = offsets[self._leaves]
 
     def positions_batch(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
         """World positions ``(F, J, 3)`` of many frames ``(F, J, 4)``, roots ``(F, 3)``.
@@ -678,14 +738,23 @@ class ForwardKinematics:
         return out
 
     def positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
-        """World positions ``(J, 3)`` of local rotations ``(J, 4)`` with the root at ``root (3,)``."""
-        world = self._local.copy()
-        _quat.to_matrix_into(rotations[self.order], world)
-        world[: self.roots, :3, 3] = root
-        for lo, hi, parent in self.blocks:
-            world[lo:hi] = world[parent] @ world[lo:hi]
+        """World positions ``(J, 3)`` of local rotations ``(J, 4)`` with the root at ``root (3,)``.
+
+        Per displayed frame (and again for a frame the governor holds back): two numpy calls per
+        level of the joints that have children, and one product for all the leaves (41 of the
+        100-joint skeleton's joints), into buffers kept from frame to frame.
+        """
+        local, world = self._inner_local, self._inner_world
+        _quat.to_matrix_into(rotations.take(self._inner, axis=0), local)
+        roots = self._inner_roots
+        world[:roots] = local[:roots]
+        world[:roots, :3, 3] = root
+        for lo, hi, above in self._levels:
+            np.matmul(world[above] if type(above) is slice else world.take(above, axis=0), local[lo:hi],
+                      out=world[lo:hi])
         out = np.empty((len(rotations), 3))
-        out[self.order] = world[:, :3, 3]
+        out[self._inner] = world[:, :3, 3]
+        out[self._leaves] = (world.take(self._leaf_parent, axis=0) @ self._leaf_offset)[:, :3, 0]
         return out
 
 

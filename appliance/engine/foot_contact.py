@@ -80,6 +80,11 @@ class Leg:
     contact: int                 # the joint that touches the floor: toe if any, else the foot
     toe_offset: tuple            # (3,) a point ahead of the ankle in the foot's frame, or zeros
 
+    @property
+    def joints(self) -> list[int]:
+        """Thigh, shin and foot: the joints the IK writes."""
+        return [self.thigh, self.shin, self.foot]
+
 
 @dataclass
 class _Contact:
@@ -160,6 +165,7 @@ class JointChain:
         self.slot = {j: k for k, j in enumerate(needed)}
         self.parent_slot = [self.slot.get(int(parents[j]), -1) for j in needed]
         self.offsets = np.asarray(offsets, dtype=np.float64)[self.joints].reshape(len(needed), 3)
+        self._offset_list: list | None = None
 
     def positions(self, rotations: np.ndarray, roots: np.ndarray) -> np.ndarray:
         """World positions ``(F, K, 3)`` of the chain for frames ``(F, J, 4)``, roots ``(F, 3)``."""
@@ -173,6 +179,26 @@ class JointChain:
                 world_q[:, k] = quat.qmul(world_q[:, p], sub[:, k])
                 world_p[:, k] = world_p[:, p] + quat.qrot(world_q[:, p], self.offsets[k])
         return world_p
+
+    def pose_positions(self, rotations: np.ndarray, root: np.ndarray) -> np.ndarray:
+        """World positions ``(K, 3)`` of the chain for one pose ``(J, 4)``, root ``(3,)``.
+
+        The products of :meth:`positions` in the same order, on Python floats: for one pose the
+        per-joint numpy calls of the batch form cost milliseconds (a facing turn at every join).
+        """
+        local = np.asarray(rotations, dtype=np.float64)[self.joints].tolist()
+        if self._offset_list is None:
+            self._offset_list = self.offsets.tolist()
+        root = [float(v) for v in root]
+        world_q, world_p = [], []
+        for q, p, offset in zip(local, self.parent_slot, self._offset_list):
+            if p < 0:
+                world_q.append(q)
+                world_p.append(root)
+            else:
+                world_q.append(_qmul(world_q[p], q))
+                world_p.append(_add(world_p[p], _qrot_as_numpy(world_q[p], offset)))
+        return np.array(world_p)
 
 
 def _toe_offset(skeleton: Motion, foot: int) -> tuple:
@@ -210,6 +236,11 @@ class FootLock:
         self._joints, self._slot, self._parent_slot = self._chain.joints, self._chain.slot, self._chain.parent_slot
         # Plain tuples for the per-frame solve, which runs on Python floats (no array overhead).
         self._offsets = [tuple(float(v) for v in o) for o in self._chain.offsets]
+        # Per leg: the chain slots of thigh, shin and foot, then of their parents.
+        self._leg_slots = {}
+        for leg in self.legs:
+            slots = [self._slot[j] for j in (leg.thigh, leg.shin, leg.foot)]
+            self._leg_slots[leg.side] = tuple(slots + [self._parent_slot[k] for k in slots])
         self._state = [_Contact() for _ in self.legs]
         self._last_t: float | None = None
         self._root_shift = (0.0, 0.0)   # x, z added to the root: the body follows its planted feet
@@ -294,9 +325,11 @@ class FootLock:
             self.reset()
             dt = None
         self._last_t = t
-        local = rotations[self._joints].tolist()
+        local = rotations.take(self._joints, axis=0).tolist()
+        # Python floats from here on: numpy scalars would make every step of the solve slower.
+        rx, ry, rz = (float(v) for v in root)
         before = self._root_shift
-        world_q, world_p = self._forward(local, [root[0] + before[0], root[1], root[2] + before[1]])
+        world_q, world_p = self._forward(local, [rx + before[0], ry, rz + before[1]])
         contacts = [world_p[self._slot[leg.contact]] for leg in self.legs]
         self._gate = self._stillness_gate(world_p, before, dt)
         wanted = [self._update(state, t, dt, p) for state, p in zip(self._state, contacts)]
@@ -316,7 +349,7 @@ class FootLock:
             if out is None:
                 out = np.array(rotations, dtype=np.float64)
             self._reach(leg, world_q, world_p, w, out)
-        shifted = np.array([root[0] + self._root_shift[0], root[1], root[2] + self._root_shift[1]])
+        shifted = np.array([rx + self._root_shift[0], ry, rz + self._root_shift[1]])
         return (rotations if out is None else out), shifted
 
     def _stillness_gate(self, world_p: list, shift: tuple, dt: float | None) -> float:
@@ -329,11 +362,12 @@ class FootLock:
         with the motion: fully while the legs move, hardly at all while they stand. The legs' own
         correction is not gated (it moves one leg, and a slow slide must still be caught).
         """
-        raw = [(p[0] - shift[0], p[1], p[2] - shift[1]) for p in world_p]
+        sx, sz = shift
+        raw = [(x - sx, y, z - sz) for x, y, z in world_p]
         last, self._last_chain = self._last_chain, raw
         if dt is None or dt <= 0.0 or last is None:
             return 1.0
-        moved = sum(math.dist(a, b) for a, b in zip(raw, last)) / max(len(raw), 1)
+        moved = sum(map(math.dist, raw, last)) / max(len(raw), 1)
         return min(max(moved / (GATE_SHARE * self.step_speed * dt), GATE_FLOOR), 1.0)
 
     def _shift_root(self, dt: float | None) -> None:
@@ -427,45 +461,66 @@ class FootLock:
     def _forward(self, local: list, root: list) -> tuple[list, list]:
         """World rotations and positions of the leg chains' joints (in slot order), plain floats."""
         world_q, world_p = [], []
-        for q, p, offset in zip(local, self._parent_slot, self._offsets):
+        # _qmul, _qrot and _add written out (the same sums in the same order): this runs every
+        # frame, and the calls cost more than the arithmetic.
+        for q, p, (ox, oy, oz) in zip(local, self._parent_slot, self._offsets):
             if p < 0:
                 world_q.append(q)
                 world_p.append(root)
-            else:
-                world_q.append(_qmul(world_q[p], q))
-                world_p.append(_add(world_p[p], _qrot(world_q[p], offset)))
+                continue
+            aw, ax, ay, az = world_q[p]
+            bw, bx, by, bz = q
+            world_q.append((aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw))
+            tx, ty, tz = 2.0 * (ay * oz - az * oy), 2.0 * (az * ox - ax * oz), 2.0 * (ax * oy - ay * ox)
+            px, py, pz = world_p[p]
+            world_p.append((px + (ox + aw * tx + ay * tz - az * ty), py + (oy + aw * ty + az * tx - ax * tz),
+                            pz + (oz + aw * tz + ax * ty - ay * tx)))
         return world_q, world_p
 
     def _reach(self, leg: Leg, world_q: list, world_p: list, shift: tuple, out: np.ndarray) -> None:
-        """Two-joint IK: move the ankle by ``shift`` (x, z), the foot's world rotation kept."""
-        s = self._slot
-        a, b, c = world_p[s[leg.thigh]], world_p[s[leg.shin]], world_p[s[leg.foot]]
-        target = (c[0] + shift[0], c[1], c[2] + shift[1])
-        ab, cb, ta = _sub(a, b), _sub(c, b), _sub(target, a)
-        lab, lcb, lat = _norm(ab), _norm(cb), _norm(ta)
+        """Two-joint IK: move the ankle by ``shift`` (x, z), the foot's world rotation kept.
+
+        The vector helpers below are written out (the same sums in the same order): a planted
+        foot is solved every frame, and the calls cost more than the arithmetic."""
+        thigh, shin, foot, thigh_up, shin_up, foot_up = self._leg_slots[leg.side]
+        ax, ay, az = world_p[thigh]
+        bx, by, bz = world_p[shin]
+        cx, cy, cz = world_p[foot]
+        tx, ty, tz = cx + shift[0], cy, cz + shift[1]
+        abx, aby, abz = ax - bx, ay - by, az - bz
+        cbx, cby, cbz = cx - bx, cy - by, cz - bz
+        tax, tay, taz = tx - ax, ty - ay, tz - az
+        lab = math.sqrt(abx * abx + aby * aby + abz * abz)
+        lcb = math.sqrt(cbx * cbx + cby * cby + cbz * cbz)
+        lat = math.sqrt(tax * tax + tay * tay + taz * taz)
         if lab < 1e-9 or lcb < 1e-9 or lat < 1e-9:
             return
         lat = min(max(lat, abs(lab - lcb) * 1.0005), (lab + lcb) * _REACH)
         # The knee bends in the plane of thigh and shin; a straight leg has no such plane, so the
         # knee is taken a little forward, where the foot points.
-        ahead = _qrot(world_q[s[leg.foot]], leg.toe_offset)
+        ahead = _qrot(world_q[foot], leg.toe_offset)
         flat = math.hypot(ahead[0], ahead[2])
-        bias = (ahead[0] / flat * _KNEE_BIAS * lab, 0.0, ahead[2] / flat * _KNEE_BIAS * lab) if flat > 1e-9 else (0.0, 0.0, 0.0)
-        knee = _add(b, bias)
-        normal = _cross(_sub(a, knee), _sub(c, knee))
+        if flat > 1e-9:
+            kx, ky, kz = bx + ahead[0] / flat * _KNEE_BIAS * lab, by + 0.0, bz + ahead[2] / flat * _KNEE_BIAS * lab
+        else:
+            kx, ky, kz = bx + 0.0, by + 0.0, bz + 0.0
+        ux, uy, uz = ax - kx, ay - ky, az - kz
+        vx, vy, vz = cx - kx, cy - ky, cz - kz
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        normal = math.sqrt(nx * nx + ny * ny + nz * nz)
         bend = (1.0, 0.0, 0.0, 0.0)  # no plane to bend in: the hip alone aims the leg
-        if _norm(normal) > 1e-12 * lab * lcb:
-            now = math.acos(_clamp(_dot(ab, cb) / (lab * lcb)))
+        if normal > 1e-12 * lab * lcb:
+            now = math.acos(_clamp((abx * cbx + aby * cby + abz * cbz) / (lab * lcb)))
             wanted = math.acos(_clamp((lab * lab + lcb * lcb - lat * lat) / (2.0 * lab * lcb)))
-            bend = _axis_angle(normal, wanted - now)
-        c1 = _add(b, _qrot(bend, cb))
-        aim = _between(_sub(c1, a), ta)
-        parents = self._parent_slot
-        thigh_w, shin_w, foot_w = world_q[s[leg.thigh]], world_q[s[leg.shin]], world_q[s[leg.foot]]
-        thigh_p, shin_p, foot_p = (world_q[parents[s[j]]] for j in (leg.thigh, leg.shin, leg.foot))
-        out[leg.thigh] = _qmul(_qconj(thigh_p), _qmul(aim, thigh_w))
-        out[leg.shin] = _qmul(_qconj(shin_p), _qmul(bend, shin_w))
-        out[leg.foot] = _qmul(_qconj(foot_p), _qmul(_qconj(_qmul(aim, bend)), foot_w))
+            half = 0.5 * (wanted - now)
+            sn = math.sin(half) / normal
+            bend = (math.cos(half), nx * sn, ny * sn, nz * sn)
+        rx, ry, rz = _qrot(bend, (cbx, cby, cbz))
+        aim = _between((bx + rx - ax, by + ry - ay, bz + rz - az), (tax, tay, taz))
+        out[leg.joints] = (_qmul(_qconj(world_q[thigh_up]), _qmul(aim, world_q[thigh])),
+                           _qmul(_qconj(world_q[shin_up]), _qmul(bend, world_q[shin])),
+                           _qmul(_qconj(world_q[foot_up]), _qmul(_qconj(_qmul(aim, bend)), world_q[foot])))
 
 
 # ---------------------------------------------------------------------- float maths (w, x, y, z)
@@ -485,6 +540,15 @@ def _qrot(q, v):
     vx, vy, vz = v
     tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
     return (vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx)
+
+
+def _qrot_as_numpy(q, v):
+    """:func:`_qrot` summed in the order of ``quaternions.qrot`` (``v + w t + u x t``), so that
+    :meth:`JointChain.pose_positions` gives the batch form's very numbers."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
 
 
 def _axis_angle(axis, angle):
