@@ -58,3 +58,51 @@ def egl():
             f"cannot load EGL through PyOpenGL ({exc}); install Debian's libegl1 and libegl-mesa0"
         ) from exc
     return EGL
+
+
+# The calls a frame makes, with plain C argument types: PyOpenGL's wrappers convert and check
+# every argument in Python (~10 us a call, ~90 calls a frame); these cost ~1 us. Pointers are
+# passed as integers (``array.ctypes.data``). Setup calls keep PyOpenGL's checked wrappers.
+_FRAME_CALLS = {
+    "glActiveTexture": (None, "I"), "glBindBuffer": (None, "II"), "glBindFramebuffer": (None, "II"),
+    "glBindTexture": (None, "II"), "glBlendFunc": (None, "II"), "glBufferData": (None, "IpPI"),
+    "glBufferSubData": (None, "IppP"),
+    "glClear": (None, "I"), "glClearColor": (None, "ffff"), "glDisable": (None, "I"),
+    "glDisableVertexAttribArray": (None, "I"), "glDrawArrays": (None, "Iii"), "glDrawElements": (None, "IiIP"),
+    "glEnable": (None, "I"), "glEnableVertexAttribArray": (None, "I"), "glFlush": (None, ""),
+    "glGetError": ("I", ""), "glGetIntegerv": (None, "IP"), "glPixelStorei": (None, "Ii"),
+    "glReadPixels": (None, "iiiiIIP"), "glUniform1f": (None, "if"), "glUniform1i": (None, "ii"),
+    "glUniform2f": (None, "iff"), "glUniform3f": (None, "ifff"), "glUniform4f": (None, "iffff"),
+    "glUniform4fv": (None, "iiP"), "glUniformMatrix4fv": (None, "iiBP"), "glUseProgram": (None, "I"),
+    "glVertexAttrib3f": (None, "Ifff"), "glVertexAttribPointer": (None, "IiIBiP"), "glViewport": (None, "iiii"),
+}
+_C_TYPES = {"I": "c_uint", "i": "c_int", "f": "c_float", "B": "c_ubyte", "p": "c_ssize_t", "P": "c_void_p"}
+_frame_gl = None
+
+
+def frame_gles2():
+    """The per-frame GLES2 calls as bare ctypes functions from PyOpenGL's own GLES2 library.
+
+    Returns
+    -------
+    types.SimpleNamespace
+        ``glUniform3f`` etc. with C argument types (pointers as ``int``); no error checks, so the
+        caller checks ``glGetError`` once per frame.
+    """
+    global _frame_gl
+    if _frame_gl is None:
+        import ctypes
+        import types
+
+        gles2()
+        from OpenGL import platform
+
+        library = ctypes.CDLL(platform.PLATFORM.GLES2._name)  # own function objects: PyOpenGL's stay as they are
+        calls = {}
+        for name, (result, arguments) in _FRAME_CALLS.items():
+            function = getattr(library, name)
+            function.restype = getattr(ctypes, _C_TYPES[result]) if result else None
+            function.argtypes = [getattr(ctypes, _C_TYPES[code]) for code in arguments]
+            calls[name] = function
+        _frame_gl = types.SimpleNamespace(**calls)
+    return _frame_gl

@@ -14,7 +14,7 @@ import os
 import numpy as np
 
 from ..errors import DisplayError
-from ._gl import egl, gles2
+from ._gl import egl, frame_gles2, gles2
 from .base import Display
 from .scene import Scene
 
@@ -40,6 +40,7 @@ class OffscreenDisplay(Display):
         try:
             self._context.make_current()
             self._gl = gles2()
+            self._frame_gl = frame_gles2()
             self._framebuffer = _Framebuffer(self._gl, self.width, self.height)
             from .renderer import Renderer
 
@@ -54,11 +55,11 @@ class OffscreenDisplay(Display):
         self._framebuffer.bind()
         self._renderer.draw(scene)
         # One check per frame (PyOpenGL's per-call checks may be off, see _gl.batch_rendering).
-        error = int(self._gl.glGetError())
+        error = int(self._frame_gl.glGetError())
         if error != self._gl.GL_NO_ERROR:
             raise DisplayError(f"GL error 0x{error:04x} while drawing a frame offscreen")
         # Start rasterizing now (llvmpipe works in other threads) while Python builds the next frame.
-        self._gl.glFlush()
+        self._frame_gl.glFlush()
 
     def _snapshot(self) -> np.ndarray:
         self._context.make_current()
@@ -134,6 +135,7 @@ class _Framebuffer:
 
     def __init__(self, gl, width: int, height: int):
         self.gl = gl
+        self._bind = frame_gles2().glBindFramebuffer
         self.fbo = int(gl.glGenFramebuffers(1))
         self.color, self.depth = (int(b) for b in gl.glGenRenderbuffers(2))
         gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self.fbo)
@@ -152,7 +154,7 @@ class _Framebuffer:
             )
 
     def bind(self) -> None:
-        self.gl.glBindFramebuffer(self.gl.GL_FRAMEBUFFER, self.fbo)
+        self._bind(self.gl.GL_FRAMEBUFFER, self.fbo)
 
     def delete(self) -> None:
         gl = self.gl

@@ -31,12 +31,15 @@ class OverlayBuilder:
         top, left = font.cell_origin(font.SOLID_CODE)
         # The centre of the solid cell: nearest filtering anywhere near it gives full ink.
         self._solid_uv = ((left + 4) / self._atlas_w, (top + 5) / self._atlas_h)
-        self._parts: list[np.ndarray] = []
+        # Boxes and their colours are collected and turned into triangles in one pass at the end:
+        # the status line changes every frame, and a numpy pass per piece cost more than drawing it.
+        self._boxes: list[np.ndarray] = []
+        self._colors: list[np.ndarray] = []
 
     def rect(self, x: float, y: float, w: float, h: float, color) -> None:
         """A filled rectangle, top-left at (x, y) pixels."""
         u, v = self._solid_uv
-        self._parts.append(_quads(np.array([[x, y, x + w, y + h, u, v, u, v]]), color))
+        self._add(np.array([[x, y, x + w, y + h, u, v, u, v]]), color)
 
     def text(self, text: str, x: float, y: float, scale: int, color) -> float:
         """Draw one line of text with its top-left at (x, y); return its width in pixels."""
@@ -56,13 +59,17 @@ class OverlayBuilder:
             ],
             axis=1,
         )
-        self._parts.append(_quads(boxes, color))
+        self._add(boxes, color)
         return codes.size * font.ADVANCE * scale
 
     def vertices(self) -> np.ndarray:
-        if not self._parts:
+        if not self._boxes:
             return np.zeros((0, FLOATS_PER_VERTEX), dtype=np.float32)
-        return np.concatenate(self._parts).astype(np.float32)
+        return _quads(np.concatenate(self._boxes), np.concatenate(self._colors))
+
+    def _add(self, boxes: np.ndarray, color) -> None:
+        self._boxes.append(boxes)
+        self._colors.append(np.broadcast_to(np.asarray(color, dtype=np.float32), (boxes.shape[0], 4)))
 
 
 def build_overlay(
@@ -138,13 +145,13 @@ def _fit(text: str, width: float, scale: int) -> str:
     return text if len(text) <= columns else text[: columns - 3] + "..."
 
 
-def _quads(boxes: np.ndarray, color) -> np.ndarray:
-    """(N, 8) boxes (x0, y0, x1, y1, u0, v0, u1, v1) -> (6N, 8) triangle vertices."""
-    x0, y0, x1, y1, u0, v0, u1, v1 = boxes.T
-    corners = [(x0, y0, u0, v0), (x1, y0, u1, v0), (x1, y1, u1, v1),
-               (x0, y0, u0, v0), (x1, y1, u1, v1), (x0, y1, u0, v1)]
+# Which box column gives x, y, u, v at each of a quad's six triangle corners.
+_CORNERS = np.array([[0, 1, 4, 5], [2, 1, 6, 5], [2, 3, 6, 7], [0, 1, 4, 5], [2, 3, 6, 7], [0, 3, 4, 7]])
+
+
+def _quads(boxes: np.ndarray, colors) -> np.ndarray:
+    """(N, 8) boxes (x0, y0, x1, y1, u0, v0, u1, v1) and RGBA colours ((N, 4) or one) -> (6N, 8) triangle vertices."""
     verts = np.empty((boxes.shape[0], 6, FLOATS_PER_VERTEX), dtype=np.float32)
-    for k, (x, y, u, v) in enumerate(corners):
-        verts[:, k, 0], verts[:, k, 1], verts[:, k, 2], verts[:, k, 3] = x, y, u, v
-    verts[:, :, 4:] = color
+    verts[:, :, :4] = boxes[:, _CORNERS]
+    verts[:, :, 4:] = np.asarray(colors, dtype=np.float32).reshape(-1, 1, 4)
     return verts.reshape(-1, FLOATS_PER_VERTEX)

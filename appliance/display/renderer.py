@@ -10,7 +10,6 @@ GLES2 has no instancing, and per-bone draw calls would cost more Python than the
 
 from __future__ import annotations
 
-import ctypes
 import math
 
 import numpy as np
@@ -18,12 +17,13 @@ import numpy as np
 from ..errors import DisplayError
 from . import figure, font
 from .camera import CameraFollow
-from ._gl import gles2
+from ._gl import frame_gles2, gles2
 from .floor import GRID_LINE_WIDTH, FloorMesh
 from .overlay import FLOATS_PER_VERTEX, build_overlay
 from .scene import Scene
 
 gl = gles2()
+fgl = frame_gles2()  # the calls made every frame, without PyOpenGL's per-argument work
 
 BACKGROUND = (0.085, 0.09, 0.115)
 FIELD_OF_VIEW = 40.0  # degrees, vertical
@@ -199,6 +199,9 @@ class Renderer:
             gl.glBufferData(gl.GL_ELEMENT_ARRAY_BUFFER, indices.nbytes, indices, gl.GL_STATIC_DRAW)
         self._font_texture, self._atlas_shape = _font_texture()
         self._shadow_target = _TextureTarget(SHADOW_TEXELS, SHADOW_TEXELS)
+        self._set_constant_uniforms()
+        self._blobs = np.zeros((16, 4), dtype=np.float32)
+        self._bound = np.zeros(1, dtype=np.int32)
         self._layout_key = None
         self._layout: figure.FigureLayout | None = None
         self._index_count = 0
@@ -216,11 +219,12 @@ class Renderer:
         ``advance=False`` draws the scene again with the camera and floor where they were, for a
         backend that must repeat a frame to read it back.
         """
-        self._target_framebuffer = int(np.asarray(gl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING)).ravel()[0])
+        fgl.glGetIntegerv(gl.GL_FRAMEBUFFER_BINDING, self._bound.ctypes.data)
+        self._target_framebuffer = int(self._bound[0])
         if scene.dark:  # the screen is "off": black, so a panel or projector shows nothing
-            gl.glViewport(0, 0, self.width, self.height)
-            gl.glClearColor(0.0, 0.0, 0.0, 1.0)
-            gl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
+            fgl.glViewport(0, 0, self.width, self.height)
+            fgl.glClearColor(0.0, 0.0, 0.0, 1.0)
+            fgl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
             return
         height = scene.figure_height
         has_figure = scene.positions.shape[0] > 0
@@ -234,13 +238,12 @@ class Renderer:
         elif self._target is None:
             self._target, self._floor_y, self._framing = np.zeros(3, np.float32), 0.0, height
         eye, view_proj = self._camera(self._framing or height)
-        gl.glDisable(gl.GL_BLEND)
+        fgl.glDisable(gl.GL_BLEND)
         # The shadow map first: switching framebuffers in the middle of a frame would split it.
         shadow_area = self._draw_shadow_map(scene)
-        gl.glViewport(0, 0, self.width, self.height)
-        gl.glClearColor(*BACKGROUND, 1.0)
-        gl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
-        gl.glEnable(gl.GL_DEPTH_TEST)
+        fgl.glViewport(0, 0, self.width, self.height)
+        fgl.glClearColor(*BACKGROUND, 1.0)
+        fgl.glClear(gl.GL_COLOR_BUFFER_BIT | gl.GL_DEPTH_BUFFER_BIT)
         self._draw_floor(scene, eye, view_proj, shadow_area)
         if has_figure:
             self._draw_figure(scene, eye, view_proj)
@@ -251,9 +254,8 @@ class Renderer:
         # A fresh buffer each time: the caller keeps the frame, and handing out a flipped view
         # of it spares a 2.7 MB copy per snapshot.
         pixels = np.empty((self.height, self.width, 4), dtype=np.uint8)
-        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
-        _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
-                         pixels.ctypes.data_as(ctypes.c_void_p))
+        fgl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        fgl.glReadPixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE, pixels.ctypes.data)
         return pixels[::-1, :, :3]
 
     def read_rgba(self, out: np.ndarray | None = None) -> np.ndarray:
@@ -264,9 +266,8 @@ class Renderer:
         """
         if out is None:
             out = np.empty((self.height, self.width, 4), dtype=np.uint8)
-        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
-        _raw_read_pixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE,
-                         out.ctypes.data_as(ctypes.c_void_p))
+        fgl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        fgl.glReadPixels(0, 0, self.width, self.height, gl.GL_RGBA, gl.GL_UNSIGNED_BYTE, out.ctypes.data)
         return out
 
     def release(self) -> None:
@@ -280,6 +281,19 @@ class Renderer:
                         self._shadow_program):
             program.delete()
         self._overlay_program.delete()
+
+    def _set_constant_uniforms(self) -> None:
+        """Uniforms that never change, set once rather than every frame (texture units: 0)."""
+        for program in (self._floor_program, self._shadowed_floor_program):
+            gl.glUseProgram(program.id)
+            gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+        gl.glUniform1i(self._shadowed_floor_program.uniform("u_shadow"), 0)
+        gl.glUseProgram(self._shadow_program.id)
+        gl.glUniform1f(self._shadow_program.uniform("u_shadow_darkness"), SHADOW_DARKNESS)
+        gl.glUseProgram(self._overlay_program.id)
+        gl.glUniform1i(self._overlay_program.uniform("u_font"), 0)
+        gl.glUniform2f(self._overlay_program.uniform("u_screen"), float(self.width), float(self.height))
+        gl.glUseProgram(0)
 
     # -- camera and floor ------------------------------------------------------------------
 
@@ -331,7 +345,8 @@ class Renderer:
         """
         program = self._shadow_program
         height = scene.figure_height
-        blobs = np.zeros((16, 4), dtype=np.float32)
+        blobs = self._blobs
+        blobs[:] = 0.0
         blobs[:, 2] = height  # unused slots: strength 0, any positive radius
         center = self._target
         if scene.positions.shape[0]:
@@ -345,21 +360,20 @@ class Renderer:
             blobs[:count, 3] = (3.0 / max(count, 1)) * np.exp(-above / (0.9 * height))
         side = SHADOW_AREA * height
         x0, z0 = float(center[0]) - side / 2, float(center[2]) - side / 2
-        # Top-down orthographic view of the square: x -> screen x, z -> screen y.
-        ortho = np.array([[2 / side, 0, 0, -1 - 2 * x0 / side], [0, 0, 2 / side, -1 - 2 * z0 / side],
-                          [0, 0, 0, 0], [0, 0, 0, 1]], dtype=np.float32)
+        # Top-down orthographic view of the square: x -> screen x, z -> screen y (column-major for GL).
+        ortho = np.array([[2 / side, 0, 0, 0], [0, 0, 0, 0], [0, 2 / side, 0, 0],
+                          [-1 - 2 * x0 / side, -1 - 2 * z0 / side, 0, 1]], dtype=np.float32)
         quad = np.array([[x0, 0, z0], [x0 + side, 0, z0], [x0, 0, z0 + side], [x0 + side, 0, z0 + side]],
                         dtype=np.float32)
         self._shadow_target.bind()
-        gl.glViewport(0, 0, SHADOW_TEXELS, SHADOW_TEXELS)
-        gl.glDisable(gl.GL_DEPTH_TEST)
-        gl.glUseProgram(program.id)
-        gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE, np.ascontiguousarray(ortho.T))
-        gl.glUniform4fv(program.uniform("u_blobs"), 16, blobs)
-        gl.glUniform1f(program.uniform("u_shadow_darkness"), SHADOW_DARKNESS)
-        gl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
+        fgl.glViewport(0, 0, SHADOW_TEXELS, SHADOW_TEXELS)
+        fgl.glDisable(gl.GL_DEPTH_TEST)
+        fgl.glUseProgram(program.id)
+        fgl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, 0, ortho.ctypes.data)
+        fgl.glUniform4fv(program.uniform("u_blobs"), 16, blobs.ctypes.data)
+        fgl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
         self._draw_strip(program, quad)
-        gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self._target_framebuffer)
+        fgl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self._target_framebuffer)
         return x0, z0, side
 
     def _draw_floor(self, scene: Scene, eye, view_proj, shadow_area) -> None:
@@ -369,44 +383,42 @@ class Renderer:
             float(self._target[0]), float(self._target[2]), self._floor_y, height, eye,
             math.radians(FIELD_OF_VIEW) / self.height, spacing,
         )
-        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_mesh_vbo)
-        gl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices, gl.GL_STREAM_DRAW)
-        gl.glDisable(gl.GL_CULL_FACE)
+        fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_mesh_vbo)
+        fgl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices.ctypes.data, gl.GL_STREAM_DRAW)
+        fgl.glDisable(gl.GL_CULL_FACE)
         # Drawn first over a cleared screen, the floor needs no depth test or depth writes; the
         # dancer is tested against itself only, so toes through the floor still show.
-        gl.glDisable(gl.GL_DEPTH_TEST)
+        fgl.glDisable(gl.GL_DEPTH_TEST)
         x0, z0, side = shadow_area
         # The inner disk samples the shadow map; the rest of the floor, most of its pixels, not.
         for program, indices, count in (
             (self._shadowed_floor_program, self._floor_inner_ibo, self._floor_mesh.inner_indices.size),
             (self._floor_program, self._floor_outer_ibo, self._floor_mesh.outer_indices.size),
         ):
-            gl.glUseProgram(program.id)
+            fgl.glUseProgram(program.id)
             _set_camera(program, eye, view_proj)
-            gl.glUniform2f(program.uniform("u_grid"), spacing, spacing * GRID_LINE_WIDTH)
-            gl.glUniform3f(program.uniform("u_background"), *BACKGROUND)
+            fgl.glUniform2f(program.uniform("u_grid"), spacing, spacing * GRID_LINE_WIDTH)
             if program is self._shadowed_floor_program:
-                gl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
-                gl.glActiveTexture(gl.GL_TEXTURE0)
-                gl.glBindTexture(gl.GL_TEXTURE_2D, self._shadow_target.texture)
-                gl.glUniform1i(program.uniform("u_shadow"), 0)
+                fgl.glUniform4f(program.uniform("u_shadow_area"), x0, z0, 1 / side, 1 / side)
+                fgl.glActiveTexture(gl.GL_TEXTURE0)
+                fgl.glBindTexture(gl.GL_TEXTURE_2D, self._shadow_target.texture)
             _attribute(program.attribute("a_position"), 3, 36, 0)
             _attribute(program.attribute("a_normal"), 3, 36, 12)
             _attribute(program.attribute("a_color"), 3, 36, 24)
-            gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, indices)
-            gl.glDrawElements(gl.GL_TRIANGLES, count, gl.GL_UNSIGNED_SHORT, ctypes.c_void_p(0))
+            fgl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, indices)
+            fgl.glDrawElements(gl.GL_TRIANGLES, count, gl.GL_UNSIGNED_SHORT, None)
 
     def _draw_strip(self, program: "_Program", strip: np.ndarray) -> None:
         """Draw a 4-vertex triangle strip with an upward normal and white colour."""
-        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_vbo)
-        gl.glBufferData(gl.GL_ARRAY_BUFFER, strip.nbytes, strip, gl.GL_STREAM_DRAW)
+        fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._floor_vbo)
+        fgl.glBufferData(gl.GL_ARRAY_BUFFER, strip.nbytes, strip.ctypes.data, gl.GL_STREAM_DRAW)
         _attribute(program.attribute("a_position"), 3, 12, 0)
         for name in ("a_normal", "a_color"):
-            gl.glDisableVertexAttribArray(program.attribute(name))
-        gl.glVertexAttrib3f(program.attribute("a_normal"), 0.0, 1.0, 0.0)
-        gl.glVertexAttrib3f(program.attribute("a_color"), 1.0, 1.0, 1.0)
-        gl.glDisable(gl.GL_CULL_FACE)
-        gl.glDrawArrays(gl.GL_TRIANGLE_STRIP, 0, 4)
+            fgl.glDisableVertexAttribArray(program.attribute(name))
+        fgl.glVertexAttrib3f(program.attribute("a_normal"), 0.0, 1.0, 0.0)
+        fgl.glVertexAttrib3f(program.attribute("a_color"), 1.0, 1.0, 1.0)
+        fgl.glDisable(gl.GL_CULL_FACE)
+        fgl.glDrawArrays(gl.GL_TRIANGLE_STRIP, 0, 4)
 
     def _draw_figure(self, scene: Scene, eye, view_proj) -> None:
         layout = self._layout_for(scene)
@@ -415,19 +427,19 @@ class Renderer:
             self._mesh, positions[layout.starts], positions[layout.ends], layout.radii, self._vertices
         )
         program = self._body_program
-        gl.glEnable(gl.GL_DEPTH_TEST)
-        gl.glUseProgram(program.id)
+        fgl.glEnable(gl.GL_DEPTH_TEST)
+        fgl.glUseProgram(program.id)
         _set_camera(program, eye, view_proj)
-        gl.glUniform3f(program.uniform("u_light"), *_light_direction(self.azimuth))
-        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._body_vbo)
-        gl.glBufferData(gl.GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices, gl.GL_STREAM_DRAW)
+        fgl.glUniform3f(program.uniform("u_light"), *_light_direction(self.azimuth))
+        fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._body_vbo)
+        fgl.glBufferData(gl.GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, gl.GL_STREAM_DRAW)
         _attribute(program.attribute("a_position"), 3, 24, 0)
         _attribute(program.attribute("a_normal"), 3, 24, 12)
-        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._color_vbo)
+        fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._color_vbo)
         _attribute(program.attribute("a_color"), 3, 12, 0)
-        gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, self._index_vbo)
-        gl.glEnable(gl.GL_CULL_FACE)
-        gl.glDrawElements(gl.GL_TRIANGLES, self._index_count, gl.GL_UNSIGNED_SHORT, ctypes.c_void_p(0))
+        fgl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, self._index_vbo)
+        fgl.glEnable(gl.GL_CULL_FACE)
+        fgl.glDrawElements(gl.GL_TRIANGLES, self._index_count, gl.GL_UNSIGNED_SHORT, None)
 
     def _layout_for(self, scene: Scene) -> figure.FigureLayout:
         names = tuple(scene.joint_names) if scene.joint_names is not None else None
@@ -462,28 +474,26 @@ class Renderer:
         key = (scene.status, round(float(scene.user_intensity), 3), round(float(scene.motion_intensity), 3),
                scene.halted)
         program = self._overlay_program
-        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._overlay_vbo)
+        fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._overlay_vbo)
         if key != self._overlay_key:
             quads = build_overlay(self.width, self.height, scene.status, scene.user_intensity,
                                   scene.motion_intensity, scene.halted, self._atlas_shape)
-            gl.glBufferData(gl.GL_ARRAY_BUFFER, quads.nbytes, quads, gl.GL_DYNAMIC_DRAW)
+            fgl.glBufferData(gl.GL_ARRAY_BUFFER, quads.nbytes, quads.ctypes.data, gl.GL_DYNAMIC_DRAW)
             self._overlay_key, self._overlay_count = key, quads.shape[0]
         if not self._overlay_count:
             return
-        gl.glUseProgram(program.id)
-        gl.glDisable(gl.GL_DEPTH_TEST)
-        gl.glDisable(gl.GL_CULL_FACE)
-        gl.glEnable(gl.GL_BLEND)
-        gl.glBlendFunc(gl.GL_SRC_ALPHA, gl.GL_ONE_MINUS_SRC_ALPHA)
-        gl.glActiveTexture(gl.GL_TEXTURE0)
-        gl.glBindTexture(gl.GL_TEXTURE_2D, self._font_texture)
-        gl.glUniform1i(program.uniform("u_font"), 0)
-        gl.glUniform2f(program.uniform("u_screen"), float(self.width), float(self.height))
+        fgl.glUseProgram(program.id)
+        fgl.glDisable(gl.GL_DEPTH_TEST)
+        fgl.glDisable(gl.GL_CULL_FACE)
+        fgl.glEnable(gl.GL_BLEND)
+        fgl.glBlendFunc(gl.GL_SRC_ALPHA, gl.GL_ONE_MINUS_SRC_ALPHA)
+        fgl.glActiveTexture(gl.GL_TEXTURE0)
+        fgl.glBindTexture(gl.GL_TEXTURE_2D, self._font_texture)
         stride = FLOATS_PER_VERTEX * 4
         _attribute(program.attribute("a_pixel"), 2, stride, 0)
         _attribute(program.attribute("a_uv"), 2, stride, 8)
         _attribute(program.attribute("a_rgba"), 4, stride, 16)
-        gl.glDrawArrays(gl.GL_TRIANGLES, 0, self._overlay_count)
+        fgl.glDrawArrays(gl.GL_TRIANGLES, 0, self._overlay_count)
 
 
 class _TextureTarget:
@@ -506,7 +516,7 @@ class _TextureTarget:
             raise DisplayError(f"GL: cannot render into a {width}x{height} texture (status 0x{int(status):x})")
 
     def bind(self) -> None:
-        gl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self.fbo)
+        fgl.glBindFramebuffer(gl.GL_FRAMEBUFFER, self.fbo)
 
     def delete(self) -> None:
         gl.glDeleteFramebuffers(1, [self.fbo])
@@ -559,9 +569,9 @@ def _text(value) -> str:
 
 
 def _set_camera(program: "_Program", eye: np.ndarray, view_proj: np.ndarray) -> None:
-    gl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, gl.GL_FALSE,
-                          np.ascontiguousarray(view_proj.T, dtype=np.float32))
-    gl.glUniform3f(program.uniform("u_eye"), *map(float, eye))
+    column_major = np.ascontiguousarray(view_proj.T, dtype=np.float32)
+    fgl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, 0, column_major.ctypes.data)
+    fgl.glUniform3f(program.uniform("u_eye"), *map(float, eye))
 
 
 def _light_direction(azimuth: float) -> tuple[float, float, float]:
@@ -573,8 +583,8 @@ def _light_direction(azimuth: float) -> tuple[float, float, float]:
 
 
 def _attribute(index: int, size: int, stride: int, offset: int) -> None:
-    gl.glEnableVertexAttribArray(index)
-    gl.glVertexAttribPointer(index, size, gl.GL_FLOAT, gl.GL_FALSE, stride, ctypes.c_void_p(offset))
+    fgl.glEnableVertexAttribArray(index)
+    fgl.glVertexAttribPointer(index, size, gl.GL_FLOAT, 0, stride, offset)
 
 
 def _font_texture() -> tuple[int, tuple[int, int]]:
@@ -588,13 +598,6 @@ def _font_texture() -> tuple[int, tuple[int, int]]:
     gl.glTexImage2D(gl.GL_TEXTURE_2D, 0, gl.GL_ALPHA, image.shape[1], image.shape[0], 0, gl.GL_ALPHA,
                     gl.GL_UNSIGNED_BYTE, image)
     return texture, image.shape
-
-
-def _raw_read_pixels(*args) -> None:
-    # The raw entry point writes straight into our numpy buffer, sparing PyOpenGL's copy.
-    from OpenGL.raw.GLES2.VERSION.GLES2_2_0 import glReadPixels
-
-    glReadPixels(*args)
 
 
 def _nice_spacing(value: float) -> float:
