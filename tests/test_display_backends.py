@@ -235,3 +235,25 @@ def test_video_refuses_odd_sizes_and_wrong_frames(tmp_path):
         with pytest.raises(DisplayError, match=r"expected a \(32, 64, 3\) uint8 frame"):
             video.write(np.zeros((32, 64, 4), np.uint8))
         video.write(np.zeros((32, 64, 3), np.uint8))
+
+
+def test_an_mp3_song_is_muxed_as_it_is_and_a_wav_one_as_aac(tmp_path):
+    # MP4 holds MP3 sound: copying it spares the AAC encoder; WAV cannot go in as it is.
+    song = tmp_path / "song.wav"
+    with wave.open(str(song), "wb") as out:
+        out.setnchannels(1)
+        out.setsampwidth(2)
+        out.setframerate(22050)
+        out.writeframes((np.sin(np.arange(44100) * 2 * np.pi * 440 / 22050) * 8000).astype("<i2").tobytes())
+    mp3 = tmp_path / "song.mp3"
+    subprocess.run(["ffmpeg", "-v", "error", "-i", str(song), "-c:a", "libmp3lame", str(mp3)], check=True)
+    codecs = {}
+    for audio in (song, mp3):
+        path = tmp_path / f"{audio.suffix[1:]}.mp4"
+        with VideoWriter(path, 64, 32, 15, audio=audio) as video:
+            for _ in range(15):
+                video.write(np.zeros((32, 64, 3), np.uint8))
+        codecs[audio.suffix] = subprocess.run(
+            ["ffprobe", "-v", "error", "-select_streams", "a:0", "-show_entries", "stream=codec_name",
+             "-of", "csv=p=0", str(path)], capture_output=True, text=True, check=True).stdout.strip()
+    assert codecs == {".wav": "aac", ".mp3": "mp3"}

@@ -60,7 +60,8 @@ def capsule_mesh(sides: int = 10, rings: int = 3) -> CapsuleMesh:
     Returns
     -------
     CapsuleMesh
-        ``sides * (2 * rings + 2)`` vertices; triangles wind counter-clockwise seen from outside.
+        ``sides * (2 * rings + 2)`` vertices and ``sides * (4 * rings)`` triangles, which wind
+        counter-clockwise seen from outside.
     """
     angles = np.linspace(0.0, 2.0 * np.pi, sides, endpoint=False)
     latitudes = [(-np.pi / 2 + k * np.pi / 2 / rings, 0.0) for k in range(rings + 1)]
@@ -74,11 +75,17 @@ def capsule_mesh(sides: int = 10, rings: int = 3) -> CapsuleMesh:
         d.append(ring)
         u.append(np.full(sides, end))
     triangles = []
+    last = len(latitudes) - 2
     for ring in range(len(latitudes) - 1):
         a = ring * sides + np.arange(sides)
         b = ring * sides + (np.arange(sides) + 1) % sides
         c, e = a + sides, b + sides
-        triangles += [np.stack([a, b, e], axis=1), np.stack([a, e, c], axis=1)]
+        # At a pole one triangle of each quad has two corners on the pole (no area): left out,
+        # since the rasterizer would still set each of them up.
+        if ring != 0:
+            triangles.append(np.stack([a, b, e], axis=1))
+        if ring != last:
+            triangles.append(np.stack([a, e, c], axis=1))
     return CapsuleMesh(
         np.concatenate(u).astype(np.float32),
         np.concatenate(d).astype(np.float32),

@@ -619,9 +619,12 @@ def _perspective(fov_y: float, aspect: float, near: float, far: float) -> np.nda
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     forward = target - eye
     forward = forward / np.linalg.norm(forward)
-    right = np.cross(forward, np.float32([0, 1, 0]))
+    # The cross products written out: np.cross costs more than the rest of the camera (video render).
+    fx, fy, fz = (float(v) for v in forward)
+    right = np.array([-fz, 0.0, fx], dtype=np.float32)  # forward x (0, 1, 0)
     right = right / np.linalg.norm(right)
-    up = np.cross(right, forward)
+    rx, rz = float(right[0]), float(right[2])
+    up = np.array([-rz * fy, rz * fx - rx * fz, rx * fy], dtype=np.float32)  # right x forward
     view = np.eye(4, dtype=np.float32)
     view[0, :3], view[1, :3], view[2, :3] = right, up, -forward
     view[:3, 3] = -view[:3, :3] @ eye

@@ -29,7 +29,8 @@ class VideoWriter:
     fps : float
         Frames per second of the frames written.
     audio : str or PathLike or None
-        Audio file muxed in (AAC); the video is cut to the shorter of the two.
+        Audio file muxed in: an MP3 or AAC song as it is (MP4 holds both), any other as AAC;
+        the video is cut to the shorter of the two.
     audio_offset : float
         Seconds into the audio file at which the first frame plays.
     quality : int
@@ -73,7 +74,7 @@ class VideoWriter:
         if rgba_bottom_up:
             command += ["-vf", "vflip"]
         if audio is not None:
-            command += ["-map", "1:a:0", "-c:a", "aac", "-b:a", "192k", "-shortest"]
+            command += ["-map", "1:a:0", *_audio_codec(ffmpeg, audio), "-shortest"]
         command += ["-c:v", "libx264", "-preset", preset, "-crf", str(int(quality)),
                     "-pix_fmt", "yuv420p", "-movflags", "+faststart", self.path]
         self._log = tempfile.TemporaryFile()
@@ -129,3 +130,22 @@ class VideoWriter:
         self._process.kill()
         self._process.wait()
         self._log.close()
+
+
+# Sound MP4 holds as it is: copying it spares the AAC encoder, a third of ffmpeg's work on a
+# 640x360 video (bench/bench_video.py), and a second lossy generation.
+_COPIED_AUDIO = ("mp3", "aac")
+
+
+def _audio_codec(ffmpeg: str, audio) -> list[str]:
+    """ffmpeg's audio codec options for ``audio``: copy MP3 and AAC, encode anything else to AAC."""
+    probe = shutil.which("ffprobe") or os.path.join(os.path.dirname(ffmpeg), "ffprobe")
+    try:
+        found = subprocess.run([probe, "-v", "error", "-select_streams", "a:0", "-show_entries",
+                                "stream=codec_name", "-of", "csv=p=0", os.fspath(audio)],
+                               capture_output=True, text=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        found = ""  # no ffprobe: encode, which works for any input
+    if found in _COPIED_AUDIO:
+        return ["-c:a", "copy"]
+    return ["-c:a", "aac", "-b:a", "192k"]
