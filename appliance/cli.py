@@ -46,8 +46,18 @@ def _db_command(args: argparse.Namespace) -> int:
         print(f"{args.path}: OK (sha256 {summary['sha256']})")
     else:
         for key, value in summary.items():
-            print(f"{key:30s} {value}")
+            if key == "skeleton_mix":
+                print(f"{key:30s} " + f"\n{'':30s} ".join(_family_line(name, family) for name, family in value.items()))
+            else:
+                print(f"{key:30s} {value}")
     return 0
+
+
+def _family_line(name: str, family: dict) -> str:
+    """One source family of ``skeleton_mix`` in words, as the build's summary prints it."""
+    how = "retargeted" if family.get("retargeted") else "the database's skeleton"
+    return (f"{name}: {family.get('clips', 0)} clips, {float(family.get('seconds', 0.0)) / 60:.1f} min, "
+            f"{family.get('candidates', 0)} candidates, {how}")
 
 
 def register_modules(subparsers: argparse._SubParsersAction, module_names: tuple[str, ...]) -> None:

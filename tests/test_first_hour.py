@@ -84,3 +84,14 @@ def test_sensor_take_says_which_joint_and_warns_of_a_range_past_the_end(tmp_path
 def test_a_wrong_joint_lists_the_roles_too(salsa_bvh):
     with pytest.raises(AnalysisError, match=r"roles: hips, spine.*right_hand.*joints: hip"):
         st.simulate_force([st.ClipSpec(str(salsa_bvh))], "wrist", 100.0)
+
+
+def test_db_info_says_the_skeleton_mix_in_words(tmp_path, capsys):
+    # Not a Python dict: per family its clips, minutes, candidates, and whether it was retargeted.
+    from appliance.cli import main as dancebox
+    from engine_fixtures import synthetic_database
+
+    path = synthetic_database(tmp_path / "song.dbx")
+    assert dancebox(["db", "info", str(path)]) == 0
+    line = next(row for row in capsys.readouterr().out.splitlines() if row.startswith("skeleton_mix"))
+    assert "{" not in line and " clips, " in line and " min, " in line and "the database's skeleton" in line

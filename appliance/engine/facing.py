@@ -38,7 +38,11 @@ from .blending import RootAlignment
 from .foot_contact import LEASH, JointChain
 
 DEAD_BAND = math.radians(15.0)   # heading error left alone
-MAX_TURN = math.radians(90.0)    # largest extra turn at one transition
+# Largest extra turn at one transition. Chosen on the salsa x blues/classical GTZAN pairs (90 -> 150
+# deg: mean angle 28.8 -> 27.5 deg, worst 39.2 -> 35.4, no joint jumps; 120 and 180 did no better),
+# reported on the other pairs by bench/bench_facing.py: a segment that starts turned away (a spin's
+# end) is brought round in one join instead of two.
+MAX_TURN = math.radians(150.0)
 # Radians per second, the slow turn between joins. Chosen on the salsa x blues/classical GTZAN pairs
 # (45 -> 90 deg/s: mean angle 40 -> 28 deg, worst 46 -> 36, no joint jumps), reported on the other
 # 76 pairs by bench/bench_facing.py (all under 45 deg but jazz.00069 x salsa, 45.8); salsa's spins
