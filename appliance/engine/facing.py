@@ -40,8 +40,9 @@ from .foot_contact import LEASH, JointChain
 DEAD_BAND = math.radians(15.0)   # heading error left alone
 # Largest extra turn at one transition. Chosen on the salsa x blues/classical GTZAN pairs (90 -> 150
 # deg: mean angle 28.8 -> 27.5 deg, worst 39.2 -> 35.4, no joint jumps; 120 and 180 did no better),
-# reported on the other pairs by bench/bench_facing.py: a segment that starts turned away (a spin's
-# end) is brought round in one join instead of two.
+# reported on the other 76 pairs by bench/bench_facing.py (mean 24.0 -> 23.7 deg, worst 45.4 -> 41.8, the
+# two pairs at 45 deg or more now 37.0 and 41.2, no joint jumps): a segment that starts turned away (a
+# spin's end) is brought round in one join instead of two.
 MAX_TURN = math.radians(150.0)
 # Radians per second, the slow turn between joins. Chosen on the salsa x blues/classical GTZAN pairs
 # (45 -> 90 deg/s: mean angle 40 -> 28 deg, worst 46 -> 36, no joint jumps), reported on the other
