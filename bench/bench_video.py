@@ -38,6 +38,17 @@ def _bin(name: str) -> str:
     return str(local) if local.exists() else str(Path(sys.executable).parent / name)
 
 
+def _loads(db: Path) -> bool:
+    from appliance.database import SongDatabase
+    from appliance.errors import DanceboxError
+
+    try:
+        SongDatabase.load(db, verify=False)
+        return True
+    except (DanceboxError, OSError):
+        return False
+
+
 def render(db: Path, work: Path, label: str, extra: list[str]) -> dict:
     """One render in a child process; wall time, and CPU time of it and its children (ffmpeg)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -69,7 +80,7 @@ def main() -> int:
     data = data_dir()
     args.work.mkdir(parents=True, exist_ok=True)
     db = args.work / "1918.dbx"
-    if not db.exists():
+    if not _loads(db):  # missing, or written by an older format
         subprocess.run([_bin("dancebox-build"), "db", "--music", str(data / SONG), "--library", str(data / LIBRARY),
                         "--out", str(db), "--json"], check=True, stdout=subprocess.DEVNULL)
     whole = ["--seconds", str(args.seconds)] if args.seconds else []

@@ -4,6 +4,7 @@ backends' behaviour where their hardware is missing."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import threading
 import wave
@@ -257,3 +258,11 @@ def test_an_mp3_song_is_muxed_as_it_is_and_a_wav_one_as_aac(tmp_path):
             ["ffprobe", "-v", "error", "-select_streams", "a:0", "-show_entries", "stream=codec_name",
              "-of", "csv=p=0", str(path)], capture_output=True, text=True, check=True).stdout.strip()
     assert codecs == {".wav": "aac", ".mp3": "mp3"}
+
+
+def test_an_mp3_with_side_data_is_still_copied(shared_data):
+    # ffprobe lists such a stream as "mp3," (the shared songs carry ReplayGain side data).
+    from appliance.display.video import _audio_codec
+
+    song = shared_data / "music" / "arcade_anttis" / "1918.mp3"
+    assert _audio_codec(shutil.which("ffmpeg"), song) == ["-c:a", "copy"]

@@ -143,9 +143,11 @@ def _audio_codec(ffmpeg: str, audio) -> list[str]:
     try:
         found = subprocess.run([probe, "-v", "error", "-select_streams", "a:0", "-show_entries",
                                 "stream=codec_name", "-of", "csv=p=0", os.fspath(audio)],
-                               capture_output=True, text=True, timeout=30).stdout.strip()
+                               capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
         found = ""  # no ffprobe: encode, which works for any input
+    # "mp3,": a stream with side data (ReplayGain, as many MP3s carry) gets a trailing comma.
+    found = found.replace(",", " ").split()[0] if found.split() else ""
     if found in _COPIED_AUDIO:
         return ["-c:a", "copy"]
     return ["-c:a", "aac", "-b:a", "192k"]
