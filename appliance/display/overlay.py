@@ -6,6 +6,7 @@ cell), in pixels from the top-left corner, so the whole layer is one vertex arra
 
 from __future__ import annotations
 
+import math
 import textwrap
 
 import numpy as np
@@ -34,42 +35,54 @@ class OverlayBuilder:
         # Boxes and their colours are collected and turned into triangles in one pass at the end:
         # the status line changes every frame, and a numpy pass per piece cost more than drawing it.
         self._boxes: list[np.ndarray] = []
-        self._colors: list[np.ndarray] = []
+        self._colors: list[tuple] = []
+        self._counts: list[int] = []
 
     def rect(self, x: float, y: float, w: float, h: float, color) -> None:
         """A filled rectangle, top-left at (x, y) pixels."""
         u, v = self._solid_uv
-        self._add(np.array([[x, y, x + w, y + h, u, v, u, v]]), color)
+        self._add(np.array([[x, y, x + w, y + h, u, v, u, v]], dtype=np.float32), color)
 
     def text(self, text: str, x: float, y: float, scale: int, color) -> float:
         """Draw one line of text with its top-left at (x, y); return its width in pixels."""
         if not text:
             return 0.0
         codes = font.char_codes(text)
-        cells = codes - font.FIRST_CODE
-        top = (cells // font.ATLAS_COLUMNS) * font.CELL_HEIGHT
-        left = (cells % font.ATLAS_COLUMNS) * font.CELL_WIDTH
-        x0 = x + np.arange(codes.size) * font.ADVANCE * scale
-        boxes = np.stack(
-            [
-                x0, np.full(codes.size, y),
-                x0 + font.GLYPH_WIDTH * scale, np.full(codes.size, y + font.GLYPH_HEIGHT * scale),
-                left / self._atlas_w, top / self._atlas_h,
-                (left + font.GLYPH_WIDTH) / self._atlas_w, (top + font.GLYPH_HEIGHT) / self._atlas_h,
-            ],
-            axis=1,
-        )
+        boxes = np.empty((codes.size, 8), dtype=np.float32)
+        boxes[:, 0] = x + np.arange(codes.size) * (font.ADVANCE * scale)
+        boxes[:, 1] = y
+        boxes[:, 2] = boxes[:, 0] + font.GLYPH_WIDTH * scale
+        boxes[:, 3] = y + font.GLYPH_HEIGHT * scale
+        boxes[:, 4:] = _glyph_uv(self._atlas_w, self._atlas_h)[codes - font.FIRST_CODE]
         self._add(boxes, color)
         return codes.size * font.ADVANCE * scale
 
     def vertices(self) -> np.ndarray:
         if not self._boxes:
             return np.zeros((0, FLOATS_PER_VERTEX), dtype=np.float32)
-        return _quads(np.concatenate(self._boxes), np.concatenate(self._colors))
+        colors = np.repeat(np.asarray(self._colors, dtype=np.float32), self._counts, axis=0)
+        return _quads(np.concatenate(self._boxes), colors)
 
     def _add(self, boxes: np.ndarray, color) -> None:
         self._boxes.append(boxes)
-        self._colors.append(np.broadcast_to(np.asarray(color, dtype=np.float32), (boxes.shape[0], 4)))
+        self._colors.append(tuple(color))
+        self._counts.append(boxes.shape[0])
+
+
+_glyph_uv_tables: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _glyph_uv(atlas_w: int, atlas_h: int) -> np.ndarray:
+    """Atlas (u0, v0, u1, v1) of every glyph cell, np.ndarray [shape=(codes, 4), dtype=float32], made once per atlas."""
+    table = _glyph_uv_tables.get((atlas_w, atlas_h))
+    if table is None:
+        cells = np.arange(font.SOLID_CODE - font.FIRST_CODE + 1)
+        top = (cells // font.ATLAS_COLUMNS) * font.CELL_HEIGHT
+        left = (cells % font.ATLAS_COLUMNS) * font.CELL_WIDTH
+        table = np.stack([left / atlas_w, top / atlas_h, (left + font.GLYPH_WIDTH) / atlas_w,
+                          (top + font.GLYPH_HEIGHT) / atlas_h], axis=1).astype(np.float32)
+        _glyph_uv_tables[(atlas_w, atlas_h)] = table
+    return table
 
 
 def build_overlay(
@@ -114,7 +127,8 @@ def _meters(out: OverlayBuilder, width, height, scale, user, motion) -> None:
         y = top + pad + row * (bar_h + pad)
         out.text(label, 2 * pad, y - scale, scale, DIM_TEXT)
         x = 2 * pad + label_w
-        fill = float(np.clip(np.nan_to_num(value), 0.0, 1.0))
+        value = float(value)
+        fill = 0.0 if math.isnan(value) else min(max(value, 0.0), 1.0)   # NaN reads as empty
         out.rect(x, y, bar_w, bar_h, (1.0, 1.0, 1.0, 0.15))
         out.rect(x, y, bar_w * fill, bar_h, color)
 
