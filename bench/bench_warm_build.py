@@ -139,6 +139,9 @@ def main() -> int:
         print(f"| {name} | {min(wall):.2f} / {statistics.median(wall):.2f} s | "
               f"{min(cpu):.2f} / {statistics.median(cpu):.2f} s | " + " | ".join(stages)
               + f" | {'yes' if statistics.median(wall) < TARGET_S else 'no'} (median) |")
+    print("(CPU seconds are the estimate for a quiet machine: on a loaded one the wall also counts waiting "
+          "for the cores, and OpenBLAS's threads, spinning for their turn, make its products slower still; "
+          "OPENBLAS_NUM_THREADS=1 takes them out of both trees)")
     if len(trees) == 2:
         (a, ra), (b, rb) = results.items()
         med = {n: statistics.median(r["wall_s"] for one in rs for r in one["runs"]) for n, rs in results.items()}
