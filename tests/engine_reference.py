@@ -3,10 +3,15 @@
 Two real databases (two salsa takes, 43 joints; four modern dance takes, 100 joints) written with
 the real writer at a steady tempo, danced for ``SECONDS`` at 60 fps with a seeded calm / energetic /
 calm accelerometer take, with decisions at every beat (many switches, blends, displacement, planted
-feet, facing turns and held-back frames) and, on the modern one, also at every bar (the default). Per frame the record keeps the root, d, the candidate and
-segment, the meters and, to keep the file small, eight fixed random projections of the rotations
-and of the joint positions (a change of 1e-9 in any one number moves them by about that much);
-every ``FULL_EVERY``-th frame is kept whole. The decision log is kept whole.
+feet, facing turns and held-back frames) and, on the modern one, also at every bar (the default).
+Per frame the record keeps the root, d, the candidate and segment, the meters and, to keep the
+file small, eight fixed random projections of the rotations and of the joint positions (a change
+of 1e-9 in any one number moves them by about that much); every ``FULL_EVERY``-th frame is kept
+whole. The decision log is kept whole.
+
+The databases' engine arrays are computed by the writer (appliance/engine/precompute.py), so a
+change there that moves them, or a deliberate change of the dance, shows here too: check that it
+is meant, then record again.
 
 Record it again (only when the dance is *meant* to change, and say why in the commit)::
 
