@@ -132,8 +132,8 @@ class VideoWriter:
         self._log.close()
 
 
-# Sound MP4 holds as it is: copying it spares the AAC encoder, a third of ffmpeg's work on a
-# 640x360 video (bench/bench_video.py), and a second lossy generation.
+# Sound MP4 holds as it is: copying it spares the AAC encoder (5.4 CPU s for a 172 s song, a fifth of
+# ffmpeg's work on a 640x360 video: perf on bench/bench_video.py's song) and a second lossy generation.
 _COPIED_AUDIO = ("mp3", "aac")
 
 
