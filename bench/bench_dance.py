@@ -14,11 +14,19 @@ on a virtual clock and print:
 * **ratio** of the two;
 * **jumps**: frames (both takes) where some joint moves further than the library's own 99.9th
   percentile joint step;
-* **up / down**: bars from a step of the visitor until the dance's motion intensity (mean joint
-  angular speed, over a trailing beat) is half-way to its new level and still there a quarter bar later, worst of
+* **up / down**: bars from a step of the visitor (the take's passage boundary, at a third and two
+  thirds of the song) until the dance's motion intensity (mean joint angular speed, over a
+  trailing beat: causal, as a viewer sees it, which adds about half a beat) is half-way from its
+  old level (median over the three quarters of the third before the step) to its new one (median
+  over the third after, from a quarter of it on) and still there a quarter bar later, worst of
   the takes;
+* **u_up / u_dn**: the same measure on the visitor's own reading (the engine's YOU meter over
+  the same trailing beat): the part of up / down that is the take's (a calm passage whose first
+  seconds are lively) or the reading's, not the dance's;
 * **start**: the energetic-first take's motion intensity over the first bar over the calm-first
-  take's;
+  take's; **st_b**: bars from the song's start until the energetic-first take's dance is half-way
+  from the calm-first take's level to its own (each the median over its first third, from a
+  quarter of it on), measured like up / down;
 * **r**: intensity-change correlation (``eval``'s, per decision window, lag 1), the lower take;
 * **meter**: the YOU meter's mean during the calm thirds (what the visitor sees as "calm");
 * **gov**: frames the engine's last stage held back to keep under the library's joint speed;
@@ -173,13 +181,13 @@ def make_takes(data: Path, seconds: float, work: Path) -> tuple[str, str]:
 
 
 # ------------------------------------------------------------------------------------ rendering
-def render(db, samples: np.ndarray, seconds: float, fps: float) -> dict:
+def render(db, samples: np.ndarray, seconds: float, fps: float, settings=None) -> dict:
     """The engine on a virtual clock, as ``dancebox render`` runs it, keeping what a frame shows."""
     from appliance.engine import DanceEngine
     from appliance.engine.render import render_frames
 
     started = time.perf_counter()
-    engine = DanceEngine(db, seed=0)
+    engine = DanceEngine(db, settings, seed=0)
     start_s = time.perf_counter() - started
     engine.set_sensor_present(True)
     count = int(math.floor(seconds * fps)) + 1
@@ -216,8 +224,16 @@ def response_bars(level: np.ndarray, fps: float, step_t: float, third: float, ba
     if len(before) == 0 or len(after) == 0:
         return None
     old, new = float(np.median(before)), float(np.median(after))
+    return bars_to_half(level, fps, step_t, third, bar_s, old, new)
+
+
+def bars_to_half(level: np.ndarray, fps: float, step_t: float, third: float, bar_s: float,
+                 old: float, new: float) -> float | None:
+    """Bars from ``step_t`` until ``level`` is half-way from ``old`` to ``new`` and still there a
+    quarter bar later (within ``third`` seconds; inf if never). None when the two do not differ by 10 %."""
     if abs(new - old) < 0.1 * max(old, new):
         return None
+    t = np.arange(len(level)) / fps
     half = 0.5 * (old + new)
     later = (t >= step_t) & (t < step_t + third)
     beyond = (level - half) * np.sign(new - old) >= 0.0
@@ -230,7 +246,7 @@ def response_bars(level: np.ndarray, fps: float, step_t: float, third: float, ba
     return float((t[crossed[0]] - step_t) / bar_s)
 
 
-def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path | None) -> dict:
+def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path | None, settings=None) -> dict:
     from appliance.engine.render import load_sensor
     from offline_tools.evaluate import evaluate, random_baseline
 
@@ -244,7 +260,7 @@ def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path 
     runs = []
     for url in takes:
         samples = load_sensor(url)
-        run = render(db, samples, seconds, fps)
+        run = render(db, samples, seconds, fps, settings)
         run["report"] = evaluate(db, run["dance"], samples=samples, log=run["decisions"], baseline="none")
         run["level"] = trailing(motion_intensity(run["dance"]), max(int(round(beat_s * fps)), 1))
         run["samples"] = samples
@@ -253,11 +269,23 @@ def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path 
     base = random_baseline(db, 0.05, span=span)["beat_alignment"]
     bas = float(np.mean([r["report"]["beat_alignment"] for r in runs]))
     calm_first, lively_first = runs
+    # The visitor's own reading (the engine's meter, over the same trailing beat) measured the
+    # same way: what of the dance's lag is the take's (a passage that starts lively) or the reading's.
+    meters = [trailing(r["meter"], max(int(round(beat_s * fps)), 1)) for r in runs]
+    user_up = [response_bars(meters[0], fps, third, third, bar_s), response_bars(meters[1], fps, 2 * third, third, bar_s)]
+    user_down = [response_bars(meters[0], fps, 2 * third, third, bar_s), response_bars(meters[1], fps, third, third, bar_s)]
     up = [response_bars(calm_first["level"], fps, third, third, bar_s),
           response_bars(lively_first["level"], fps, 2 * third, third, bar_s)]
     down = [response_bars(calm_first["level"], fps, 2 * third, third, bar_s),
             response_bars(lively_first["level"], fps, third, third, bar_s)]
     first_bar = max(int(round(bar_s * fps)), 1)
+    # From the first second: the energetic-first take's dance against the calm-first take's, both
+    # in their first third (from a quarter of it on), as the level it should reach.
+    t_level = np.arange(len(calm_first["level"])) / fps
+    settled = (t_level >= 0.25 * third) & (t_level < third)
+    start_bars = bars_to_half(lively_first["level"], fps, 0.0, third, bar_s,
+                              float(np.median(calm_first["level"][settled])),
+                              float(np.median(lively_first["level"][settled])))
     raw = [motion_intensity(r["dance"]) for r in runs]
     t = np.arange(len(calm_first["meter"])) / fps
     calm = ((t >= 0.25 * third) & (t < third)) | (t >= 2.25 * third)
@@ -268,7 +296,11 @@ def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path 
         "jumps": int(sum(r["report"]["frames_over_library_p999"] for r in runs)),
         "jump_max_ratio": round(max(r["report"]["joint_jump_ratio"] for r in runs), 3),
         "up_bars": _worst(up), "down_bars": _worst(down),
+        "up_each": [None if v is None else round(v, 2) for v in up],
+        "down_each": [None if v is None else round(v, 2) for v in down],
+        "user_up_bars": _worst(user_up), "user_down_bars": _worst(user_down),
         "start_ratio": round(float(raw[1][:first_bar].mean() / max(raw[0][:first_bar].mean(), 1e-9)), 2),
+        "start_bars": None if start_bars is None else round(start_bars, 2),
         "r": None if any(v is None for v in rs) else round(min(rs), 2),
         "meter_calm": round(float(calm_first["meter"][calm].mean()), 2),
         "governed": int(sum(r["governed"] for r in runs)),
@@ -328,7 +360,10 @@ def main() -> int:
     parser.add_argument("--fps", type=float, default=60.0, help="render rate (default 60, as dancebox render)")
     parser.add_argument("--rebuild", action="store_true", help="build the databases again")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON at the end")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="an engine setting other than its default (as in the config file), repeatable")
     args = parser.parse_args()
+    settings = _settings(args.set)
     from tqdm import tqdm
 
     from appliance.database import SongDatabase
@@ -361,7 +396,7 @@ def main() -> int:
                     build(music, data / LIBRARIES[library], out, args.rebuild)
                 db = SongDatabase.load(out)
                 figure = work / "figures" / f"{song.name}__{library}.png" if song.seconds >= LONG_S else None
-                row = score_pair(db, song, takes, args.fps, figure)
+                row = score_pair(db, song, takes, args.fps, figure, settings)
             except Exception as exc:
                 print(f"{song.name} x {library}: {type(exc).__name__}: {exc}", flush=True)
                 continue
@@ -375,9 +410,21 @@ def main() -> int:
     return 0
 
 
+def _settings(pairs: list[str]):
+    """EngineSettings from ``KEY=VALUE`` strings (values parsed as in ``dancebox ctl set``)."""
+    from appliance.config import parse_setting
+    from appliance.engine import EngineSettings
+
+    values = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        values[key.strip()] = parse_setting(key.strip(), value.strip())
+    return EngineSettings.from_mapping(values, where="--set")
+
+
 def _header() -> str:
     return (f"{'song':44s} {'beats':7s} {'sec':>5s} {'lib':6s} {'BAS':>5s} {'base':>5s} {'ratio':>5s} "
-            f"{'jumps':>5s} {'up':>5s} {'down':>5s} {'start':>5s} {'r':>5s} {'meter':>5s} "
+            f"{'jumps':>5s} {'up':>5s} {'down':>5s} {'u_up':>5s} {'u_dn':>5s} {'start':>5s} {'st_b':>5s} {'r':>5s} {'meter':>5s} "
             f"{'gov':>4s} {'start_s':>7s} {'dec99':>6s} {'frm99':>6s}")
 
 
@@ -388,7 +435,8 @@ def _fmt(value, width: int) -> str:
 def _line(row: dict) -> str:
     return (f"{row['song'][:44]:44s} {row['beats']:7s} {row['seconds']:5.0f} {row['library']:6s} {row['bas']:5.3f} "
             f"{row['baseline']:5.3f} {_fmt(row['ratio'], 5)} {row['jumps']:5d} {_fmt(row['up_bars'], 5)} "
-            f"{_fmt(row['down_bars'], 5)} {_fmt(row['start_ratio'], 5)} {_fmt(row['r'], 5)} {row['meter_calm']:5.2f} "
+            f"{_fmt(row['down_bars'], 5)} {_fmt(row['user_up_bars'], 5)} {_fmt(row['user_down_bars'], 5)} "
+            f"{_fmt(row['start_ratio'], 5)} {_fmt(row['start_bars'], 5)} {_fmt(row['r'], 5)} {row['meter_calm']:5.2f} "
             f"{row['governed']:4d} {row['start_s']:7.3f} {row['decision_ms_p99']:6.3f} {row['frame_ms_p99']:6.3f}")
 
 

@@ -38,6 +38,15 @@ def calm_energetic_calm(seconds: float, rate: float = 100.0, seed: int = 0) -> n
     return np.column_stack([t, accel])
 
 
+def alternating(seconds: float, every_s: float = 2.0, rate: float = 100.0, seed: int = 0) -> np.ndarray:
+    """Calm and energetic in turn, ``every_s`` each (the visitor keeps changing: many switches)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * rate)) / rate
+    sigma = np.where((t // every_s) % 2 == 1, 1.0, 0.04)
+    accel = np.array([0.0, 1.0, 0.0]) + rng.normal(size=(len(t), 3)) * sigma[:, None]
+    return np.column_stack([t, accel])
+
+
 def run(db, seconds, fps=60.0, samples=None, settings=None, seed=0):
     engine = DanceEngine(db, settings=settings or EngineSettings(), seed=seed)
     if samples is None:
@@ -74,8 +83,9 @@ def test_same_inputs_give_the_same_dance(salsa_db):
 
 
 def test_dance_is_continuous_across_every_switch(salsa_db):
-    # Decisions at every beat: many switches, inside segments and at their ends, to look across.
-    engine, frames = run(salsa_db, 16.0, fps=120.0, samples=calm_energetic_calm(16.0),
+    # Decisions at every beat and a visitor who keeps changing: many switches, inside segments and
+    # at their ends, to look across.
+    engine, frames = run(salsa_db, 16.0, fps=120.0, samples=alternating(16.0),
                          settings=EngineSettings(switch_at="beat"))
     positions = np.stack([f.positions for f in frames])
     steps = np.linalg.norm(np.diff(positions, axis=0), axis=2).max(axis=1)

@@ -316,12 +316,19 @@ def test_eq4_forecast_scores_the_window_as_played_and_trims_d_towards_the_target
     window = Window(lambda c: (effort[c], fixed[c]), d=1.0)
     target = float(selector.motion_rank(np.array([1.2]))[0])
     cost, ranks, d = selector.forecast(cands, target, window)
-    # Displaced W = fixed + d * (W - fixed); d stays within eq. 6's d / 1.25 .. d * 1.25.
+    # Displaced W = fixed + d * (W - fixed), d within d_min .. d_max.
     np.testing.assert_allclose(ranks, selector.motion_rank(fixed + d * (effort - fixed)))
-    assert np.all(d >= 1.0 / 1.25 - 1e-12) and np.all(d <= 1.25 + 1e-12)
+    assert np.all(d >= 0.5 - 1e-12) and np.all(d <= 1.6 + 1e-12)
     assert abs(float(selector.effort_at_rank(ranks[2])) - 1.2) < 1e-9        # 1.1 trimmed up onto 1.2
     assert abs(float(selector.effort_at_rank(ranks[3])) - 1.2) < 1e-9        # 1.35 trimmed down onto 1.2
     assert int(np.argmin(cost - selector._static[cands])) in (2, 3)
+    # Within eq. 6's d / 1.25 .. d * 1.25 the trim is free; beyond it d carries the intensity the
+    # candidate lacks (0.5 -> 1.2 wants d 3.2: capped at 1.6), paying per unit of |log d|.
+    free = np.abs(ranks - target)
+    inside = (d >= 1.0 / 1.25 - 1e-12) & (d <= 1.25 + 1e-12)
+    np.testing.assert_allclose((cost - selector._static[cands] - free)[inside], 0.0, atol=1e-12)
+    assert d[1] == 1.6 and cost[1] - selector._static[1] - free[1] > 0.0
+    assert ranks[1] > selector.motion_rank(np.array([fixed[1] + 1.25 * (effort[1] - fixed[1])]))[0]
     # The motion's scale is linear in W (eq. 4's differences stay differences of W), 0 and 1 at
     # a calm and an energetic window of the library.
     low, high = selector.effort_at_rank(0.0), selector.effort_at_rank(1.0)

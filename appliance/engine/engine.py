@@ -10,6 +10,10 @@ transitions; the switch itself happens at the boundary) and, with ``switch_at = 
 also at every bar or beat inside a segment (carry on or switch to a better-fitting candidate of the
 same segment). Each decision also sets the target of the displacement factor d (eq. 6), which is
 ramped in continuously. A switch aligns the incoming root on the shown one and blends the rest.
+Between decisions the visitor is looked at on every beat: one who moved far from the level the
+last decision acted on gets a decision on that beat (:meth:`DanceEngine._react`), so a step of the
+visitor shows in the dance within a bar; and the opening, chosen before anything was heard, is
+corrected once the visitor has been heard for ``_OPENING_S``.
 
 State is a handful of small arrays; the decision log is a bounded deque: memory stays flat over
 weeks. Everything depends only on the database, the samples, the settings and the seed.
@@ -66,6 +70,9 @@ _GOVERN_GAP_S = 0.1      # frames further apart than this (a stall, a seek) are 
 _GOVERN_STEPS = 6        # most poses tried for how far towards the wanted pose a held frame goes
 _GOVERN_CLOSE = 0.96     # a held frame whose largest step is this share of the cap is close enough
 _GOVERN_AIM = 0.99       # share of the cap a step of the share aims at (the step is not quite linear)
+_REACT_CHANGE = 0.45    # a visitor this far (on [0, 1]) from the last decision's level is answered on a beat
+_OPENING_S = 0.5         # the blind opening is corrected once the visitor has been heard this long
+_REACT_WINDOW_S = 0.5    # what the visitor did over this long is what a reaction reads
 
 
 @dataclass
@@ -182,6 +189,8 @@ class DanceEngine:
         self._user_level = self.settings.neutral_intensity
         self._aim = self.settings.neutral_intensity
         self._last_decision_t = 0.0
+        self._react_at = math.inf   # song time of the next look at the visitor (_react)
+        self._opening = False       # the opening was chosen before the visitor was heard
 
     # ================================================================ public API
     def push_samples(self, samples: np.ndarray) -> None:
@@ -232,6 +241,8 @@ class DanceEngine:
         self._last_decision_t = t
         self._user_level = self.user.meter(t)
         self._d_target = 1.0
+        self._react_at = t + _OPENING_S
+        self._opening = True
         self._begin(t)
         self._last_t = t
 
@@ -244,6 +255,8 @@ class DanceEngine:
             self.restart(t)
         t = max(t, self._last_t)
         self._run_events(t)
+        if t >= self._react_at:
+            self._react(t)
         # d's ramp and the facing turn advance on the beat clock too: they pause on the beats.
         dtau = -self._clock(self._last_t) + self._clock(t)   # t last: the frame's poses reuse it
         self._ramp_d(dtau)
@@ -398,7 +411,51 @@ class DanceEngine:
                 self.last_decision_seconds = time.perf_counter() - started
 
     # ================================================================ decisions
-    def _decide(self, t: float, kind: int, segment: int, offset: float) -> None:
+    def _react(self, t: float) -> None:
+        """On a beat between decisions, answer a visitor who changed since the last one.
+
+        Decisions come on bars; a visitor who livens up or calms down just after one would wait a
+        bar to be seen, and the dance a blend more to follow. So on each beat the visitor's last
+        ``_REACT_WINDOW_S`` is looked at (without learning) and, when it is ``_REACT_CHANGE`` or
+        more from the level the last decision acted on, a decision is taken on that beat. The
+        decision reads eq. 2 over its own window (since the last decision, as every decision
+        does), not the short look: the dance then follows the visitor's change window by window
+        in proportion, which is what the intensity-change correlation measures (a decision acting
+        on the last half second alone moved the dance by changes the windows did not show).
+
+        Not within a blend of another decision, nor of the next one (which reads the visitor
+        anyway: a window shorter than a blend shows the blend, not the dance), nor while a
+        segment's switch is pending, nor with ``switch_at = "segment"`` (the paper's schedule).
+        The first look, ``_OPENING_S`` after the start, is on no beat: the opening was chosen
+        before the visitor was heard.
+        """
+        opening = self._opening
+        self._react_at = self._beat_after(t)
+        s = self.settings
+        gap = max(s.blend_s, 0.25)
+        if s.switch_at == "segment" or self._pending is not None or not self.user.sensing(t):
+            return
+        if not opening and t - self._last_decision_t < gap:
+            return
+        if self._next_decision_time() - t < gap:
+            return
+        if not opening and abs(self.user.level(t, _REACT_WINDOW_S, _REACT_WINDOW_S) - self._user_level) < _REACT_CHANGE:
+            return
+        started = time.perf_counter()
+        self._decide(t, _INSIDE, self._playing.segment, self._playing.offset, reaction=True)
+        self.last_decision_seconds = time.perf_counter() - started
+
+    def _beat_after(self, t: float) -> float:
+        """The first beat after ``t`` (the song loops); infinity without beats."""
+        if len(self._beats) == 0 or self._period <= 0.0:
+            return math.inf
+        loop = max(math.floor(t / self._period), 0)
+        index = int(np.searchsorted(self._beats, t - loop * self._period, side="right"))
+        if index < len(self._beats):
+            return loop * self._period + float(self._beats[index])
+        return (loop + 1) * self._period + float(self._beats[0])
+
+    def _decide(self, t: float, kind: int, segment: int, offset: float, reaction: bool = False) -> None:
         playing = self._playing
         level = self.user.window_intensity(t, t - self._last_decision_t)
         change = level - self._user_level
@@ -426,7 +483,8 @@ class DanceEngine:
             self.selector.remember(choice.candidate)
         self._user_level = level
         self._last_decision_t = t
-        self._log(t, kind, choice, level, change, target)
+        self._opening = False
+        self._log(t, kind, choice, level, change, target, reaction=reaction)
 
     def _played_effort(self, playing: _Playing, t0: float, t1: float) -> tuple[float, float]:
         """Summed W and its unscaled part (rad/s x frames) of the frames ``playing`` shows in [t0, t1]."""
@@ -486,9 +544,11 @@ class DanceEngine:
         return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of,
                                             Window(effort_of, d6, min(until, m1) - t, self._d))
 
-    def _log(self, t: float, kind: int, choice: Choice, level: float, change: float, target: float) -> None:
+    def _log(self, t: float, kind: int, choice: Choice, level: float, change: float, target: float,
+             reaction: bool = False) -> None:
         c = choice.candidate
-        label = "start" if choice.how == "start" else ("segment" if kind == _END else self.settings.switch_at)
+        label = "start" if choice.how == "start" else (
+            "segment" if kind == _END else "beat" if reaction else self.settings.switch_at)
         record = {
             "t": round(t, 6), "kind": label,
             "how": choice.how, "music_segment": int(self._segment_of(c, kind)), "candidate": c,

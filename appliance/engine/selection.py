@@ -46,6 +46,7 @@ _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a 
 _POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
 _BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
 _NEAR_WIDTH = 128           # a free choice looks at the 2 x this candidates nearest the target
+_CARRY_COST = 0.5           # per unit of |log d| beyond eq. 6's trim band (d carrying what the library lacks)
 
 
 @dataclass(frozen=True)
@@ -231,14 +232,21 @@ class Selector:
         if s.d_ramp_s > 0.0 and window.seconds > 0.0:
             ratio = s.d_ramp_s / window.seconds
             lag = ratio * (1.0 - math.exp(-1.0 / ratio))
+        carry = 0.0
         if s.d_trim > 0.0:
             wanted = ((self.effort_at_rank(target) - fixed) / scaled - lag * window.d_now) / (1.0 - lag)
-            d = np.minimum(np.maximum(wanted, window.d / (1.0 + s.d_trim)), window.d * (1.0 + s.d_trim))
-            d = np.minimum(np.maximum(d, s.d_min), cap)
+            d = np.minimum(np.maximum(wanted, s.d_min), cap)
+            # Within d / (1 + d_trim) .. d * (1 + d_trim) of eq. 6's d the trim is free. Beyond it d
+            # carries an intensity the library lacks where the visitor asks for it (a calm library,
+            # an energetic visitor: eq. 6's d returns to 1 once the visitor stays energetic), up to
+            # d_max and the candidate's speed cap, at a cost per unit of |log d| past the band, so
+            # that a candidate which has the intensity itself is still preferred.
+            low, high = window.d / (1.0 + s.d_trim), window.d * (1.0 + s.d_trim)
+            carry = _CARRY_COST * np.log(np.maximum(np.maximum(d / high, low / d), 1.0))
         else:
             d = np.minimum(max(window.d, s.d_min), cap)
         ranks = self.motion_rank(fixed + (lag * window.d_now + (1.0 - lag) * d) * scaled)
-        return np.abs(ranks - target) + self._static[candidates], ranks, d
+        return np.abs(ranks - target) + self._static[candidates] + carry, ranks, d
 
     def _refresh_static(self) -> None:
         """The parts of a candidate's cost that do not depend on the moment, summed once."""

@@ -39,12 +39,20 @@ class EngineSettings:
     d_min, d_max : float
         Clamp on the displacement factor d. d_min is 0.8, not lower: eq. 6 keeps the segment's
         straight line, which turns at a steady rate, and with d well below 1 that steady turn
-        fills in the moments the body stops, so the stops the warp put on the beats blur.
+        fills in the moments the body stops, so the stops the warp put on the beats blur. d_max
+        is 2.5: where a library lacks the intensity a visitor asks for (the 2.5-minute modern
+        one has few energetic candidates), d carries it, each candidate's speed cap and the
+        display's governor still keeping every joint under the library's p99.9 step. Chosen
+        between 1.6 and 2.5 on six GTZAN clips (blues, classical, disco, hiphop, metal, reggae)
+        x both libraries: intensity-change correlation on modern 0.34 -> 0.42 mean, salsa
+        0.51 -> 0.52, beat alignment 4.26x -> 4.23x random real dance.
     d_trim : float
-        Beyond eq. 6: d may be trimmed by up to this fraction (``d / (1 + d_trim)`` ..
-        ``d * (1 + d_trim)``) so that the chosen candidate's Weight Effort over the next window
-        lands on the intensity eq. 4 aims at; the library's own bar-to-bar variation would
-        otherwise read as changes nobody asked for. 0 is the paper's eq. 6 alone.
+        Beyond eq. 6: d is set so that the chosen candidate's Weight Effort over the next window
+        lands on the intensity eq. 4 aims at (the library's own bar-to-bar variation would
+        otherwise read as changes nobody asked for). Within ``d / (1 + d_trim)`` ..
+        ``d * (1 + d_trim)`` of eq. 6's d this trim is free; beyond, d carries what the library
+        lacks (up to d_max and the candidate's speed cap) at a cost per unit of ``|log d|``, so a
+        candidate that has the intensity itself is preferred. 0 is the paper's eq. 6 alone.
     d_ramp_s : float
         Time constant (seconds) with which d moves to its new target: continuous, never a step.
     margin_s : float
@@ -123,7 +131,7 @@ class EngineSettings:
     beta: float = 2.0
     threshold: float = 0.08
     d_min: float = 0.8
-    d_max: float = 1.6
+    d_max: float = 2.5
     d_trim: float = 0.3
     d_ramp_s: float = 0.25
     margin_s: float = 0.5

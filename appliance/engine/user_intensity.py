@@ -5,8 +5,9 @@ control, and both are decided here:
 
 * **Gravity.** A still remote reads 1 g, so the raw sum is dominated by gravity and changes when the
   remote is merely turned. The default (``gravity="track"``) subtracts a slowly tracked gravity
-  vector (an exponential average of the reading, time constant ``gravity_tau_s``): what is left is
-  the user's own acceleration. ``"magnitude"`` uses ``|a| - 1 g`` high-passed the same way (immune to
+  vector (an exponential average of the reading, time constant ``gravity_tau_s``, much shorter for
+  readings near 1 g, which are most likely gravity alone): what is left is the user's own
+  acceleration. ``"magnitude"`` uses ``|a| - 1 g`` high-passed the same way (immune to
   turning, blind to rotation-only motion); ``"keep"`` is the paper's raw sum.
 * **Range.** People differ by an order of magnitude in how hard they move. The window energy (a
   mean, not a sum, so the sample rate does not matter) is taken in decades (log10 g^2) and mapped
@@ -43,13 +44,19 @@ _CHUNK_S = 0.25                                     # eq. 2's window is averaged
 _SILENCE_S = 2.0                                    # no samples this long: treat as no sensor
 _CAPACITY = 1 << 14                                  # samples of history (160 s at 100 Hz)
 # Gravity is tracked slowly (gravity_tau_s) while the hand moves, since a moving hand's mean
-# reading is not gravity; but when the reading's magnitude stays within about 0.1 g of 1 g for a
-# tenth of a second the hand is held still, and whatever it reads then is gravity. Without this,
-# a visitor who stops dancing with the remote turned another way than its dancing average read
-# as energetic for 1.5-2 s (the tracker's error decaying), and the dance calmed a bar late.
-_STILL_BAND_G = 0.1                                  # | |a| - 1 g | under this ...
-_STILL_FOR_S = 0.1                                   # ... for this long: the hand is still
-_STILL_TAU_S = 0.1                                   # gravity's time constant while still
+# reading is not gravity; but a reading whose magnitude is near 1 g is most likely gravity alone,
+# wherever the hand turned it, so the tracker moves faster the nearer to 1 g the reading is: its
+# rate is 1 / gravity_tau_s + w / _NEAR_TAU_S with w = exp(-((|a| - 1 g) / _NEAR_G)^2). A calm
+# hand (|a| within a few tenths of a g of 1 g) re-reads gravity in a few tenths of a second; an
+# energetic one passes 1 g only briefly. Without this a visitor who calmed down with the remote
+# turned another way than its dancing average read as energetic for 1.5-2 s more (the slow
+# tracker's error decaying), and the dance calmed a bar or two late. A hard "held still" band
+# (0.1 g for 0.1 s) caught a hand held still, not one that calms to a sway. Chosen on simulated
+# right-hand takes of the bench passages against the known dynamic acceleration (the window
+# level's 90th percentile error 0.48 -> 0.35 decades), reported on the left hand (0.57 -> 0.39)
+# and on other clips of both libraries (0.48 -> 0.40).
+_NEAR_G = 0.2                                        # width of "near 1 g"
+_NEAR_TAU_S = 0.2                                    # gravity's time constant at exactly 1 g
 
 
 class UserIntensity:
@@ -65,9 +72,9 @@ class UserIntensity:
         self.present = True
         self._gravity: np.ndarray | None = None
         self._magnitude_mean = 1.0
-        self._moved_t: float | None = None           # last sample whose magnitude was off 1 g
         self._last_sample_t: float | None = None
         self._meter = None                           # short exponential average of energy
+        self._heard_since: float | None = None       # song time of the first sample heard
         self._times = np.empty(_CAPACITY)
         self._energy = np.empty(_CAPACITY)
         self._count = 0
@@ -85,6 +92,8 @@ class UserIntensity:
         if len(samples) == 0:
             return
         energies = self._energies(samples)
+        if self._heard_since is None:
+            self._heard_since = float(samples[0, 0])
         for t, e in zip(samples[-8:, 0].tolist(), energies[-8:].tolist()):
             self._update_meter(t, e)
         self._remember(samples[:, 0], energies)
@@ -118,11 +127,8 @@ class UserIntensity:
             if mode == "track":
                 if self._gravity is None:
                     self._gravity = a.copy()
-                if abs(math.sqrt(float(a @ a)) - 1.0) > _STILL_BAND_G or self._moved_t is None:
-                    self._moved_t = t
-                elif t - self._moved_t >= _STILL_FOR_S:
-                    # Held nearly still: the reading is gravity, wherever the hand turned it.
-                    k = max(k, 1.0 - math.exp(-dt / _STILL_TAU_S))
+                near = math.exp(-((math.sqrt(float(a @ a)) - 1.0) * (1.0 / _NEAR_G)) ** 2)
+                k = 1.0 - math.exp(-dt * (1.0 / tau + near * (1.0 / _NEAR_TAU_S)))
                 self._gravity += k * (a - self._gravity)
                 dyn = a - self._gravity
                 out[i] = float(dyn @ dyn)
@@ -141,15 +147,17 @@ class UserIntensity:
         self._meter = (t, value + k * (e - value))
 
     # ------------------------------------------------------------------ output
-    def window(self, t_end: float, length: float) -> float | None:
+    def window(self, t_end: float, length: float, shortest: float | None = None) -> float | None:
         """Eq. 2 over ``[t_end - length, t_end)`` as an energy (g^2); None when no samples.
+
+        The window is at least ``shortest`` long (default ``window_min_s``).
 
         The mean energy of each quarter second, averaged in decades (a geometric mean): a plain
         mean over a window that is half energetic, half calm reads nearly as energetic as the
         energetic half (energy spans decades), so a visitor who calms down would be seen a whole
         window later than one who livens up. In decades both steps show half-way at once.
         """
-        length = max(length, self.settings.window_min_s)
+        length = max(length, self.settings.window_min_s if shortest is None else shortest)
         times = self._times[:self._count]
         lo, hi = np.searchsorted(times, [t_end - length, t_end])
         if hi <= lo:
@@ -171,16 +179,23 @@ class UserIntensity:
         self._learn(level, max(length, self.settings.window_min_s))
         return self.normalize(level)
 
-    def level(self, t_end: float, length: float) -> float:
-        """Like :meth:`window_intensity` but without learning: a look at the visitor now."""
+    def level(self, t_end: float, length: float, shortest: float | None = None) -> float:
+        """Like :meth:`window_intensity` but without learning: a look at the visitor now (over at
+        least ``shortest`` seconds, default ``window_min_s``)."""
         if not self.sensing(t_end):
             return self.settings.neutral_intensity
-        energy = self.window(t_end, length)
+        energy = self.window(t_end, length, shortest)
         return self.settings.neutral_intensity if energy is None else self.normalize(_decades(energy))
 
     def meter(self, t: float) -> float:
-        """Instantaneous intensity in [0, 1] for a display meter (no learning)."""
-        if not self.sensing(t) or self._meter is None:
+        """Instantaneous intensity in [0, 1] for a display meter (no learning).
+
+        Neutral until the meter has averaged ``_METER_TAU_S`` of samples: the first sample alone
+        (gravity only, by definition) would read as the stillest visitor there is, and the dance
+        would open on its calmest candidate whoever holds the remote.
+        """
+        if (not self.sensing(t) or self._meter is None or self._heard_since is None
+                or t - self._heard_since < _METER_TAU_S):
             return self.settings.neutral_intensity
         return self.normalize(_decades(self._meter[1]))
 
@@ -215,6 +230,7 @@ class UserIntensity:
         self._count = 0
         self._last_sample_t = None
         self._meter = None
+        self._heard_since = None
 
     def update_settings(self, settings: EngineSettings) -> None:
         self.settings = settings

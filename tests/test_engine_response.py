@@ -1,0 +1,151 @@
+"""The visitor is felt within a bar: steps both ways, an energetic visitor from the first second.
+
+Real material end to end: a database built from shared salsa clips, mirrored visitor takes made
+from captured dancers' right hands (calm salsa, energetic modern dance) written as WitMotion
+recordings and replayed through the box's own serial driver, the engine on a virtual clock. The
+dance's motion intensity is the mean joint angular speed over a trailing beat, as in
+bench/bench_dance.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from appliance.database import SongDatabase
+from appliance.engine import DanceEngine, EngineSettings
+from appliance.engine.render import load_sensor, render_frames
+from appliance.engine.user_intensity import UserIntensity
+from appliance.sensors import recording
+from engine_fixtures import real_database
+
+TEMPO = 120.0
+BAR_S = 4 * 60.0 / TEMPO
+SONG_S, STEP_S = 48.0, 16.0     # calm / energetic / calm (and its mirror), steps at 16 s and 32 s
+FPS = 30.0
+CALM = [("cmu_60_61_salsa/60_15_scaled.bvh", 20.0, 34.0), ("cmu_60_61_salsa/60_14_scaled.bvh", 8.0, 14.0)]
+ENERGETIC = [("cmu_005_modern_dance/005_06.bvh", 0.0, 7.3), ("cmu_005_modern_dance/005_19.bvh", 0.0, 7.1),
+             ("cmu_005_modern_dance/005_08.bvh", 0.0, 6.0)]
+
+
+def _passages(shared, pool, seconds):
+    from offline_tools.sensor_take import ClipSpec
+
+    specs, total, i = [], 0.0, 0
+    while total < seconds - 1e-9:
+        path, a, b = pool[i % len(pool)]
+        use = min(b - a, seconds - total)
+        specs.append(ClipSpec(str(shared / "mocap" / path), a, a + use))
+        total += use
+        i += 1
+    return specs
+
+
+def _take(shared, tmp, name, order) -> np.ndarray:
+    """A take of thirds from ``order``'s pools, as a WitMotion recording replayed by the driver."""
+    from offline_tools.sensor_take import make_take, simulate_force
+
+    lengths = (STEP_S, STEP_S, SONG_S - 2 * STEP_S + 1.0)
+    specs = [spec for pool, seconds in zip(order, lengths) for spec in _passages(shared, pool, seconds)]
+    header, records = make_take(simulate_force(specs, "right_hand", 100.0), "witmotion", 100.0)
+    path = tmp / f"{name}.jsonl"
+    recording.write_take(path, header, records)
+    return load_sensor(f"replay://{path}")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory, shared_data):
+    tmp = tmp_path_factory.mktemp("response")
+    files = sorted((shared_data / "mocap" / "cmu_60_61_salsa").glob("*.bvh"))[:8]
+    db = SongDatabase.load(real_database(tmp / "salsa.dbx", files, seconds=SONG_S, tempo=TEMPO,
+                                         max_frames=2400, stride=10))
+    # Every calm third opens with the same calm passage: 60_14's first seconds hold a lively
+    # moment of the captured hand (the visitor is not calm yet), which would be no test of the engine.
+    takes = {"calm_first": _take(shared_data, tmp, "calm_first", (CALM, ENERGETIC, CALM)),
+             "lively_first": _take(shared_data, tmp, "lively_first", (ENERGETIC, CALM, ENERGETIC[::-1]))}
+    levels = {name: _level(db, samples) for name, samples in takes.items()}
+    return db, levels
+
+
+def _level(db, samples: np.ndarray) -> np.ndarray:
+    """Per frame: mean joint angular speed of the rendered dance over a trailing beat."""
+    engine = DanceEngine(db, EngineSettings(), seed=0)
+    engine.set_sensor_present(True)
+    run = render_frames(engine, samples, 0.0, FPS, int(SONG_S * FPS))
+    dance = replace(db.skeleton(run["rotations"], run["root"]), frame_time=1.0 / FPS)
+    speed = dance.angular_speed().mean(axis=1)
+    beat = int(round(60.0 / TEMPO * FPS))
+    sums = np.concatenate([[0.0], np.cumsum(speed)])
+    index = np.arange(1, len(speed) + 1)
+    low = np.maximum(index - beat, 0)
+    return (sums[index] - sums[low]) / (index - low)
+
+
+def _bars_to_half(level: np.ndarray, step_t: float, old: float, new: float) -> float:
+    """Bars from ``step_t`` until ``level`` is half-way from ``old`` to ``new`` and still is a quarter bar later."""
+    t = np.arange(len(level)) / FPS
+    beyond = (level - 0.5 * (old + new)) * np.sign(new - old) >= 0.0
+    hold = int(round(0.25 * BAR_S * FPS))
+    held = beyond & np.concatenate([beyond[hold:], np.ones(hold, dtype=bool)])
+    crossed = np.flatnonzero((t >= step_t) & held)
+    return float((t[crossed[0]] - step_t) / BAR_S) if len(crossed) else np.inf
+
+
+def _median(level: np.ndarray, t0: float, t1: float) -> float:
+    t = np.arange(len(level)) / FPS
+    return float(np.median(level[(t >= t0) & (t < t1)]))
+
+
+@pytest.mark.parametrize("take, step, direction", [
+    ("calm_first", 1, "up"), ("calm_first", 2, "down"), ("lively_first", 1, "down"), ("lively_first", 2, "up")])
+def test_a_step_of_the_visitor_shows_half_way_in_the_dance_within_a_bar(world, take, step, direction):
+    db, levels = world
+    level = levels[take]
+    at = step * STEP_S
+    old = _median(level, at - 0.75 * STEP_S, at)
+    new = _median(level, at + 2.0 * BAR_S, min(at + STEP_S, SONG_S))
+    assert (new > old) == (direction == "up"), f"the dance did not follow the visitor {direction}: {old:.2f} -> {new:.2f}"
+    assert abs(new - old) > 0.2 * max(old, new)   # a step of the dance, not its noise
+    assert _bars_to_half(level, at, old, new) <= 1.0
+
+
+def test_a_visitor_energetic_from_the_first_second_gets_energetic_dance_in_the_first_bar(world):
+    _, levels = world
+    calm = _median(levels["calm_first"], 0.25 * STEP_S, STEP_S)
+    lively = _median(levels["lively_first"], 0.25 * STEP_S, STEP_S)
+    assert lively > 1.2 * calm
+    assert _bars_to_half(levels["lively_first"], 0.0, calm, lively) <= 1.0
+
+
+def _turned_hand(sway_g: float, seconds: float = 8.0, stop_at: float = 4.0, rate: float = 100.0) -> np.ndarray:
+    """``(N, 4)``: hard shaking pointing one way, then a gentle sway along gravity turned 90 degrees."""
+    rng = np.random.default_rng(3)
+    t = np.arange(int(seconds * rate)) / rate
+    shaking = t < stop_at
+    accel = np.where(shaking[:, None], [0.6, 1.0, 0.0], [1.0, 0.0, 0.0])
+    accel[shaking] += rng.normal(size=(int(shaking.sum()), 3))
+    later = t[~shaking]
+    accel[~shaking] += sway_g * np.column_stack([np.sin(2 * np.pi * later), np.cos(2.6 * np.pi * later),
+                                                 np.zeros(len(later))])
+    return np.column_stack([t, accel])
+
+
+def test_a_visitor_who_calms_to_a_sway_reads_calm_in_the_next_second_whichever_way_the_remote_points():
+    # A swaying hand is never held still (its reading's magnitude swings 0.2 g about 1 g), yet its
+    # reading is near 1 g, so gravity is re-read: the sway reads calm a second after the shaking.
+    user = UserIntensity(EngineSettings())
+    user.push(_turned_hand(0.2))
+    assert user.level(4.0, 1.0) > 0.9
+    assert user.level(5.0, 1.0) < 0.15
+
+
+def test_the_meter_reads_neutral_until_the_visitor_has_been_heard():
+    # The first sample is gravity alone: read as it is, everyone would open on the stillest dance.
+    user = UserIntensity(EngineSettings())
+    samples = _turned_hand(0.0)
+    user.push(samples[:1])
+    assert user.meter(0.0) == EngineSettings().neutral_intensity
+    user.push(samples[1:60])
+    assert user.meter(0.59) > 0.9
