@@ -39,12 +39,20 @@ class EngineSettings:
     d_min, d_max : float
         Clamp on the displacement factor d. d_min is 0.8, not lower: eq. 6 keeps the segment's
         straight line, which turns at a steady rate, and with d well below 1 that steady turn
-        fills in the moments the body stops, so the stops the warp put on the beats blur.
+        fills in the moments the body stops, so the stops the warp put on the beats blur. d_max
+        is 2.5: where a library lacks the intensity a visitor asks for (the 2.5-minute modern
+        one has few energetic candidates), d carries it, each candidate's speed cap and the
+        display's governor still keeping every joint under the library's p99.9 step. Chosen
+        between 1.6 and 2.5 on six GTZAN clips (blues, classical, disco, hiphop, metal, reggae)
+        x both libraries: intensity-change correlation on modern 0.34 -> 0.42 mean, salsa
+        0.51 -> 0.52, beat alignment 4.26x -> 4.23x random real dance.
     d_trim : float
-        Beyond eq. 6: d may be trimmed by up to this fraction (``d / (1 + d_trim)`` ..
-        ``d * (1 + d_trim)``) so that the chosen candidate's Weight Effort over the next window
-        lands on the intensity eq. 4 aims at; the library's own bar-to-bar variation would
-        otherwise read as changes nobody asked for. 0 is the paper's eq. 6 alone.
+        Beyond eq. 6: d is set so that the chosen candidate's Weight Effort over the next window
+        lands on the intensity eq. 4 aims at (the library's own bar-to-bar variation would
+        otherwise read as changes nobody asked for). Within ``d / (1 + d_trim)`` ..
+        ``d * (1 + d_trim)`` of eq. 6's d this trim is free; beyond, d carries what the library
+        lacks (up to d_max and the candidate's speed cap) at a cost per unit of ``|log d|``, so a
+        candidate that has the intensity itself is preferred. 0 is the paper's eq. 6 alone.
     d_ramp_s : float
         Time constant (seconds) with which d moves to its new target: continuous, never a step.
     margin_s : float
@@ -108,6 +116,15 @@ class EngineSettings:
         the beat alignment rose with it (4.1x random real dance at 0.5, 4.6x at 0.7, 4.9x at 0.85,
         5.0x at 0.95) while the frames the governor holds back grew (3.6 % to 5.2 %); 0.85 is the
         smallest value within 5 % of the best. Other songs were scored with it (bench_dance.py).
+    react_change : float
+        Between decisions (bars), answer on the next beat a visitor whose last half second is this
+        far (on the [0, 1] scale) from the level the last decision acted on; 0 (default) answers at
+        the decisions only. On six GTZAN clips x both libraries (bench_dance.py), 0.45 brought the
+        slowest step up from 3.7 to 1.15 bars and 11 of 12 steps up within a bar (7 of 12 off),
+        but lowered the intensity-change correlation from 0.70 to 0.57 on average (a reaction
+        moves the dance inside the window the visitor changed in) and barely moved the steps down,
+        which the visitor's own reading bounds; so it is off unless an installation wants the
+        quicker answer.
     warp_keys : str
         What the time warp puts on the beats: ``"kinematic"`` (default) the moments the joints'
         positions stop (minima of mean joint speed, computed from the pool when the engine
@@ -123,7 +140,7 @@ class EngineSettings:
     beta: float = 2.0
     threshold: float = 0.08
     d_min: float = 0.8
-    d_max: float = 1.6
+    d_max: float = 2.5
     d_trim: float = 0.3
     d_ramp_s: float = 0.25
     margin_s: float = 0.5
@@ -148,6 +165,7 @@ class EngineSettings:
     max_warp: float = 0.25
     beat_snap_fraction: float = 0.45
     beat_ease: float = 0.85
+    react_change: float = 0.0
     warp_keys: str = "kinematic"
     foot_lock: bool = True
 
@@ -200,6 +218,7 @@ _BOUNDS: dict[str, tuple] = {
     "range_low_pct": (float, 0.0, 100.0), "range_high_pct": (float, 0.0, 100.0),
     "range_min_decades": (float, 0.0, 6.0), "neutral_intensity": (float, 0.0, 1.0),
     "max_warp": (float, 0.0, 0.5), "beat_snap_fraction": (float, 0.0, 0.5), "beat_ease": (float, 0.0, 0.95),
+    "react_change": (float, 0.0, 1.0),
     "warp_keys": (str, WARP_KEYS),
     "foot_lock": (bool,),
 }
