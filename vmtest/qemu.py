@@ -54,6 +54,38 @@ class Image:
         return self.disk.is_file() and self.kernel.is_file() and self.key.is_file()
 
 
+def kvm_starts_kernel(image: Image, workdir: Path, timeout: float = 20) -> tuple[bool, str]:
+    """Whether a KVM guest gets as far as the kernel's first line: a bare kernel, no disk, early
+    console on the serial port. Here a KVM guest hangs right after the boot loader's EDD probe,
+    which a full boot only shows as no SSH after minutes; this says it in seconds."""
+    if not Path("/dev/kvm").exists():
+        return False, "no /dev/kvm"
+    log = workdir / "kvm-probe.log"
+    log.unlink(missing_ok=True)
+    machine = ["qemu-system-aarch64", "-M", "virt"] if image.arch == "arm64" else ["qemu-system-x86_64", "-M", "q35"]
+    console = "ttyAMA0" if image.arch == "arm64" else "ttyS0"
+    argv = [*machine, "-accel", "kvm", "-cpu", "host", "-m", "256", "-kernel", str(image.kernel),
+            "-append", f"console={console} earlyprintk=serial,{console},115200 panic=-1",
+            "-no-reboot", "-display", "none", "-vga", "none", "-monitor", "none", "-serial", f"file:{log}"]
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            text = log.read_text(errors="replace") if log.exists() else ""
+            if "Linux version" in text:
+                return True, "the kernel started"
+            if proc.poll() is not None:
+                return False, f"QEMU exited {proc.returncode}: {proc.stderr.read().decode(errors='replace')[-300:]}"
+            time.sleep(0.5)
+        tail = (log.read_text(errors="replace") if log.exists() else "").strip().splitlines()[-1:]
+        return False, f"no kernel line on the serial console within {timeout:.0f} s (last: {tail})"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
 @dataclass
 class Box:
     """A QEMU guest booted from an overlay over the image (the overlay is the box's SD card)."""

@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-from vmtest.qemu import Box, BoxError, Image, quote
+from vmtest.qemu import Box, BoxError, Image, kvm_starts_kernel, quote
 
 REPO = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -142,6 +142,12 @@ def boot(box: Box, report: Report, timeout: float = 600) -> str:
     deadline, and TCG is used from then on if it does not come up."""
     accel_info = report.data.setdefault("accel", {})
     if box.accel == "kvm" and "kvm_ok" not in accel_info:
+        started, why = kvm_starts_kernel(box.image, box.workdir)
+        if not started:
+            accel_info.update(kvm_ok=False, used="tcg", kvm_failure=why)
+            say(f"KVM does not start the kernel ({why}): TCG (software emulation)")
+            box.accel = "tcg"
+    if box.accel == "kvm" and "kvm_ok" not in accel_info:
         start = box.power_on()
         try:
             seconds = box.wait_ssh(90)
@@ -193,19 +199,58 @@ def main_pid(box: Box) -> int:
 
 
 # ---------------------------------------------------------------------------------- workstation side
-def song_database(song: Path, work: Path) -> Path:
-    """The song's database, built on this workstation (cached beside the image)."""
+def song_database(song: Path) -> Path:
+    """The song's database, built on this workstation (cached beside the image, keyed by the song
+    and the database format; a cached one this checkout's loader refuses is built again)."""
+    from appliance.database import FORMAT_VERSION, load_database
+    from appliance.errors import DatabaseError
     digest = hashlib.sha256(song.read_bytes()).hexdigest()[:12]
-    out = CACHE / "vm-databases" / f"{song.stem}-{digest}.dbx"
-    if not out.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        say(f"building the database of {song.name}")
-        tmp = out.with_suffix(".tmp.dbx")
-        subprocess.run([str(BIN / "dancebox-build"), "db", "--music", str(song), "--library",
-                        str(DATA / "mocap"), "--skeleton", "daz", "--out", str(tmp), "--jobs", "2",
-                        "--json"], check=True, capture_output=True, timeout=1800)
-        tmp.replace(out)
+    out = CACHE / "vm-databases" / f"{song.stem}-{digest}-v{FORMAT_VERSION}.dbx"
+    if out.exists():
+        try:
+            load_database(out)
+            return out
+        except DatabaseError as exc:
+            say(f"the cached database is refused ({exc}): building it again")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    say(f"building the database of {song.name}")
+    start = time.monotonic()
+    tmp = out.with_suffix(".tmp.dbx")
+    result = subprocess.run([str(BIN / "dancebox-build"), "db", "--music", str(song), "--library",
+                             str(DATA / "mocap"), "--skeleton", "daz", "--out", str(tmp), "--jobs", "2",
+                             "--json"], capture_output=True, timeout=1800)
+    if result.returncode != 0:
+        raise BoxError(f"dancebox-build db for {song.name} exited {result.returncode}:\n"
+                       + result.stderr.decode(errors="replace")[-1500:])
+    tmp.replace(out)
+    say(f"built {out.name} in {time.monotonic() - start:.0f} s")
     return out
+
+
+class Background:
+    """A workstation job run while the box boots and installs (the databases): its result or its
+    exception, handed over when the test needs it."""
+
+    def __init__(self, func: Callable[[], object]):
+        import threading
+        self._result: object = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(func,), daemon=True)
+        self._thread.start()
+
+    def _run(self, func: Callable[[], object]) -> None:
+        try:
+            self._result = func()
+        except BaseException as exc:  # handed to the caller of result()
+            self._error = exc
+
+    def result(self, timeout: float = 3600) -> object:
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            raise BoxError(f"the workstation's background job is still running after {timeout:.0f} s")
+        if self._error is not None:
+            raise self._error
+        return self._result
 
 
 def deploy_argv(box: Box, database: Path, song: Path, *extra: str) -> list[str]:
@@ -288,6 +333,8 @@ class ApplianceTest:
         self.box: Box | None = None
         self.songs = [DATA / s for s in SONGS]
         self.databases: list[Path] = []
+        # Built (or checked) on the workstation while the box boots and installs.
+        self.building = Background(lambda: [song_database(s) for s in self.songs])
 
     # -- a: image, boot, install
     def run(self) -> int:
@@ -324,6 +371,13 @@ class ApplianceTest:
     def finish(self) -> int:
         r = self.report
         if self.box is not None:
+            if self.box.running():
+                # The guest's journal of every boot, for reading what a failed check met.
+                try:
+                    journal = self.box.ssh("sudo journalctl --no-pager -o short-monotonic", timeout=180, check=False)
+                    (self.out / "journal.txt").write_bytes(journal.stdout)
+                except BoxError:
+                    pass
             self.box.power_cut()
             for log in sorted(self.run_dir.glob("console-*.log")):
                 shutil.copy(log, self.out / log.name)
@@ -387,7 +441,11 @@ class ApplianceTest:
 
     # -- b: deploy
     def deploy(self) -> str:
-        self.databases = [song_database(s, self.run_dir) for s in self.songs]
+        waited = time.monotonic()
+        self.databases = self.building.result()
+        waited = time.monotonic() - waited
+        if waited > 1:
+            say(f"waited {waited:.0f} s for the workstation's databases")
         start = time.monotonic()
         result = subprocess.run(deploy_argv(self.box, self.databases[0], self.songs[0]),
                                 capture_output=True, timeout=900)
