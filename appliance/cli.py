@@ -95,16 +95,20 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
         return 130
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(modules: tuple[str, ...] = COMMAND_MODULES) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dancebox", description="dancebox: live music-driven dance on a small box")
     subparsers = parser.add_subparsers(dest="command", required=True)
     _register_db(subparsers)
-    register_modules(subparsers, COMMAND_MODULES)
+    register_modules(subparsers, modules)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command(build_parser(), argv)
+    words = sys.argv[1:] if argv is None else argv
+    # `dancebox ctl` is what scripts poll: registering every command imports the engine (numpy,
+    # the motion code), seconds on a Pi and 10-20 s on an emulated box, for a socket round trip.
+    modules = ("appliance.control",) if words[:1] == ["ctl"] else COMMAND_MODULES
+    return run_command(build_parser(modules), argv)
 
 
 if __name__ == "__main__":

@@ -191,3 +191,17 @@ def test_paths_over_the_socket_stay_in_the_state_directory(live_daemon, capsys, 
     assert code == 1 and not reply["ok"] and "vendor_id" in reply["error"]  # a setting that failed says so
     status = json.loads(ctl(capsys, "--json", "--socket", path, "status")[1])
     assert "vendor_id" in status["sensor_error"] and status["halted"] is None
+
+
+def test_ctl_loads_neither_numpy_nor_the_engine(tmp_path):
+    # Scripts and the booted-box test poll `dancebox ctl status`: importing the engine for a socket
+    # round trip took 10-20 s on an emulated box. A fresh interpreter shows what ctl imports.
+    import subprocess
+    import sys
+    probe = ("import sys; from appliance import cli; code = cli.main(['ctl', '--socket', sys.argv[1], "
+             "'--json', 'status']); print(sorted(m for m in sys.modules if m == 'numpy' or "
+             "m.startswith('appliance.engine')))")
+    result = subprocess.run([sys.executable, "-c", probe, str(tmp_path / "none.sock")],
+                            capture_output=True, text=True, timeout=60)
+    assert "is the dancebox service running" in result.stdout + result.stderr
+    assert result.stdout.strip().splitlines()[-1] == "[]"
