@@ -104,6 +104,9 @@ class Box:
         self.overlay = self.workdir / "box.qcow2"
         self.qmp_path = self.workdir / "qmp.sock"
         self.known_hosts = self.workdir / "known_hosts"
+        # One SSH connection shared by the test's commands (OpenSSH multiplexing): a login costs
+        # 5-20 s on a loaded emulated box, a command over the open connection under one.
+        self.control_path = self.workdir / "ssh-mux"
         if not self.overlay.exists():
             subprocess.run(["qemu-img", "create", "-q", "-f", "qcow2", "-F", "qcow2",
                             "-b", str(self.image.disk), str(self.overlay)], check=True)
@@ -152,6 +155,7 @@ class Box:
 
     def power_cut(self) -> None:
         """Pull the plug: SIGKILL QEMU, no shutdown, no flush inside the guest."""
+        self.close_ssh()
         if self.proc is not None and self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=30)
@@ -167,9 +171,20 @@ class Box:
             return ""
 
     # ------------------------------------------------------------------ SSH
+    def mux_options(self) -> list[str]:
+        return ["-o", "ControlMaster=auto", "-o", f"ControlPath={self.control_path}",
+                "-o", "ControlPersist=120"]
+
+    def close_ssh(self) -> None:
+        """End the shared connection (before the box goes away, so no command waits on a dead one)."""
+        if self.control_path.exists():
+            subprocess.run(["ssh", "-F", "/dev/null", "-o", f"ControlPath={self.control_path}",
+                            "-O", "exit", "tech@127.0.0.1"], capture_output=True, timeout=30)
+            self.control_path.unlink(missing_ok=True)
+
     def ssh_argv(self, command: str, tty: bool = False) -> list[str]:
         return ["ssh", "-F", "/dev/null", "-p", str(self.port), "-i", str(self.image.key),
-                "-o", "IdentitiesOnly=yes", "-o", "BatchMode=yes",
+                *self.mux_options(), "-o", "IdentitiesOnly=yes", "-o", "BatchMode=yes",
                 "-o", "StrictHostKeyChecking=accept-new",
                 "-o", f"UserKnownHostsFile={self.known_hosts}", "-o", "ConnectTimeout=10",
                 "-o", "ServerAliveInterval=5", "-o", "ServerAliveCountMax=6", "-o", "LogLevel=ERROR",
@@ -205,13 +220,14 @@ class Box:
                 last = result.stderr.decode(errors="replace").strip()
             except subprocess.TimeoutExpired:
                 last = "ssh timed out"
+            self.close_ssh()  # a master made just before the box went down would hold a dead link
             time.sleep(2)
         raise BoxError(f"no SSH after {timeout:.0f} s (last: {last}); console tail:\n"
                        f"{_tail(self.console().encode(), 30)}")
 
     def copy_to(self, local: Path, remote: str, timeout: float = 300) -> None:
         argv = ["scp", "-q", "-F", "/dev/null", "-P", str(self.port), "-i", str(self.image.key),
-                "-o", "IdentitiesOnly=yes", "-o", "BatchMode=yes",
+                *self.mux_options(), "-o", "IdentitiesOnly=yes", "-o", "BatchMode=yes",
                 "-o", "StrictHostKeyChecking=accept-new",
                 "-o", f"UserKnownHostsFile={self.known_hosts}", "-o", "LogLevel=ERROR",
                 str(local), f"tech@127.0.0.1:{remote}"]
@@ -219,7 +235,7 @@ class Box:
 
     def copy_from(self, remote: str, local: Path, timeout: float = 300) -> None:
         argv = ["scp", "-q", "-F", "/dev/null", "-P", str(self.port), "-i", str(self.image.key),
-                "-o", "IdentitiesOnly=yes", "-o", "BatchMode=yes",
+                *self.mux_options(), "-o", "IdentitiesOnly=yes", "-o", "BatchMode=yes",
                 "-o", f"UserKnownHostsFile={self.known_hosts}", "-o", "LogLevel=ERROR",
                 f"tech@127.0.0.1:{remote}", str(local)]
         subprocess.run(argv, check=True, timeout=timeout, capture_output=True)

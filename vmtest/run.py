@@ -55,6 +55,17 @@ GUEST_AUDIO_DEVICE = "hw:0,0"
 # itself (Notifier.grace). What remains is an emulated CPU shared with other jobs, where an
 # ordinary frame can stall for seconds and opening a database outlasts the 60 s start timeout:
 # the emulated box gets a drop-in with these.
+# docs/installing.md's way to keep hid-wiimote off the remote. The blacklist alone leaves the
+# remote with no driver at all, so no hidraw node: hid-generic steps aside for the devices on the
+# kernel's special-driver list, the Wii Remote among them. ignore_special_drivers makes it take
+# them. The docs say reboot; the sysfs write is the same for an hid module loaded already.
+HID_PARAM = "/sys/module/hid/parameters/ignore_special_drivers"
+WIIMOTE_DRIVER_OFF = (
+    "printf 'blacklist hid_wiimote\\noptions hid ignore_special_drivers=1\\n' | sudo tee "
+    f"/etc/modprobe.d/dancebox-wiimote.conf >/dev/null && (sudo modprobe -r hid-wiimote 2>/dev/null;"
+    f" [ ! -e {HID_PARAM} ] || echo 1 | sudo tee {HID_PARAM} >/dev/null)")
+WIIMOTE_DRIVER_ON = (f"sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf && ([ ! -e {HID_PARAM} ] || "
+                     f"echo 0 | sudo tee {HID_PARAM} >/dev/null) && sudo modprobe hid-wiimote")
 TCG_WATCHDOG_SEC = 30
 TCG_START_SEC = 600
 
@@ -403,8 +414,7 @@ class ApplianceTest:
         # The technician's preparation, as docs/installing.md says: sound card module (here the
         # loopback card stands in for HDMI audio) and hid-wiimote kept off the remote.
         box.ssh("echo snd-aloop | sudo tee /etc/modules-load.d/dancebox-test-audio.conf >/dev/null"
-                " && sudo modprobe snd-aloop"
-                " && echo 'blacklist hid_wiimote' | sudo tee /etc/modprobe.d/dancebox-wiimote.conf >/dev/null")
+                " && sudo modprobe snd-aloop && " + WIIMOTE_DRIVER_OFF)
         # The sound device as docs/installing.md says to set it: the card's `hw:` name, no ALSA
         # plugin. Through `default` (plug) every underrun of the emulated box aborted the daemon
         # in alsa-lib 1.2.8 (pcm_plugin.c: snd_pcm_plugin_status: Assertion `status->appl_ptr ==
@@ -476,12 +486,17 @@ class ApplianceTest:
             return st if ok else None
         return check
 
+    def advanced(self, st: dict, what: str, timeout: float = 120) -> dict:
+        """A later status whose song position differs from `st`'s: the status is made once per
+        frame, and an emulated box draws a frame every few seconds."""
+        return wait_for(f"{what} to move from {st['position']} s", lambda: (
+            lambda later: later if later.get("position") != st["position"] else None)(status(self.box)),
+            timeout, every=2)
+
     def ctl_status(self) -> str:
         st = wait_for("the deployed song to play", self.playing(self.databases[0].name), 600, every=5)
         first = st["position"]
-        time.sleep(3)
-        later = status(self.box)
-        assert later["position"] != first, f"the song position does not move: {first} -> {later['position']}"
+        later = self.advanced(st, "the song position")
         return (f"song {st['song']}, position {first} -> {later['position']}, audio {st['audio']},"
                 f" display {st['display']}, fps {st['fps']}")
 
@@ -497,7 +512,8 @@ class ApplianceTest:
                   f" /tmp/capture.wav & sleep 0.05; date +%s.%N > /tmp/t1; wait; "
                   f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json; echo; cat /tmp/t0 /tmp/t1; cat /tmp/st1.json")
         # Two `ctl status` (a Python start each) and arecord: minutes on a loaded emulated CPU.
-        lines = box.out(script, timeout=300).splitlines()
+        # (ctl's JSON ends with its own newline: blank lines are not fields.)
+        lines = [line for line in box.out(script, timeout=300).splitlines() if line.strip()]
         st0, t0, t1 = json.loads(lines[0]), float(lines[1]), float(lines[2])
         box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
         shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
@@ -530,20 +546,32 @@ class ApplianceTest:
         assert st.get("display") == "hdmi" and not st.get("display_error"), (
             f"the daemon has no KMS display: display {st.get('display')}, error {st.get('display_error')}")
         first = box.screendump(self.run_dir / "screen-1.png")
-        time.sleep(1.5)
-        second = box.screendump(self.run_dir / "screen-2.png")
-        a, b = load_png(first), load_png(second)
+        a = load_png(first)
+        colours = len(np.unique(a.reshape(-1, 3)[::97], axis=0))
+        assert colours > 20, f"the screen is flat ({colours} colours): no rendered scene ({modes})"
+        # An emulated box draws a frame every few seconds (llvmpipe on an emulated CPU): dump
+        # until the picture changes, and check that what changed is a figure, not the screen.
+        second = self.run_dir / "screen-2.png"
+        fractions = []
+
+        def moved() -> float:
+            b = load_png(box.screendump(second))
+            fractions.append(float(np.any(np.abs(a - b) > 24, axis=2).mean()))
+            return fractions[-1] > 0.001
+        start = time.monotonic()
+        wait_for("the screen to change (a new frame)", moved, 120, every=0.5)
+        b = load_png(second)
         for src in (first, second):
             shutil.copy(src, self.out / src.name)
-        colours = len(np.unique(a.reshape(-1, 3)[::97], axis=0))
         changed = np.any(np.abs(a - b) > 24, axis=2)
         fraction = float(changed.mean())
-        assert colours > 20, f"the screen is flat ({colours} colours): no rendered scene ({modes})"
-        assert 0.001 < fraction < 0.5, (f"between two dumps 1.5 s apart {fraction:.2%} of the pixels "
-                                        "changed: no dancer moving")
+        assert fraction < 0.5, (f"{fraction:.2%} of the pixels changed between two dumps: the whole "
+                                "screen, not a dancer moving")
         ys, xs = np.nonzero(changed)
         return (f"{driver} {a.shape[1]}x{a.shape[0]}, {colours} colours, {fraction:.2%} pixels moved "
-                f"(box x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}); connectors: {modes}")
+                f"(box x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}) in a dump "
+                f"{time.monotonic() - start:.1f} s after the first ({len(fractions)} dumps); "
+                f"status fps {st.get('fps')}; connectors: {modes}")
 
     # -- d: the remote
     def start_remote(self, unit: str) -> None:
@@ -561,52 +589,58 @@ class ApplianceTest:
     def remote(self) -> str:
         box, unit = self.box, "dancebox-test-wiimote"
         self.start_remote(unit)
-        node = wait_for("a hidraw node for the uhid remote", lambda: box.out(
-            "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 240)
+        try:
+            node = wait_for("a hidraw node for the uhid remote", lambda: box.out(
+                "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 240)
+        except AssertionError as exc:
+            hid = box.out("for d in /sys/bus/hid/devices/*; do echo $d driver=$(basename \"$(readlink $d/driver)\");"
+                          " done; lsmod | grep -i hid; dmesg | grep -i hid | tail -5; true", check=False)
+            raise AssertionError(f"{exc}\nHID devices and drivers:\n{hid.strip()}") from None
         assert "dancebox" in node and "crw-rw----" in node, f"the udev rule did not apply: {node}"
         link = box.out("readlink -f /dev/dancebox-wiimote; true").strip()
         assert link.startswith("/dev/hidraw"), f"no /dev/dancebox-wiimote symlink: {node}"
         driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
+        param = box.out(f"sudo cat {HID_PARAM}; true").strip()
         first = wait_for("the daemon to read the remote", self.sensor_samples, 300, every=3)
-        time.sleep(3)
-        later = self.sensor_samples()
-        assert later > first, f"samples stopped: {first} -> {later}"
+        later = wait_for(f"the daemon's samples to grow past {first}",
+                         lambda: (lambda n: n if n > first else 0)(self.sensor_samples()), 120, every=3)
         fake = self.remote_state(unit)
         asked = set(fake["counts"])
         for need in ("out11", "out15", "out17", "out12"):
             assert need in asked, f"the daemon never sent {need} (LEDs/status/read/mode): {fake['counts']}"
         st = status(box)
         self.report.data["remote"] = {"driver": driver, "fake": fake["counts"], "sensor": st.get("sensor")}
-        return (f"{link} ({node.splitlines()[0].split()[0]} group dancebox), HID driver {driver}; daemon read "
+        return (f"{link} ({node.splitlines()[0].split()[0]} group dancebox), HID driver {driver} "
+                f"(hid-wiimote blacklisted, hid ignore_special_drivers={param}); daemon read "
                 f"{first} -> {later} samples; the fake answered {fake['counts']}; user intensity "
                 f"{st.get('user_intensity')}")
 
     def remote_with_kernel_driver(self) -> str:
         box, unit = self.box, "dancebox-test-wiimote"
-        box.ssh(f"sudo systemctl stop {unit}; sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf;"
-                " sudo modprobe hid-wiimote", timeout=60)
-        time.sleep(5)
+        box.ssh(f"sudo systemctl stop {unit}; {WIIMOTE_DRIVER_ON}", timeout=60)
         try:
             self.start_remote(unit)
             # The fake's Python starts slowly on a loaded emulated CPU: wait for its HID device.
-            wait_for("the uhid remote's HID device", lambda: box.out(
-                "ls /sys/bus/hid/devices/ | grep -i ':057E:'; true").strip(), 240)
-            time.sleep(8)
-            driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
+            driver = wait_for("a driver bound to the uhid remote", lambda: box.out(
+                "for d in /sys/bus/hid/devices/0005:057E:*/driver; do basename $(readlink $d); done"
+                " 2>/dev/null; true").strip(), 240)
             inputs = box.out("grep -h '^N: Name=' /proc/bus/input/devices | grep -i nintendo; true").strip()
             before = self.sensor_samples()
-            time.sleep(4)
-            after = self.sensor_samples()
+            start = time.monotonic()
+            try:
+                wait_for("the daemon's samples to grow", lambda: self.sensor_samples() > before, 180, every=3)
+            except AssertionError:
+                pass  # what happens with the driver bound is the observation, not a failure
+            after, seconds = self.sensor_samples(), time.monotonic() - start
             fake = self.remote_state(unit)
             st = status(box)
         finally:
-            box.ssh(f"sudo systemctl stop {unit}; echo 'blacklist hid_wiimote' | sudo tee "
-                    "/etc/modprobe.d/dancebox-wiimote.conf >/dev/null; sudo modprobe -r hid-wiimote; true")
+            box.ssh(f"sudo systemctl stop {unit}; {WIIMOTE_DRIVER_OFF}; true", timeout=60)
         self.report.data["remote_with_hid_wiimote"] = {"driver": driver, "inputs": inputs,
                                                        "samples": [before, after], "fake": fake["counts"]}
         # Not a failure either way: the observation is what the closing note and the docs report.
         return (f"HID driver {driver}; kernel input devices {inputs.splitlines() or 'none'}; daemon samples "
-                f"{before} -> {after} in 4 s; modes asked {[k for k in fake['counts'] if k.startswith('mode')]}; "
+                f"{before} -> {after} in {seconds:.0f} s; modes asked {[k for k in fake['counts'] if k.startswith('mode')]}; "
                 f"sensor {st.get('sensor')}")
 
     # -- e: faults
@@ -674,6 +708,7 @@ class ApplianceTest:
     def reboot(self) -> str:
         box = self.box
         box.ssh("sudo systemctl reboot", check=False, timeout=30)
+        box.close_ssh()
         wait_for("SSH to go away", lambda: box.ssh("true", check=False, timeout=15).returncode != 0, 120, every=1)
         start = time.monotonic()
         box.wait_ssh(600)
@@ -708,9 +743,7 @@ class ApplianceTest:
         remote = box.out(f"sha256sum $(readlink -f {SONG_DIR}/current.dbx)").split()[0]
         assert remote == local[name], f"{name} on the box is not the file deployed (sha256 {remote})"
         position = st["position"]
-        time.sleep(3)
-        moved = status(box)["position"]
-        assert moved != position, "the song does not advance after the power cut"
+        moved = self.advanced(st, "the song after the power cut")["position"]
         return (f"power cut after the commit; boot plays {name} (sha256 matches the workstation's file),"
                 f" position {position} -> {moved}")
 
@@ -738,9 +771,7 @@ class ApplianceTest:
         assert not torn, f"files torn by the power cut (sha256 differs from the workstation's): {torn}"
         assert name in local and current == name, f"plays {name}, current.dbx -> {current}"
         position = st["position"]
-        time.sleep(3)
-        moved = status(self.box)["position"]
-        assert moved != position, f"the song does not advance after the power cut ({position} s)"
+        moved = self.advanced(st, "the song after the power cut")["position"]
         return {"database": name, "song": st.get("song"), "position": [position, moved]}
 
     def random_power_cut(self, n: int) -> str:
