@@ -423,6 +423,10 @@ class ApplianceTest:
                 f"sudo sed -i 's/^device = \"\"$/device = \"{GUEST_AUDIO_DEVICE}\"/' /etc/dancebox/config.toml && "
                 f"grep -q '^device = \"{GUEST_AUDIO_DEVICE}\"' /etc/dancebox/config.toml")
         if box.accel == "tcg":
+            # An emulated CPU keeps the audio callback from the interpreter for a second at times:
+            # a deeper buffer, as a slow box would be given (the position counts the latency).
+            box.ssh("sudo sed -i 's/^latency = 0.1$/latency = 0.5/' /etc/dancebox/config.toml && "
+                    "grep -q '^latency = 0.5' /etc/dancebox/config.toml")
             box.ssh("sudo mkdir -p /etc/systemd/system/dancebox.service.d && printf '[Service]\\n"
                     f"WatchdogSec={TCG_WATCHDOG_SEC}\\nTimeoutStartSec={TCG_START_SEC}\\nEnvironment=PYTHONFAULTHANDLER=1\\n' | sudo tee "
                     "/etc/systemd/system/dancebox.service.d/emulated-cpu.conf >/dev/null")
@@ -505,37 +509,48 @@ class ApplianceTest:
         box = self.box
         song, rate = read_wav(self.songs[0])
         cards = box.out("cat /proc/asound/cards; aplay -l 2>&1 | head -20")
-        seconds = 6
-        # The position before and after the capture, on the guest's own clock beside it.
-        script = (f"{STATUS} > /tmp/st0.json; date +%s.%N > /tmp/t0; "
-                  f"sudo arecord -q -D plughw:CARD=Loopback,DEV=1 -f S16_LE -c 1 -r {rate} -d {seconds}"
-                  f" /tmp/capture.wav & sleep 0.05; date +%s.%N > /tmp/t1; wait; "
-                  f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json; echo; cat /tmp/t0 /tmp/t1; cat /tmp/st1.json")
-        # Two `ctl status` (a Python start each) and arecord: minutes on a loaded emulated CPU.
+        seconds = 8
+        # The position before and after the capture; the capture's start stamped by the shell
+        # that becomes arecord (sudo alone takes a good part of a second on an emulated box).
+        script = (f"{STATUS} > /tmp/st0.json; "
+                  f"sudo sh -c 'date +%s.%N > /tmp/t1; exec arecord -q -D plughw:CARD=Loopback,DEV=1"
+                  f" -f S16_LE -c 1 -r {rate} -d {seconds} /tmp/capture.wav'; "
+                  f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json /tmp/t1 /tmp/st1.json")
         # (ctl's JSON ends with its own newline: blank lines are not fields.)
         lines = [line for line in box.out(script, timeout=300).splitlines() if line.strip()]
-        st0, t0, t1 = json.loads(lines[0]), float(lines[1]), float(lines[2])
+        st0, t1, st1 = json.loads(lines[0]), float(lines[1]), json.loads(lines[2])
         box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
         shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
         capture, crate = read_wav(self.run_dir / "capture.wav")
         assert crate == rate, f"captured at {crate} Hz, the song is {rate} Hz"
         level = float(np.sqrt(np.mean(capture ** 2)))
         assert level > 30, f"the loopback capture is silent (RMS {level:.1f}); cards:\n{cards}"
-        # Skip arecord's first half second (it starts after the ssh command's date stamps).
-        skip = int(0.5 * rate)
-        score, offset = locate(capture[skip:], song)
-        assert score > 0.6, f"the capture is not the song (best normalised correlation {score:.2f})"
+        # Second by second: an emulated CPU starves the audio thread now and then (an underrun
+        # is a gap of silence, after which the song goes on a little later), so the whole
+        # capture is not one piece of the song; each clean second is.
+        duration = len(song) / rate
+        windows = [(k, *locate(capture[k * rate:(k + 1) * rate], song)) for k in range(len(capture) // rate)]
+        clean = [(k, offset) for k, score, offset in windows if score > 0.8]
+        scores = [round(score, 2) for _, score, _ in windows]
+        assert len(clean) >= len(windows) / 2, (
+            f"the capture is not the song: {len(clean)} of {len(windows)} seconds match it "
+            f"(normalised correlation per second {scores})")
         # Where the song should have been when the capture began, from the daemon's position.
         # (The status is as old as the frame that made it: seconds, on a loaded emulated CPU.)
-        expected = (st0["position"] + (t1 - st0.get("published_at", t0))) % (len(song) / rate)
-        lag = (offset - skip) / rate - expected
-        lag = (lag + len(song) / rate / 2) % (len(song) / rate) - len(song) / rate / 2
-        self.report.data["audio"] = {"correlation": round(score, 3), "lag_s": round(lag, 3),
-                                     "device": st0.get("audio"), "rms": round(level, 1)}
-        assert abs(lag) < 0.35, (f"sound and dance out of sync: the capture is at song time "
-                                 f"{(offset - skip) / rate:.2f} s, the daemon said {expected:.2f} s")
-        return (f"capture correlates {score:.2f} with {self.songs[0].name}; sound vs the dance's clock "
-                f"{lag * 1000:+.0f} ms; {st0.get('audio')}")
+        expected = (st0["position"] + (t1 - st0["published_at"])) % duration
+        lags = [((offset / rate - k - expected) + duration / 2) % duration - duration / 2 for k, offset in clean]
+        # Underruns only delay the sound (and the dance's clock with it) after the status was
+        # read: the first clean second is the one to hold the daemon's word against.
+        lag = lags[0]
+        self.report.data["audio"] = {"windows_correlation": scores, "lag_s": [round(x, 3) for x in lags],
+                                     "device": st0.get("audio"), "rms": round(level, 1),
+                                     "fps": [st0.get("fps"), st1.get("fps")]}
+        assert abs(lag) < 0.35, (f"sound and dance out of sync: second {clean[0][0]} of the capture is "
+                                 f"at song time {clean[0][1] / rate:.2f} s, the daemon's clock says "
+                                 f"{(expected + clean[0][0]) % duration:.2f} s (lags {lags})")
+        return (f"{len(clean)} of {len(windows)} captured seconds are {self.songs[0].name} (correlation "
+                f"{scores}); sound vs the dance's clock {lag * 1000:+.0f} ms (then {[round(x * 1000) for x in lags[1:]]} ms);"
+                f" {st0.get('audio')}, fps {st0.get('fps')}")
 
     def display(self) -> str:
         box = self.box
