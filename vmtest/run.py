@@ -440,6 +440,9 @@ class ApplianceTest:
         assert result.returncode == 0, (f"install.sh exited {result.returncode}:\n"
                                         + "\n".join(log.decode(errors='replace').splitlines()[-25:]))
         seconds = time.monotonic() - start
+        # install.sh added the technician to group dancebox ("log in again for it to take
+        # effect"): the shared connection still has the old groups, and ctl needs the new one.
+        box.close_ssh()
         steps = install_steps(log.decode(errors="replace"))
         self.report.data["install"] = {"seconds": round(seconds, 1), "slowest_steps": steps[:6]}
         compilers = box.out("for c in gcc cc c++ clang; do command -v $c; done; true").split()
