@@ -66,7 +66,7 @@ WIIMOTE_DRIVER_OFF = (
     f" [ ! -e {HID_PARAM} ] || echo 1 | sudo tee {HID_PARAM} >/dev/null)")
 WIIMOTE_DRIVER_ON = (f"sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf && ([ ! -e {HID_PARAM} ] || "
                      f"echo 0 | sudo tee {HID_PARAM} >/dev/null) && sudo modprobe hid-wiimote")
-TCG_WATCHDOG_SEC = 30
+TCG_WATCHDOG_SEC = 60  # 30 s: a frame outlasted it on a host loaded 5-fold (watchdog kill mid-check)
 TCG_START_SEC = 600
 
 
@@ -614,6 +614,19 @@ class ApplianceTest:
         st = status(self.box)
         return sum(s.get("samples") or 0 for s in st.get("sensors", []) if s.get("state") == "connected")
 
+    def samples_growing(self, first: int) -> Callable[[], int]:
+        """True-ish when two status reads in a row show the sample count rising. A daemon the
+        watchdog restarts meanwhile (a 30 s frame on a loaded emulated box) counts from 0
+        again: then its own count has to rise."""
+        previous = [first]
+
+        def check() -> int:
+            n = self.sensor_samples()
+            rising = n > previous[0]
+            previous[0] = n
+            return n if rising else 0
+        return check
+
     def remote(self) -> str:
         box, unit = self.box, "dancebox-test-wiimote"
         self.start_remote(unit)
@@ -630,8 +643,7 @@ class ApplianceTest:
         driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
         param = box.out(f"sudo cat {HID_PARAM}; true").strip()
         first = wait_for("the daemon to read the remote", self.sensor_samples, 300, every=3)
-        later = wait_for(f"the daemon's samples to grow past {first}",
-                         lambda: (lambda n: n if n > first else 0)(self.sensor_samples()), 120, every=3)
+        later = wait_for(f"the daemon's samples to grow past {first}", self.samples_growing(first), 180, every=3)
         fake = self.remote_state(unit)
         asked = set(fake["counts"])
         for need in ("out11", "out15", "out17", "out12"):
@@ -656,7 +668,7 @@ class ApplianceTest:
             before = self.sensor_samples()
             start = time.monotonic()
             try:
-                wait_for("the daemon's samples to grow", lambda: self.sensor_samples() > before, 180, every=3)
+                wait_for("the daemon's samples to grow", self.samples_growing(before), 180, every=3)
             except AssertionError:
                 pass  # what happens with the driver bound is the observation, not a failure
             after, seconds = self.sensor_samples(), time.monotonic() - start
