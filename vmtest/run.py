@@ -513,15 +513,14 @@ class ApplianceTest:
         song, rate = read_wav(self.songs[0])
         cards = box.out("cat /proc/asound/cards; aplay -l 2>&1 | head -20")
         seconds = 8
-        # The position before and after the capture; the capture's start stamped by the shell
-        # that becomes arecord (sudo alone takes a good part of a second on an emulated box).
-        script = (f"{STATUS} > /tmp/st0.json; "
-                  f"sudo sh -c 'date +%s.%N > /tmp/t1; arecord -q -D plughw:CARD=Loopback,DEV=1"
-                  f" -f S16_LE -c 1 -r {rate} -d {seconds} /tmp/capture.wav; date +%s.%N > /tmp/t2'; "
-                  f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json /tmp/t1 /tmp/t2 /tmp/st1.json")
-        # (ctl's JSON ends with its own newline: blank lines are not fields.)
-        lines = [line for line in box.out(script, timeout=300).splitlines() if line.strip()]
-        st0, t1, t2, st1 = json.loads(lines[0]), float(lines[1]), float(lines[2]), json.loads(lines[3])
+        with wave.open(str(self.songs[0]), "rb") as handle:
+            channels = handle.getnchannels()
+        # Recorded by the box's own Python (sounddevice), which says when the first sample was
+        # taken and reads the daemon's status just before: the loopback's other side, hw:0,1.
+        command = (f"sudo /opt/dancebox/bin/python {GUEST_REPO}/vmtest/guest/capture.py /tmp/capture.wav"
+                   f" --device hw:0,1 --rate {rate} --channels {channels} --seconds {seconds}")
+        result = json.loads(box.out(command, timeout=300).strip().splitlines()[-1])
+        st0, t1 = result["status"], result["first_sample_at"]
         box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
         shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
         capture, crate = read_wav(self.run_dir / "capture.wav")
@@ -540,30 +539,20 @@ class ApplianceTest:
             f"(normalised correlation per second {scores})")
         # Where the song should have been when the capture began, from the daemon's position.
         # (The status is as old as the frame that made it: seconds, on a loaded emulated CPU.)
-        # When the first sample was taken lies between two stamps: t1, before arecord started
-        # (an emulated box takes a third of a second to start it and open the card), and t2
-        # minus the capture's length, after it ended (closing is quicker). The lag measured
-        # from each brackets the true one; their middle is the estimate.
-        def lags_from(capture_start: float) -> list[float]:
-            expected = (st0["position"] + (capture_start - st0["published_at"])) % duration
-            return [((offset / rate - k - expected) + duration / 2) % duration - duration / 2
-                    for k, offset in clean]
-        late, early = lags_from(t1), lags_from(t2 - len(capture) / rate)
+        expected = (st0["position"] + (t1 - st0["published_at"])) % duration
+        lags = [((offset / rate - k - expected) + duration / 2) % duration - duration / 2 for k, offset in clean]
         # Underruns only delay the sound (and the dance's clock with it) after the status was
         # read: the first clean second is the one to hold the daemon's word against.
-        lag = (late[0] + early[0]) / 2
-        self.report.data["audio"] = {"windows_correlation": scores, "lag_s": round(lag, 3),
-                                     "lag_bracket_s": [round(early[0], 3), round(late[0], 3)],
-                                     "lags_from_start_s": [round(x, 3) for x in late],
-                                     "device": st0.get("audio"), "rms": round(level, 1),
-                                     "fps": [st0.get("fps"), st1.get("fps")]}
-        assert abs(lag) < 0.35, (f"sound and dance out of sync by {lag:+.2f} s (between {early[0]:+.2f} "
-                                 f"and {late[0]:+.2f} s): second {clean[0][0]} of the capture is at song "
-                                 f"time {clean[0][1] / rate:.2f} s")
+        lag = lags[0]
+        self.report.data["audio"] = {"windows_correlation": scores, "lag_s": [round(x, 3) for x in lags],
+                                     "status_age_s": round(t1 - st0["published_at"], 2),
+                                     "device": st0.get("audio"), "rms": round(level, 1), "fps": st0.get("fps")}
+        assert abs(lag) < 0.35, (f"sound and dance out of sync by {lag:+.2f} s: second {clean[0][0]} of the "
+                                 f"capture is at song time {clean[0][1] / rate:.2f} s (lags {lags})")
         return (f"{len(clean)} of {len(windows)} captured seconds are {self.songs[0].name} (correlation "
-                f"{scores}); sound vs the dance's clock {lag * 1000:+.0f} ms (between {early[0] * 1000:+.0f} and "
-                f"{late[0] * 1000:+.0f} ms; later seconds {[round(x * 1000) for x in late[1:]]} ms from the start stamp);"
-                f" {st0.get('audio')}, fps {st0.get('fps')}")
+                f"{scores}); sound vs the dance's clock {lag * 1000:+.0f} ms (later seconds "
+                f"{[round(x * 1000) for x in lags[1:]]} ms); status {t1 - st0['published_at']:.1f} s before the"
+                f" first sample; {st0.get('audio')}, fps {st0.get('fps')}")
 
     def display(self) -> str:
         box = self.box
