@@ -620,8 +620,19 @@ class ApplianceTest:
         box, unit = self.box, "dancebox-test-wiimote"
         self.start_remote(unit)
         try:
-            node = wait_for("a hidraw node for the uhid remote", lambda: box.out(
-                "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 240)
+            # The kernel makes the node (root, 0600) before udev applies the rule: wait for both.
+            listing = [""]
+
+            def node_ready() -> str:
+                listing[0] = box.out("ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip()
+                return listing[0] if "dancebox-wiimote ->" in listing[0] and " dancebox " in listing[0] else ""
+            try:
+                node = wait_for("a hidraw node for the uhid remote, given to group dancebox by the udev rule",
+                                node_ready, 240)
+            except AssertionError as exc:
+                if listing[0]:
+                    raise AssertionError(f"the udev rule did not apply: {listing[0]}") from exc
+                raise
         except AssertionError as exc:
             hid = box.out("for d in /sys/bus/hid/devices/*; do echo $d driver=$(basename \"$(readlink $d/driver)\");"
                           " done; lsmod | grep -i hid; dmesg | grep -i hid | tail -5; true", check=False)
