@@ -423,10 +423,6 @@ class ApplianceTest:
                 f"sudo sed -i 's/^device = \"\"$/device = \"{GUEST_AUDIO_DEVICE}\"/' /etc/dancebox/config.toml && "
                 f"grep -q '^device = \"{GUEST_AUDIO_DEVICE}\"' /etc/dancebox/config.toml")
         if box.accel == "tcg":
-            # An emulated CPU keeps the audio callback from the interpreter for a second at times:
-            # a deeper buffer, as a slow box would be given (the position counts the latency).
-            box.ssh("sudo sed -i 's/^latency = 0.1$/latency = 0.5/' /etc/dancebox/config.toml && "
-                    "grep -q '^latency = 0.5' /etc/dancebox/config.toml")
             box.ssh("sudo mkdir -p /etc/systemd/system/dancebox.service.d && printf '[Service]\\n"
                     f"WatchdogSec={TCG_WATCHDOG_SEC}\\nTimeoutStartSec={TCG_START_SEC}\\nEnvironment=PYTHONFAULTHANDLER=1\\n' | sudo tee "
                     "/etc/systemd/system/dancebox.service.d/emulated-cpu.conf >/dev/null")
