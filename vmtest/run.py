@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-from vmtest.qemu import Box, BoxError, Image, quote
+from vmtest.qemu import Box, BoxError, Image, kvm_starts_kernel, quote
 
 REPO = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -55,7 +55,18 @@ GUEST_AUDIO_DEVICE = "hw:0,0"
 # itself (Notifier.grace). What remains is an emulated CPU shared with other jobs, where an
 # ordinary frame can stall for seconds and opening a database outlasts the 60 s start timeout:
 # the emulated box gets a drop-in with these.
-TCG_WATCHDOG_SEC = 30
+# docs/installing.md's way to keep hid-wiimote off the remote. The blacklist alone leaves the
+# remote with no driver at all, so no hidraw node: hid-generic steps aside for the devices on the
+# kernel's special-driver list, the Wii Remote among them. ignore_special_drivers makes it take
+# them. The docs say reboot; the sysfs write is the same for an hid module loaded already.
+HID_PARAM = "/sys/module/hid/parameters/ignore_special_drivers"
+WIIMOTE_DRIVER_OFF = (
+    "printf 'blacklist hid_wiimote\\noptions hid ignore_special_drivers=1\\n' | sudo tee "
+    f"/etc/modprobe.d/dancebox-wiimote.conf >/dev/null && (sudo modprobe -r hid-wiimote 2>/dev/null;"
+    f" [ ! -e {HID_PARAM} ] || echo 1 | sudo tee {HID_PARAM} >/dev/null)")
+WIIMOTE_DRIVER_ON = (f"sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf && ([ ! -e {HID_PARAM} ] || "
+                     f"echo 0 | sudo tee {HID_PARAM} >/dev/null) && sudo modprobe hid-wiimote")
+TCG_WATCHDOG_SEC = 60  # 30 s: a frame outlasted it on a host loaded 5-fold (watchdog kill mid-check)
 TCG_START_SEC = 600
 
 
@@ -142,6 +153,12 @@ def boot(box: Box, report: Report, timeout: float = 600) -> str:
     deadline, and TCG is used from then on if it does not come up."""
     accel_info = report.data.setdefault("accel", {})
     if box.accel == "kvm" and "kvm_ok" not in accel_info:
+        started, why = kvm_starts_kernel(box.image, box.workdir)
+        if not started:
+            accel_info.update(kvm_ok=False, used="tcg", kvm_failure=why)
+            say(f"KVM does not start the kernel ({why}): TCG (software emulation)")
+            box.accel = "tcg"
+    if box.accel == "kvm" and "kvm_ok" not in accel_info:
         start = box.power_on()
         try:
             seconds = box.wait_ssh(90)
@@ -193,19 +210,58 @@ def main_pid(box: Box) -> int:
 
 
 # ---------------------------------------------------------------------------------- workstation side
-def song_database(song: Path, work: Path) -> Path:
-    """The song's database, built on this workstation (cached beside the image)."""
+def song_database(song: Path) -> Path:
+    """The song's database, built on this workstation (cached beside the image, keyed by the song
+    and the database format; a cached one this checkout's loader refuses is built again)."""
+    from appliance.database import FORMAT_VERSION, load_database
+    from appliance.errors import DatabaseError
     digest = hashlib.sha256(song.read_bytes()).hexdigest()[:12]
-    out = CACHE / "vm-databases" / f"{song.stem}-{digest}.dbx"
-    if not out.exists():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        say(f"building the database of {song.name}")
-        tmp = out.with_suffix(".tmp.dbx")
-        subprocess.run([str(BIN / "dancebox-build"), "db", "--music", str(song), "--library",
-                        str(DATA / "mocap"), "--skeleton", "daz", "--out", str(tmp), "--jobs", "2",
-                        "--json"], check=True, capture_output=True, timeout=1800)
-        tmp.replace(out)
+    out = CACHE / "vm-databases" / f"{song.stem}-{digest}-v{FORMAT_VERSION}.dbx"
+    if out.exists():
+        try:
+            load_database(out)
+            return out
+        except DatabaseError as exc:
+            say(f"the cached database is refused ({exc}): building it again")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    say(f"building the database of {song.name}")
+    start = time.monotonic()
+    tmp = out.with_suffix(".tmp.dbx")
+    result = subprocess.run([str(BIN / "dancebox-build"), "db", "--music", str(song), "--library",
+                             str(DATA / "mocap"), "--skeleton", "daz", "--out", str(tmp), "--jobs", "2",
+                             "--json"], capture_output=True, timeout=1800)
+    if result.returncode != 0:
+        raise BoxError(f"dancebox-build db for {song.name} exited {result.returncode}:\n"
+                       + result.stderr.decode(errors="replace")[-1500:])
+    tmp.replace(out)
+    say(f"built {out.name} in {time.monotonic() - start:.0f} s")
     return out
+
+
+class Background:
+    """A workstation job run while the box boots and installs (the databases): its result or its
+    exception, handed over when the test needs it."""
+
+    def __init__(self, func: Callable[[], object]):
+        import threading
+        self._result: object = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(func,), daemon=True)
+        self._thread.start()
+
+    def _run(self, func: Callable[[], object]) -> None:
+        try:
+            self._result = func()
+        except BaseException as exc:  # handed to the caller of result()
+            self._error = exc
+
+    def result(self, timeout: float = 3600) -> object:
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            raise BoxError(f"the workstation's background job is still running after {timeout:.0f} s")
+        if self._error is not None:
+            raise self._error
+        return self._result
 
 
 def deploy_argv(box: Box, database: Path, song: Path, *extra: str) -> list[str]:
@@ -288,6 +344,8 @@ class ApplianceTest:
         self.box: Box | None = None
         self.songs = [DATA / s for s in SONGS]
         self.databases: list[Path] = []
+        # Built (or checked) on the workstation while the box boots and installs.
+        self.building = Background(lambda: [song_database(s) for s in self.songs])
 
     # -- a: image, boot, install
     def run(self) -> int:
@@ -324,6 +382,13 @@ class ApplianceTest:
     def finish(self) -> int:
         r = self.report
         if self.box is not None:
+            if self.box.running():
+                # The guest's journal of every boot, for reading what a failed check met.
+                try:
+                    journal = self.box.ssh("sudo journalctl --no-pager -o short-monotonic", timeout=180, check=False)
+                    (self.out / "journal.txt").write_bytes(journal.stdout)
+                except BoxError:
+                    pass
             self.box.power_cut()
             for log in sorted(self.run_dir.glob("console-*.log")):
                 shutil.copy(log, self.out / log.name)
@@ -349,8 +414,7 @@ class ApplianceTest:
         # The technician's preparation, as docs/installing.md says: sound card module (here the
         # loopback card stands in for HDMI audio) and hid-wiimote kept off the remote.
         box.ssh("echo snd-aloop | sudo tee /etc/modules-load.d/dancebox-test-audio.conf >/dev/null"
-                " && sudo modprobe snd-aloop"
-                " && echo 'blacklist hid_wiimote' | sudo tee /etc/modprobe.d/dancebox-wiimote.conf >/dev/null")
+                " && sudo modprobe snd-aloop && " + WIIMOTE_DRIVER_OFF)
         # The sound device as docs/installing.md says to set it: the card's `hw:` name, no ALSA
         # plugin. Through `default` (plug) every underrun of the emulated box aborted the daemon
         # in alsa-lib 1.2.8 (pcm_plugin.c: snd_pcm_plugin_status: Assertion `status->appl_ptr ==
@@ -372,6 +436,9 @@ class ApplianceTest:
         assert result.returncode == 0, (f"install.sh exited {result.returncode}:\n"
                                         + "\n".join(log.decode(errors='replace').splitlines()[-25:]))
         seconds = time.monotonic() - start
+        # install.sh added the technician to group dancebox ("log in again for it to take
+        # effect"): the shared connection still has the old groups, and ctl needs the new one.
+        box.close_ssh()
         steps = install_steps(log.decode(errors="replace"))
         self.report.data["install"] = {"seconds": round(seconds, 1), "slowest_steps": steps[:6]}
         compilers = box.out("for c in gcc cc c++ clang; do command -v $c; done; true").split()
@@ -387,7 +454,11 @@ class ApplianceTest:
 
     # -- b: deploy
     def deploy(self) -> str:
-        self.databases = [song_database(s, self.run_dir) for s in self.songs]
+        waited = time.monotonic()
+        self.databases = self.building.result()
+        waited = time.monotonic() - waited
+        if waited > 1:
+            say(f"waited {waited:.0f} s for the workstation's databases")
         start = time.monotonic()
         result = subprocess.run(deploy_argv(self.box, self.databases[0], self.songs[0]),
                                 capture_output=True, timeout=900)
@@ -418,12 +489,17 @@ class ApplianceTest:
             return st if ok else None
         return check
 
+    def advanced(self, st: dict, what: str, timeout: float = 120) -> dict:
+        """A later status whose song position differs from `st`'s: the status is made once per
+        frame, and an emulated box draws a frame every few seconds."""
+        return wait_for(f"{what} to move from {st['position']} s", lambda: (
+            lambda later: later if later.get("position") != st["position"] else None)(status(self.box)),
+            timeout, every=2)
+
     def ctl_status(self) -> str:
         st = wait_for("the deployed song to play", self.playing(self.databases[0].name), 600, every=5)
         first = st["position"]
-        time.sleep(3)
-        later = status(self.box)
-        assert later["position"] != first, f"the song position does not move: {first} -> {later['position']}"
+        later = self.advanced(st, "the song position")
         return (f"song {st['song']}, position {first} -> {later['position']}, audio {st['audio']},"
                 f" display {st['display']}, fps {st['fps']}")
 
@@ -432,36 +508,47 @@ class ApplianceTest:
         box = self.box
         song, rate = read_wav(self.songs[0])
         cards = box.out("cat /proc/asound/cards; aplay -l 2>&1 | head -20")
-        seconds = 6
-        # The position before and after the capture, on the guest's own clock beside it.
-        script = (f"{STATUS} > /tmp/st0.json; date +%s.%N > /tmp/t0; "
-                  f"sudo arecord -q -D plughw:CARD=Loopback,DEV=1 -f S16_LE -c 1 -r {rate} -d {seconds}"
-                  f" /tmp/capture.wav & sleep 0.05; date +%s.%N > /tmp/t1; wait; "
-                  f"{STATUS} > /tmp/st1.json; cat /tmp/st0.json; echo; cat /tmp/t0 /tmp/t1; cat /tmp/st1.json")
-        # Two `ctl status` (a Python start each) and arecord: minutes on a loaded emulated CPU.
-        lines = box.out(script, timeout=300).splitlines()
-        st0, t0, t1 = json.loads(lines[0]), float(lines[1]), float(lines[2])
+        seconds = 8
+        with wave.open(str(self.songs[0]), "rb") as handle:
+            channels = handle.getnchannels()
+        # Recorded by the box's own Python (sounddevice), which says when the first sample was
+        # taken and reads the daemon's status just before: the loopback's other side, hw:0,1.
+        command = (f"sudo /opt/dancebox/bin/python {GUEST_REPO}/vmtest/guest/capture.py /tmp/capture.wav"
+                   f" --device hw:0,1 --rate {rate} --channels {channels} --seconds {seconds}")
+        result = json.loads(box.out(command, timeout=300).strip().splitlines()[-1])
+        st0, t1 = result["status"], result["first_sample_at"]
         box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
         shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
         capture, crate = read_wav(self.run_dir / "capture.wav")
         assert crate == rate, f"captured at {crate} Hz, the song is {rate} Hz"
         level = float(np.sqrt(np.mean(capture ** 2)))
         assert level > 30, f"the loopback capture is silent (RMS {level:.1f}); cards:\n{cards}"
-        # Skip arecord's first half second (it starts after the ssh command's date stamps).
-        skip = int(0.5 * rate)
-        score, offset = locate(capture[skip:], song)
-        assert score > 0.6, f"the capture is not the song (best normalised correlation {score:.2f})"
+        # Second by second: an emulated CPU starves the audio thread now and then (an underrun
+        # is a gap of silence, after which the song goes on a little later), so the whole
+        # capture is not one piece of the song; each clean second is.
+        duration = len(song) / rate
+        windows = [(k, *locate(capture[k * rate:(k + 1) * rate], song)) for k in range(len(capture) // rate)]
+        clean = [(k, offset) for k, score, offset in windows if score > 0.8]
+        scores = [round(score, 2) for _, score, _ in windows]
+        assert len(clean) >= len(windows) / 2, (
+            f"the capture is not the song: {len(clean)} of {len(windows)} seconds match it "
+            f"(normalised correlation per second {scores})")
         # Where the song should have been when the capture began, from the daemon's position.
         # (The status is as old as the frame that made it: seconds, on a loaded emulated CPU.)
-        expected = (st0["position"] + (t1 - st0.get("published_at", t0))) % (len(song) / rate)
-        lag = (offset - skip) / rate - expected
-        lag = (lag + len(song) / rate / 2) % (len(song) / rate) - len(song) / rate / 2
-        self.report.data["audio"] = {"correlation": round(score, 3), "lag_s": round(lag, 3),
-                                     "device": st0.get("audio"), "rms": round(level, 1)}
-        assert abs(lag) < 0.35, (f"sound and dance out of sync: the capture is at song time "
-                                 f"{(offset - skip) / rate:.2f} s, the daemon said {expected:.2f} s")
-        return (f"capture correlates {score:.2f} with {self.songs[0].name}; sound vs the dance's clock "
-                f"{lag * 1000:+.0f} ms; {st0.get('audio')}")
+        expected = (st0["position"] + (t1 - st0["published_at"])) % duration
+        lags = [((offset / rate - k - expected) + duration / 2) % duration - duration / 2 for k, offset in clean]
+        # Underruns only delay the sound (and the dance's clock with it) after the status was
+        # read: the first clean second is the one to hold the daemon's word against.
+        lag = lags[0]
+        self.report.data["audio"] = {"windows_correlation": scores, "lag_s": [round(x, 3) for x in lags],
+                                     "status_age_s": round(t1 - st0["published_at"], 2),
+                                     "device": st0.get("audio"), "rms": round(level, 1), "fps": st0.get("fps")}
+        assert abs(lag) < 0.35, (f"sound and dance out of sync by {lag:+.2f} s: second {clean[0][0]} of the "
+                                 f"capture is at song time {clean[0][1] / rate:.2f} s (lags {lags})")
+        return (f"{len(clean)} of {len(windows)} captured seconds are {self.songs[0].name} (correlation "
+                f"{scores}); sound vs the dance's clock {lag * 1000:+.0f} ms (later seconds "
+                f"{[round(x * 1000) for x in lags[1:]]} ms); status {t1 - st0['published_at']:.1f} s before the"
+                f" first sample; {st0.get('audio')}, fps {st0.get('fps')}")
 
     def display(self) -> str:
         box = self.box
@@ -472,20 +559,32 @@ class ApplianceTest:
         assert st.get("display") == "hdmi" and not st.get("display_error"), (
             f"the daemon has no KMS display: display {st.get('display')}, error {st.get('display_error')}")
         first = box.screendump(self.run_dir / "screen-1.png")
-        time.sleep(1.5)
-        second = box.screendump(self.run_dir / "screen-2.png")
-        a, b = load_png(first), load_png(second)
+        a = load_png(first)
+        colours = len(np.unique(a.reshape(-1, 3)[::97], axis=0))
+        assert colours > 20, f"the screen is flat ({colours} colours): no rendered scene ({modes})"
+        # An emulated box draws a frame every few seconds (llvmpipe on an emulated CPU): dump
+        # until the picture changes, and check that what changed is a figure, not the screen.
+        second = self.run_dir / "screen-2.png"
+        fractions = []
+
+        def moved() -> float:
+            b = load_png(box.screendump(second))
+            fractions.append(float(np.any(np.abs(a - b) > 24, axis=2).mean()))
+            return fractions[-1] > 0.001
+        start = time.monotonic()
+        wait_for("the screen to change (a new frame)", moved, 120, every=0.5)
+        b = load_png(second)
         for src in (first, second):
             shutil.copy(src, self.out / src.name)
-        colours = len(np.unique(a.reshape(-1, 3)[::97], axis=0))
         changed = np.any(np.abs(a - b) > 24, axis=2)
         fraction = float(changed.mean())
-        assert colours > 20, f"the screen is flat ({colours} colours): no rendered scene ({modes})"
-        assert 0.001 < fraction < 0.5, (f"between two dumps 1.5 s apart {fraction:.2%} of the pixels "
-                                        "changed: no dancer moving")
+        assert fraction < 0.5, (f"{fraction:.2%} of the pixels changed between two dumps: the whole "
+                                "screen, not a dancer moving")
         ys, xs = np.nonzero(changed)
         return (f"{driver} {a.shape[1]}x{a.shape[0]}, {colours} colours, {fraction:.2%} pixels moved "
-                f"(box x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}); connectors: {modes}")
+                f"(box x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()}) in a dump "
+                f"{time.monotonic() - start:.1f} s after the first ({len(fractions)} dumps); "
+                f"status fps {st.get('fps')}; connectors: {modes}")
 
     # -- d: the remote
     def start_remote(self, unit: str) -> None:
@@ -500,55 +599,84 @@ class ApplianceTest:
         st = status(self.box)
         return sum(s.get("samples") or 0 for s in st.get("sensors", []) if s.get("state") == "connected")
 
+    def samples_growing(self, first: int) -> Callable[[], int]:
+        """True-ish when two status reads in a row show the sample count rising. A daemon the
+        watchdog restarts meanwhile (a 30 s frame on a loaded emulated box) counts from 0
+        again: then its own count has to rise."""
+        previous = [first]
+
+        def check() -> int:
+            n = self.sensor_samples()
+            rising = n > previous[0]
+            previous[0] = n
+            return n if rising else 0
+        return check
+
     def remote(self) -> str:
         box, unit = self.box, "dancebox-test-wiimote"
         self.start_remote(unit)
-        node = wait_for("a hidraw node for the uhid remote", lambda: box.out(
-            "ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip(), 240)
+        try:
+            # The kernel makes the node (root, 0600) before udev applies the rule: wait for both.
+            listing = [""]
+
+            def node_ready() -> str:
+                listing[0] = box.out("ls -l /dev/hidraw* /dev/dancebox-wiimote 2>/dev/null; true").strip()
+                return listing[0] if "dancebox-wiimote ->" in listing[0] and " dancebox " in listing[0] else ""
+            try:
+                node = wait_for("a hidraw node for the uhid remote, given to group dancebox by the udev rule",
+                                node_ready, 240)
+            except AssertionError as exc:
+                if listing[0]:
+                    raise AssertionError(f"the udev rule did not apply: {listing[0]}") from exc
+                raise
+        except AssertionError as exc:
+            hid = box.out("for d in /sys/bus/hid/devices/*; do echo $d driver=$(basename \"$(readlink $d/driver)\");"
+                          " done; lsmod | grep -i hid; dmesg | grep -i hid | tail -5; true", check=False)
+            raise AssertionError(f"{exc}\nHID devices and drivers:\n{hid.strip()}") from None
         assert "dancebox" in node and "crw-rw----" in node, f"the udev rule did not apply: {node}"
         link = box.out("readlink -f /dev/dancebox-wiimote; true").strip()
         assert link.startswith("/dev/hidraw"), f"no /dev/dancebox-wiimote symlink: {node}"
         driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
+        param = box.out(f"sudo cat {HID_PARAM}; true").strip()
         first = wait_for("the daemon to read the remote", self.sensor_samples, 300, every=3)
-        time.sleep(3)
-        later = self.sensor_samples()
-        assert later > first, f"samples stopped: {first} -> {later}"
+        later = wait_for(f"the daemon's samples to grow past {first}", self.samples_growing(first), 180, every=3)
         fake = self.remote_state(unit)
         asked = set(fake["counts"])
         for need in ("out11", "out15", "out17", "out12"):
             assert need in asked, f"the daemon never sent {need} (LEDs/status/read/mode): {fake['counts']}"
         st = status(box)
         self.report.data["remote"] = {"driver": driver, "fake": fake["counts"], "sensor": st.get("sensor")}
-        return (f"{link} ({node.splitlines()[0].split()[0]} group dancebox), HID driver {driver}; daemon read "
+        return (f"{link} ({node.splitlines()[0].split()[0]} group dancebox), HID driver {driver} "
+                f"(hid-wiimote blacklisted, hid ignore_special_drivers={param}); daemon read "
                 f"{first} -> {later} samples; the fake answered {fake['counts']}; user intensity "
                 f"{st.get('user_intensity')}")
 
     def remote_with_kernel_driver(self) -> str:
         box, unit = self.box, "dancebox-test-wiimote"
-        box.ssh(f"sudo systemctl stop {unit}; sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf;"
-                " sudo modprobe hid-wiimote", timeout=60)
-        time.sleep(5)
+        box.ssh(f"sudo systemctl stop {unit}; {WIIMOTE_DRIVER_ON}", timeout=60)
         try:
             self.start_remote(unit)
             # The fake's Python starts slowly on a loaded emulated CPU: wait for its HID device.
-            wait_for("the uhid remote's HID device", lambda: box.out(
-                "ls /sys/bus/hid/devices/ | grep -i ':057E:'; true").strip(), 240)
-            time.sleep(8)
-            driver = box.out("for d in /sys/bus/hid/devices/0005:057E:*; do basename $(readlink $d/driver); done").strip()
+            driver = wait_for("a driver bound to the uhid remote", lambda: box.out(
+                "for d in /sys/bus/hid/devices/0005:057E:*/driver; do basename $(readlink $d); done"
+                " 2>/dev/null; true").strip(), 240)
             inputs = box.out("grep -h '^N: Name=' /proc/bus/input/devices | grep -i nintendo; true").strip()
             before = self.sensor_samples()
-            time.sleep(4)
-            after = self.sensor_samples()
+            start = time.monotonic()
+            try:
+                wait_for("the daemon's samples to grow", self.samples_growing(before), 180, every=3)
+            except AssertionError:
+                pass  # what happens with the driver bound is the observation, not a failure
+            after, seconds = self.sensor_samples(), time.monotonic() - start
             fake = self.remote_state(unit)
             st = status(box)
         finally:
-            box.ssh(f"sudo systemctl stop {unit}; echo 'blacklist hid_wiimote' | sudo tee "
-                    "/etc/modprobe.d/dancebox-wiimote.conf >/dev/null; sudo modprobe -r hid-wiimote; true")
+            box.ssh(f"sudo systemctl stop {unit}; {WIIMOTE_DRIVER_OFF}; true", timeout=60)
         self.report.data["remote_with_hid_wiimote"] = {"driver": driver, "inputs": inputs,
                                                        "samples": [before, after], "fake": fake["counts"]}
         # Not a failure either way: the observation is what the closing note and the docs report.
         return (f"HID driver {driver}; kernel input devices {inputs.splitlines() or 'none'}; daemon samples "
-                f"{before} -> {after} in 4 s; modes asked {[k for k in fake['counts'] if k.startswith('mode')]}; "
+                f"{before} -> {after} in {seconds:.0f} s; modes asked {[k for k in fake['counts'] if k.startswith('mode')]}; "
                 f"sensor {st.get('sensor')}")
 
     # -- e: faults
@@ -616,6 +744,7 @@ class ApplianceTest:
     def reboot(self) -> str:
         box = self.box
         box.ssh("sudo systemctl reboot", check=False, timeout=30)
+        box.close_ssh()
         wait_for("SSH to go away", lambda: box.ssh("true", check=False, timeout=15).returncode != 0, 120, every=1)
         start = time.monotonic()
         box.wait_ssh(600)
@@ -650,9 +779,7 @@ class ApplianceTest:
         remote = box.out(f"sha256sum $(readlink -f {SONG_DIR}/current.dbx)").split()[0]
         assert remote == local[name], f"{name} on the box is not the file deployed (sha256 {remote})"
         position = st["position"]
-        time.sleep(3)
-        moved = status(box)["position"]
-        assert moved != position, "the song does not advance after the power cut"
+        moved = self.advanced(st, "the song after the power cut")["position"]
         return (f"power cut after the commit; boot plays {name} (sha256 matches the workstation's file),"
                 f" position {position} -> {moved}")
 
@@ -680,9 +807,7 @@ class ApplianceTest:
         assert not torn, f"files torn by the power cut (sha256 differs from the workstation's): {torn}"
         assert name in local and current == name, f"plays {name}, current.dbx -> {current}"
         position = st["position"]
-        time.sleep(3)
-        moved = status(self.box)["position"]
-        assert moved != position, f"the song does not advance after the power cut ({position} s)"
+        moved = self.advanced(st, "the song after the power cut")["position"]
         return {"database": name, "song": st.get("song"), "position": [position, moved]}
 
     def random_power_cut(self, n: int) -> str:
