@@ -155,3 +155,20 @@ except DisplayError as exc:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "caught: GL error 0x0500" in done.stdout
+
+
+def test_the_progress_line_times_the_frames_not_the_start_up(monkeypatch):
+    import io
+
+    from appliance.engine import render
+
+    clock = iter([0.0, 20.0, 21.0, 22.0])   # 20 s of start-up, then 30 frames a second
+    monkeypatch.setattr(render.time, "perf_counter", lambda: next(clock))
+    out = io.StringIO()
+    bar = render._Progress(300, 30.0, "dancebox render: video", stream=out)
+    bar.update(30)            # the first frames: nothing to time yet
+    bar.update(30)
+    bar.update(30)
+    line = out.getvalue().split("\r")[-1]
+    # 210 frames left at 30 a second: 7 s (counting the start-up it read 70 s).
+    assert "1.0x real time" in line and "   7 s left" in line, line

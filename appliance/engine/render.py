@@ -192,21 +192,29 @@ class _Progress:
         self.stream = stream or sys.stderr
         self.done = 0
         self.began = self.shown = time.perf_counter()
+        # The rate is timed from the first frames done on, not from the start: opening the
+        # display and the encoder take seconds, and counted in they made the first estimate of the
+        # time left many times too long.
+        self._since: tuple[float, int] | None = None
 
     def update(self, count: int) -> None:
         self.done = min(self.done + count, self.total)
         now = time.perf_counter()
+        if self._since is None:
+            self._since = (now, self.done)
         if now - self.shown < 0.5 and self.done < self.total:
             return
         self.shown = now
-        wall = max(now - self.began, 1e-9)
-        speed = self.done / self.fps / wall
-        left = (self.total - self.done) / max(self.done / wall, 1e-9)
+        t0, done0 = self._since
+        wall, frames = now - t0, self.done - done0
+        rate = frames / wall if wall > 0 and frames > 0 else None
+        speed = f"{rate / self.fps:.1f}x real time" if rate else "timing..."
+        left = f"{(self.total - self.done) / rate:4.0f} s left" if rate else ""
         width = 30
         filled = int(width * self.done / max(self.total, 1))
         self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
                           f"{100 * self.done / max(self.total, 1):3.0f}%  {self.done}/{self.total} frames  "
-                          f"{speed:.1f}x real time  {left:4.0f} s left ")
+                          f"{speed}  {left} ")
         self.stream.flush()
 
     def close(self) -> None:
