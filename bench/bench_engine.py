@@ -159,12 +159,7 @@ def main() -> int:
         return compare(data, work, Path(args.baseline), args)
     rows = []
     for song, library in RUNS[:1] if args.quick else RUNS:
-        db_path = work / f"{song}_{library}.dbx"
-        build(data / SONGS[song], data / LIBRARIES[library], db_path, BUILD_ARGS.get(song, []))
-        from appliance.database import SongDatabase
-
-        seconds = min(args.seconds, float(SongDatabase.load(db_path, verify=False).segments[-1, 1]))
-        take = make_take(data, seconds, work / f"take_{int(seconds)}s.jsonl")
+        db_path, take, seconds = prepare(data, work, song, library, args.seconds)
         row = run_one(db_path, take, seconds)
         row["pass"] = verdicts(row)
         rows.append(row)
@@ -173,6 +168,16 @@ def main() -> int:
     if args.json:
         print(json.dumps(rows))
     return 0
+
+
+def prepare(data: Path, work: Path, song: str, library: str, longest: float) -> tuple[Path, str, float]:
+    """The pair's database (built when missing), its take and the seconds played: the song's, at most ``longest``."""
+    from appliance.database import SongDatabase
+
+    db_path = work / f"{song}_{library}.dbx"
+    build(data / SONGS[song], data / LIBRARIES[library], db_path, BUILD_ARGS.get(song, []))
+    seconds = min(longest, float(SongDatabase.load(db_path, verify=False).segments[-1, 1]))
+    return db_path, make_take(data, seconds, work / f"take_{int(seconds)}s.jsonl"), seconds
 
 
 COMPARED = [("start_cpu_s", "start s cpu"), ("start_wall_s", "start s wall"), ("load_s", "load s wall"),
@@ -186,14 +191,9 @@ LEAST = [("least_decision_cpu_ms_p99", "least decision p99 cpu"), ("least_frame_
 
 def compare(data: Path, work: Path, baseline: Path, args) -> int:
     """Time ``baseline``'s engine against this one's, alternating runs, medians side by side."""
-    from appliance.database import SongDatabase
-
     results = []
     for song, library in RUNS[:1] if args.quick else RUNS:
-        db_path = work / f"{song}_{library}.dbx"
-        build(data / SONGS[song], data / LIBRARIES[library], db_path, BUILD_ARGS.get(song, []))
-        seconds = min(args.seconds, float(SongDatabase.load(db_path, verify=False).segments[-1, 1]))
-        take = make_take(data, seconds, work / f"take_{int(seconds)}s.jsonl")
+        db_path, take, seconds = prepare(data, work, song, library, args.seconds)
         old_path = _for_baseline(db_path, baseline)
         runs: dict[str, list[dict]] = {"baseline": [], "this": []}
         for _ in range(max(args.repeats, 1)):
