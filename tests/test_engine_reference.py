@@ -10,6 +10,9 @@ from engine_reference import LIBRARIES, dance, decisions, load_reference, refere
 
 TOLERANCE = 1e-9
 ROUNDED = 1.01e-6   # the decision log rounds its numbers to 6 decimals
+# A decision's cost sums float32 pool arrays; numpy sums them in SIMD lanes as wide as the CPU's
+# (AVX2 or AVX-512), so another machine's cost may differ in its 8th significant digit.
+COST_RELATIVE = 1e-7
 
 
 @pytest.fixture(scope="module")
@@ -41,4 +44,4 @@ def test_the_engine_dances_the_recorded_dance(name, record, databases):
                {k: v for k, v in b.items() if not isinstance(v, float)}
         for key, value in b.items():
             if isinstance(value, float):
-                assert abs(a[key] - value) <= ROUNDED, (key, a, b)
+                assert abs(a[key] - value) <= ROUNDED + COST_RELATIVE * abs(value), (key, a, b)
