@@ -26,7 +26,7 @@ With ``--least-of K`` each of those runs plays the song K times and also reports
 per decision, the least of the K times ("least" rows): the code's own cost, with most of what
 other processes on a shared machine add (interruptions, evicted caches) filtered out.
 
-Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--json] [--baseline DIR [--repeats N] [--least-of K]]``
+Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--library NAME] [--json] [--baseline DIR [--repeats N] [--least-of K]]``
 """
 
 from __future__ import annotations
@@ -146,6 +146,7 @@ def main() -> int:
     parser.add_argument("--work", default="/tmp/dancebox-bench-engine", help="databases and takes go here")
     parser.add_argument("--seconds", type=float, default=90.0, help="longest render per song")
     parser.add_argument("--quick", action="store_true", help="only the first run")
+    parser.add_argument("--library", choices=sorted(LIBRARIES), help="only the runs on this library")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--baseline", help="another checkout of the project: time it against this one")
     parser.add_argument("--repeats", type=int, default=3, help="with --baseline: runs of each, alternating")
@@ -158,7 +159,7 @@ def main() -> int:
     if args.baseline:
         return compare(data, work, Path(args.baseline), args)
     rows = []
-    for song, library in RUNS[:1] if args.quick else RUNS:
+    for song, library in _runs(args):
         db_path, take, seconds = prepare(data, work, song, library, args.seconds)
         row = run_one(db_path, take, seconds)
         row["pass"] = verdicts(row)
@@ -168,6 +169,12 @@ def main() -> int:
     if args.json:
         print(json.dumps(rows))
     return 0
+
+
+def _runs(args) -> list[tuple[str, str]]:
+    """The (song, library) pairs asked for: all, the first (``--quick``), or one library's."""
+    runs = [run for run in RUNS if args.library in (None, run[1])]
+    return runs[:1] if args.quick else runs
 
 
 def prepare(data: Path, work: Path, song: str, library: str, longest: float) -> tuple[Path, str, float]:
@@ -192,7 +199,7 @@ LEAST = [("least_decision_cpu_ms_p99", "least decision p99 cpu"), ("least_frame_
 def compare(data: Path, work: Path, baseline: Path, args) -> int:
     """Time ``baseline``'s engine against this one's, alternating runs, medians side by side."""
     results = []
-    for song, library in RUNS[:1] if args.quick else RUNS:
+    for song, library in _runs(args):
         db_path, take, seconds = prepare(data, work, song, library, args.seconds)
         old_path = _for_baseline(db_path, baseline)
         runs: dict[str, list[dict]] = {"baseline": [], "this": []}

@@ -462,6 +462,56 @@ def test_a_switch_whose_blend_would_swing_a_limb_faster_than_the_library_is_a_la
     assert swing[list(pool).index(choice.candidate)] <= selector._speed_limit
 
 
+def test_the_shortlist_picks_what_pricing_every_candidate_picks(synthetic_db):
+    """It prices the posture of only the candidates that can still win: the pick, its total and
+    its forecast must be those of pricing the whole shortlist, whatever the costs."""
+    selector = Selector(synthetic_db, EngineSettings(pose_weight=2.0, blend_s=0.3), seed=0)
+    joints = len(synthetic_db.parents)
+    rest = ForwardKinematics(synthetic_db.parents, synthetic_db.offsets).positions(
+        np.tile([1.0, 0.0, 0.0, 0.0], (joints, 1)), np.zeros(3))
+    selector.set_swing(synthetic_db.parents, rest, speed_limit=1.0)
+    pool = np.arange(synthetic_db.num_candidates)
+    frame_of = lambda c: np.asarray(synthetic_db.cand_start)[c]   # noqa: E731
+    rng = np.random.default_rng(3)
+    ranks = rng.random(len(pool))
+    for _ in range(40):   # costs closer than the posture terms, and far apart
+        shown = np.asarray(synthetic_db.pool_rotations[int(rng.integers(len(synthetic_db.pool_rotations)))],
+                           dtype=np.float64)
+        cost = 10.0 ** rng.uniform(-2.0, 0.5) * rng.random(len(pool))
+        choice = selector._shortlist(pool, cost, np.zeros(len(pool)), ranks, np.ones(len(pool)), shown, frame_of,
+                                     "switch")
+        short = np.argpartition(cost, min(selector.settings.shortlist, len(pool)) - 1)[:selector.settings.shortlist]
+        total, _ = selector._priced(pool[short], cost[short], ranks[short], shown, frame_of, None)
+        assert choice.candidate == pool[short][np.argmin(total)]
+        assert choice.cost == pytest.approx(total.min(), abs=1e-12)
+
+
+def test_the_memory_of_recent_choices_is_the_overlap_with_the_last_ones(synthetic_db):
+    """Kept as per-candidate counts updated a change at a time: the cost must be what comparing
+    every candidate with the last ``recent_count`` choices gives, also once choices drop out."""
+    selector = Selector(synthetic_db, EngineSettings(recent_count=3, recent_penalty=0.7), seed=0)
+    starts, frames = np.asarray(synthetic_db.cand_start), np.asarray(synthetic_db.cand_frames)
+    everyone = np.arange(synthetic_db.num_candidates)
+
+    def brute(last):
+        hit = np.zeros(len(everyone), dtype=bool)
+        for c in last:
+            hit |= (starts < starts[c] + frames[c]) & (starts + frames > starts[c])
+        return 0.7 * hit
+
+    chosen = [int(c) for c in np.random.default_rng(1).choice(everyone, 8, replace=False)]
+    for k, c in enumerate(chosen):
+        selector.remember(c)
+        if k % 2:
+            selector.catch_up(50)   # part of a change, as the engine does on each frame between decisions
+        np.testing.assert_array_equal(selector._recent_cost(everyone), brute(chosen[max(k - 2, 0):k + 1]))
+    assert brute(chosen[-3:]).any() and not selector.behind
+    selector.update_settings(EngineSettings(recent_count=2, recent_penalty=0.7))
+    np.testing.assert_array_equal(selector._recent_cost(everyone), brute(chosen[-2:]))
+    selector.forget()
+    assert not selector._recent_cost(everyone).any()
+
+
 def test_the_device_prior_keeps_a_calm_visitor_low_and_an_energetic_one_high():
     """The range starts from the device prior and keeps it: a minute and a half of calm reads calm."""
     rng = np.random.default_rng(5)

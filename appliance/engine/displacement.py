@@ -71,6 +71,30 @@ class SegmentLine:
                    np.asarray(root_last, dtype=np.float64))
 
     @classmethod
+    def from_ends(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
+                  root_last: np.ndarray) -> "SegmentLine":
+        """:meth:`between` for float64 poses ``(J, 4)``, as a decision prepares a segment: the
+        line's half angle and axis are read straight off ``q_s^-1 q_e`` instead of back from its
+        logarithm (the same values to rounding, in half the numpy calls)."""
+        r = _quat.qmul_conj(first, last)
+        w = r[:, 0]
+        v = r[:, 1:] * np.copysign(1.0, w)[:, None]       # the shorter arc
+        vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
+        half = np.arctan2(vnorm, np.abs(w))
+        unit = v * (1.0 / np.maximum(vnorm, 1e-300))[:, None]
+        axis = np.zeros((len(w), 4))
+        axis[:, 1:] = unit
+        line = object.__new__(cls)
+        root_first = np.asarray(root_first, dtype=np.float64)
+        root_last = np.asarray(root_last, dtype=np.float64)
+        for name, value in (("start", first), ("step", unit * (2.0 * half)[:, None]), ("root_start", root_first),
+                            ("root_end", root_last), ("_half", half), ("_start", first),
+                            ("_side", _quat.qmul(first, axis)), ("_norm2", np.einsum("ij,ij->i", first, first)),
+                            ("_root_start", root_first.tolist()), ("_root_step", (root_last - root_first).tolist())):
+            object.__setattr__(line, name, value)
+        return line
+
+    @classmethod
     def of_candidate(cls, rotations: np.ndarray, roots: np.ndarray, start: int, frames: int,
                      step: np.ndarray) -> "SegmentLine":
         """The line of the candidate at pool frames ``start .. start + frames - 1``, with its

@@ -72,6 +72,7 @@ _GOVERN_CLOSE = 0.96     # a held frame whose largest step is this share of the 
 _GOVERN_AIM = 0.99       # share of the cap a step of the share aims at (the step is not quite linear)
 _OPENING_S = 0.5         # the blind opening is corrected once the visitor has been heard this long
 _REACT_WINDOW_S = 0.5    # what the visitor did over this long is what a reaction reads
+_CATCH_UP = 8192         # candidates per frame the memory of recent choices is brought up to date for
 
 
 @dataclass
@@ -127,6 +128,17 @@ class _Playing:
     joining: tuple[np.ndarray, np.ndarray] | None = None   # the pose it replaces, until first shown
 
 
+@dataclass
+class _Scheduled:
+    """A candidate a segment's end decision chose, prepared over the frames before it plays."""
+
+    candidate: int
+    segment: int
+    offset: float
+    intensity: float
+    warp: Warp | None = None
+
+
 class DanceEngine:
     """Synthesizes the dance for one song database.
 
@@ -176,12 +188,16 @@ class DanceEngine:
                                           np.asarray(pool["joint_weights"], dtype=np.float64))
         self._effort_sum = self.selector.effort_sum
         self._fixed_sum = self.selector.fixed_sum
+        # Both side by side (P + 1, 2), so that a forecast reads a candidate's W and its unscaled
+        # part with one gather per end; and each candidate's last frame as an offset.
+        self._sums = np.stack([self._effort_sum, self._fixed_sum], axis=1)
+        self._spans = self.selector._frames - 1
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._clip_memo: dict[int, str] = {}
         self._record_memo: dict[int, dict[str, Any]] = {}
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
-        self._pending: tuple[float, _Playing] | None = None
+        self._pending: tuple[float, _Playing | _Scheduled] | None = None
         self._loop, self._next = 0, 0
         self._last_t: float | None = None
         self._shown: tuple[np.ndarray, np.ndarray] | None = None
@@ -216,6 +232,8 @@ class DanceEngine:
         """
         new = self.settings.updated(**changes)
         old = self.settings
+        if self._pending is not None:
+            self._advance_pending(finish=True)   # prepared with the settings it was chosen under
         # The schedule's gaps depend on blend_s and window_min_s too (see _build_schedule).
         reschedule = ((new.switch_at, new.margin_s, new.blend_s, new.window_min_s)
                       != (old.switch_at, old.margin_s, old.blend_s, old.window_min_s))
@@ -258,6 +276,10 @@ class DanceEngine:
         elif t < self._last_t - _REWIND_S:
             self.restart(t)
         t = max(t, self._last_t)
+        if self._pending is not None:
+            self._advance_pending()
+        if self.selector.behind:
+            self.selector.catch_up(_CATCH_UP)   # the last decision's memory, off the next decision
         self._run_events(t)
         if t >= self._react_at:
             self._react(t)
@@ -404,6 +426,7 @@ class DanceEngine:
             if min(decision_t, switch_t) > t:
                 return
             if switch_t <= decision_t:
+                self._advance_pending(finish=True)
                 when, incoming = self._pending
                 self._pending = None
                 self._switch(incoming, when)
@@ -476,7 +499,8 @@ class DanceEngine:
         d6 = target_d(change, self.settings)
         if kind == _END:
             choice, incoming = self._choose_next(playing, segment, offset, target, t, until, d6)
-            incoming.intensity = choice.intensity
+            # It plays from the segment's end, margin_s on: prepared on the frames until then
+            # (_advance_pending), not inside the decision.
             self._pending = (float(self._segments[segment, 1]) + offset, incoming)
             # The outgoing segment plays the last margin with this d too: keep it under its cap.
             self._d_target = min(choice.d, float(self._d_cap[playing.candidate]))
@@ -506,8 +530,7 @@ class DanceEngine:
         if next_segment >= len(self._segments):
             next_segment, next_offset = 0, offset + self._period
         end = float(self._segments[segment, 1]) + offset
-        starts = self.selector._starts
-        frames = self.selector._frames
+        starts, spans, sums = self.selector._starts, self._spans, self._sums
         # Over the next window: the outgoing segment's last frames, then the incoming one's first.
         outgoing = self._played_effort(playing, t, min(end, until))
         m0, m1 = self._segments[next_segment]
@@ -516,36 +539,34 @@ class DanceEngine:
 
         def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             first = starts[cands]
-            last = first + (share * (frames[cands] - 1)).astype(np.int64)
-            return ((outgoing[0] + self._effort_sum[last] - self._effort_sum[first]) / seconds,
-                    (outgoing[1] + self._fixed_sum[last] - self._fixed_sum[first]) / seconds)
+            last = first + (share * spans[cands]).astype(np.int64)
+            both = (outgoing + sums[last] - sums[first]) / seconds
+            return both[:, 0], both[:, 1]
 
         choice = self.selector.at_boundary(playing.candidate, next_segment, target,
                                            # eq. 6 keeps a segment's ends: the junction pose is its last frame
                                            lambda: np.asarray(self._rotations[playing.start + playing.frames - 1],
                                                               dtype=np.float64),
                                            lambda cands: starts[cands], Window(effort_of, d6, until - t, self._d))
-        return choice, self._prepare(choice.candidate, next_segment, next_offset)
+        return choice, _Scheduled(choice.candidate, next_segment, next_offset, choice.intensity)
 
     def _choose_inside(self, playing: _Playing, t: float, until: float, target: float, d6: float) -> Choice:
         m0, m1 = self._segments[playing.segment] + playing.offset
         fraction = (t - m0) / max(m1 - m0, 1e-6)
         later = (min(until, m1) - m0) / max(m1 - m0, 1e-6)
-        starts, frames = self.selector._starts, self.selector._frames
+        starts, spans, sums = self.selector._starts, self._spans, self._sums
         kept = self._played_effort(playing, t, min(until, m1))
         seconds = (min(until, m1) - t) * self.db.fps
 
         def frame_of(cands: np.ndarray, at: float = fraction) -> np.ndarray:
-            return starts[cands] + (at * (frames[cands] - 1)).astype(np.int64)
+            return starts[cands] + (at * spans[cands]).astype(np.int64)
 
         def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            base, span = starts[cands], frames[cands] - 1
-            first, last = base + (fraction * span).astype(np.int64), base + (later * span).astype(np.int64)
-            total = self._effort_sum[last] - self._effort_sum[first]
-            fixed = self._fixed_sum[last] - self._fixed_sum[first]
-            mine = cands == playing.candidate   # carrying on plays the warped frames
-            total[mine], fixed[mine] = kept
-            return total / seconds, fixed / seconds
+            base, span = starts[cands], spans[cands]
+            both = sums[base + (later * span).astype(np.int64)] - sums[base + (fraction * span).astype(np.int64)]
+            both[cands == playing.candidate] = kept   # carrying on plays the warped frames
+            both /= seconds
+            return both[:, 0], both[:, 1]
 
         shown = self._shown[0] if self._shown is not None else self._raw_pose(playing, t)[0]
         return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of,
@@ -605,16 +626,35 @@ class DanceEngine:
         self._log(t, _INSIDE, Choice(choice.candidate, choice.cost, "start"), self.user.meter(t), 0.0,
                   float(self.selector.intensity[choice.candidate]))
 
-    def _prepare(self, candidate: int, segment: int, offset: float) -> _Playing:
+    def _prepare(self, candidate: int, segment: int, offset: float, warp: Warp | None = None) -> _Playing:
         """Warp, line and intensity of ``candidate`` played over ``segment`` (shifted by ``offset``)."""
+        start, frames = int(self.db.cand_start[candidate]), int(self.db.cand_frames[candidate])
+        if warp is None:
+            warp = self._warp(candidate, segment, offset)
+        return _Playing(candidate, segment, offset, start, frames, warp, self._line(start, frames),
+                        float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
+
+    def _warp(self, candidate: int, segment: int, offset: float) -> Warp:
+        """The time warp of ``candidate`` onto ``segment``'s beats (shifted by ``offset``)."""
         start, frames = int(self.db.cand_start[candidate]), int(self.db.cand_frames[candidate])
         m0, m1 = (float(v) for v in self._segments[segment])
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
-        line = self._line(start, frames)
-        return _Playing(candidate, segment, offset, start, frames, Warp(warp_t + offset, warp_f, self._clock), line,
-                        float(self.selector.intensity[candidate]), _NO_ALIGNMENT)
+        return Warp(warp_t + offset, warp_f, self._clock)
+
+    def _advance_pending(self, finish: bool = False) -> None:
+        """Prepare the segment a segment's end decision scheduled: its warp on one frame, its line
+        on the next (each about what the rest of a frame costs), or all of it when it is due."""
+        when, incoming = self._pending
+        if type(incoming) is _Playing:
+            return
+        if incoming.warp is None and not finish:
+            incoming.warp = self._warp(incoming.candidate, incoming.segment, incoming.offset)
+            return
+        playing = self._prepare(incoming.candidate, incoming.segment, incoming.offset, incoming.warp)
+        playing.intensity = incoming.intensity
+        self._pending = (when, playing)
 
     def _line(self, start: int, frames: int) -> SegmentLine:
         """The segment line of the candidate at pool frames ``start .. start + frames - 1``.
@@ -625,7 +665,7 @@ class DanceEngine:
         ends = [start, start + max(frames, 1) - 1]
         first, last = self._rotations[ends].astype(np.float64)
         root_first, root_last = self._roots[ends].astype(np.float64)
-        return SegmentLine(first, _quat.qlog(_quat.qmul_conj(first, last)), root_first, root_last)
+        return SegmentLine.from_ends(first, last, root_first, root_last)
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Make ``incoming`` the playing segment at ``t``, to be joined on the pose now shown.

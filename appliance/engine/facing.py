@@ -178,18 +178,16 @@ class FacingSteer:
             return
         first = playing.start + min(int(playing.warp(t)), playing.frames - 1)
         last = min(first + self._look, playing.start + playing.frames)
-        # As wrap() and mean() of the headings, in fewer numpy calls (this runs every frame).
-        headings = self.pool_facing[first:last:_STRIDE].astype(np.float64)
-        headings += _yaw(playing.align.turn)
-        headings -= self.viewer_yaw
-        headings += math.pi
-        np.remainder(headings, 2.0 * math.pi, out=headings)
-        headings -= math.pi
+        # As wrap() and mean() of the headings, on Python floats: a dozen headings (every
+        # _STRIDE-th frame of DRIFT_LOOK_S), where a dozen numpy calls cost 30 us every frame.
+        turn, viewer, full = _yaw(playing.align.turn), self.viewer_yaw, 2.0 * math.pi
+        headings = [(h + turn - viewer + math.pi) % full - math.pi
+                    for h in self.pool_facing[first:last:_STRIDE].tolist()]
         count = len(headings)
-        if not count or float(np.add.reduce(np.abs(headings))) / count <= DEAD_BAND:
+        if not count or sum(map(abs, headings)) / count <= DEAD_BAND:
             return
         # The slope of the mean |heading + turn| at no turn: turn against it.
-        slope = float(np.add.reduce(np.sign(headings))) / count
+        slope = float(sum((h > 0.0) - (h < 0.0) for h in headings)) / count
         if abs(slope) < 0.2:
             return
         pivot = playing.align.target

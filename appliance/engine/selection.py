@@ -46,6 +46,7 @@ _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a 
 _POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
 _BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
 _NEAR_WIDTH = 128           # a free choice looks at the 2 x this candidates nearest the target
+_PRICED_FIRST = 8          # the shortlist prices its cheapest this many first (see Selector._shortlist)
 _CARRY_COST = 0.5           # per unit of |log d| beyond eq. 6's trim band (d carrying what the library lacks)
 
 
@@ -106,8 +107,13 @@ class Selector:
         self._trans_scale = float(np.median(positive)) if len(positive) else 1.0
         self._starts = np.asarray(db.cand_start, dtype=np.int64)
         self._frames = np.asarray(db.cand_frames, dtype=np.int64)
+        self._stops = self._starts + self._frames
         self.recent: deque[tuple[int, int]] = deque(maxlen=max(settings.recent_count, 1))
-        self._recent_arrays: np.ndarray | None = None
+        # Per candidate, how many of the recent choices' frames it overlaps, kept up to date by
+        # the changes of ``recent`` (+1 / -1 and the interval), which catch_up() applies.
+        self._overlaps = np.zeros(db.num_candidates, dtype=np.int64)
+        self._changes: list[tuple[int, int, int]] = []
+        self._cursor = 0   # candidates of the first change already applied
         self.rhythm_misfit = np.zeros(db.num_candidates)
         self.violent = np.zeros(db.num_candidates, dtype=bool)
         self.d_cap = np.full(db.num_candidates, np.inf)
@@ -153,6 +159,7 @@ class Selector:
     def set_speed_caps(self, caps: np.ndarray) -> None:
         """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""
         self.d_cap = np.asarray(caps, dtype=np.float64)
+        self._refresh_static()
 
     def set_motion_beats(self, beats: np.ndarray, snap_fraction: float | None = None) -> None:
         """Rate each candidate by how many of its segment's beats its time warp will anchor.
@@ -225,7 +232,7 @@ class Selector:
         s = self.settings
         effort, fixed = window.effort_of(candidates)
         scaled = np.maximum(effort - fixed, 1e-9)
-        cap = np.minimum(self.d_cap[candidates], s.d_max)
+        cap = self._capped[candidates]
         # d ramps to its new value (time constant d_ramp_s): over the window the motion shows
         # d_now * lag + d * (1 - lag) on average.
         lag = 0.0
@@ -252,6 +259,7 @@ class Selector:
         """The parts of a candidate's cost that do not depend on the moment, summed once."""
         self._static = (self.settings.rhythm_weight * self.rhythm_misfit
                         + self.settings.violent_penalty * self.violent)
+        self._capped = np.minimum(self.d_cap, self.settings.d_max)   # d's largest with the speed cap
 
     # ----------------------------------------------------------------- choices
     def at_boundary(self, current: int, next_segment: int, target: float, shown: np.ndarray,
@@ -341,16 +349,40 @@ class Selector:
             pool_size = len(pool)
         keep = min(self.settings.shortlist, pool_size)
         short = np.argpartition(cost, keep - 1)[:keep] if keep < len(pool) else np.arange(len(pool))
-        angles = posture_angles(shown, self.db.pool_rotations[frame_of(pool[short])])
+        cost, ranks = cost[short], ranks[short]
+        # Posture, pop and blend only ever add to a cost, so a candidate whose cost alone exceeds
+        # the best total found (by more than the tie-breaking noise) cannot be picked: the
+        # cheapest _PRICED_FIRST are priced first, then only the rest that could still win (about
+        # 5 of a shortlist of 30 on the 100-joint library). The pick is the one pricing all gives.
+        total, shown_ranks = np.full(len(short), np.inf), ranks.copy()
+        order = np.argsort(cost, kind="stable")
+        head, tail = order[:_PRICED_FIRST], order[_PRICED_FIRST:]
+        total[head], shown_ranks[head] = self._priced(pool[short[head]], cost[head], ranks[head], shown, frame_of,
+                                                      target)
+        tail = tail[cost[tail] <= total[head].min() + _TIE_NOISE]
+        if len(tail):
+            total[tail], shown_ranks[tail] = self._priced(pool[short[tail]], cost[tail], ranks[tail], shown, frame_of,
+                                                          target)
+        pick = self._argmin(total)
+        best = int(short[pick])
+        return Choice(int(pool[best]), float(total[pick]), how, float(shown_ranks[pick]), float(d[best]))
+
+    def _priced(self, candidates: np.ndarray, cost: np.ndarray, ranks: np.ndarray, shown: np.ndarray, frame_of,
+                target: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """``cost (n,)`` of ``candidates (n,)`` plus their posture distance to ``shown``, the pop
+        test of their blend and (with a target) the blend's turn in eq. 4; and their forecast
+        intensity ``ranks (n,)`` with that turn: ``(total (n,), ranks (n,))``."""
+        # The pool's float32 angles, widened once: both products below are float64 and would each
+        # widen them again (a mixed-type product costs twice the float64 one at this size).
+        angles = posture_angles(shown, self.db.pool_rotations[frame_of(candidates)]).astype(np.float64)
         # One product gives both the mean posture angle and the blend's eq. 1 weighted turn.
         pose, turn = (angles @ self._posture_weights()).T
-        total = cost[short] + self.settings.pose_weight * pose
+        total = cost + self.settings.pose_weight * pose
         if self._swing is not None:
             # A blend this short that swings a limb faster than the library ever moves is a pop:
             # such candidates are taken only when nothing else is left.
             swing = _single_threaded_product(angles, self._swing).max(axis=1) * (1.5 / max(self.settings.blend_s, 1e-6))
             total = total + _POP_COST * (swing > self._speed_limit)
-        ranks = ranks[short]
         window = self._window
         if window is not None and target is not None:
             low, high = self._effort_range
@@ -360,9 +392,7 @@ class Selector:
             # posture jump would look like the way to an energetic target).
             total += np.maximum(np.abs(moved - target) - np.abs(ranks - target), 0.0)
             ranks = moved
-        pick = self._argmin(total)
-        best = int(short[pick])
-        return Choice(int(pool[best]), float(total[pick]), how, float(ranks[pick]), float(d[best]))
+        return total, ranks
 
     def set_swing(self, parents: np.ndarray, rest: np.ndarray, speed_limit: float) -> None:
         """How far each joint's turn carries each point below it, for the pop test of a blend.
@@ -403,19 +433,52 @@ class Selector:
     # ----------------------------------------------------------------- memory
     def remember(self, candidate: int) -> None:
         start = int(self._starts[candidate])
+        if len(self.recent) == self.recent.maxlen:
+            self._changes.append((-1, *self.recent[0]))   # the oldest choice drops out
         self.recent.append((start, start + int(self._frames[candidate])))
-        self._recent_arrays = None
+        self._changes.append((1, *self.recent[-1]))
 
     def forget(self) -> None:
         self.recent.clear()
-        self._recent_arrays = None
+        self._overlaps[:] = 0
+        self._changes.clear()
+        self._cursor = 0
+
+    @property
+    def behind(self) -> bool:
+        """Whether changes of the recent choices wait for :meth:`catch_up`."""
+        return bool(self._changes)
+
+    def catch_up(self, budget: int | None = None) -> None:
+        """Apply the changes of the recent choices to the per-candidate overlap counts, going
+        through at most ``budget`` candidates (default: all of every change). The engine spends a
+        budget on each frame after a decision rather than a pass over every candidate in the next
+        decision (where the same comparison for each pool looked at cost more than this for all);
+        a 90 s song's 34k candidates take a few frames per change."""
+        count = len(self._starts)
+        while self._changes and (budget is None or budget > 0):
+            sign, first, stop = self._changes[0]
+            lo = self._cursor
+            hi = count if budget is None else min(lo + budget, count)
+            overlap = (self._starts[lo:hi] < stop) & (self._stops[lo:hi] > first)
+            if sign > 0:
+                self._overlaps[lo:hi] += overlap
+            else:
+                self._overlaps[lo:hi] -= overlap
+            if budget is not None:
+                budget -= hi - lo
+            self._cursor = hi if hi < count else 0
+            if hi == count:
+                del self._changes[0]
 
     def update_settings(self, settings: EngineSettings) -> None:
         self.settings = settings
         self._refresh_static()
         if self.recent.maxlen != max(settings.recent_count, 1):
-            self.recent = deque(self.recent, maxlen=max(settings.recent_count, 1))
-            self._recent_arrays = None
+            kept = deque(self.recent, maxlen=max(settings.recent_count, 1))
+            self.forget()
+            self._changes.extend((1, first, stop) for first, stop in kept)
+            self.recent = kept
 
     # ----------------------------------------------------------------- helpers
     def _near_all(self, target: float) -> np.ndarray:
@@ -449,11 +512,9 @@ class Selector:
     def _recent_cost(self, candidates: np.ndarray) -> np.ndarray:
         if not self.recent or self.settings.recent_count == 0 or self.settings.recent_penalty == 0.0:
             return np.zeros(len(candidates))
-        if self._recent_arrays is None:   # (2, R): first and past-last frame of each recent choice
-            self._recent_arrays = np.array(self.recent, dtype=np.int64).T.copy()
-        first, stop = self._recent_arrays
-        lo = self._starts[candidates][:, None]
-        return self.settings.recent_penalty * ((lo < stop) & (lo + self._frames[candidates][:, None] > first)).any(axis=1)
+        if self._changes:
+            self.catch_up()
+        return self.settings.recent_penalty * (self._overlaps[candidates] > 0)
 
     def _rate_cost(self, candidates: np.ndarray, segment: int) -> np.ndarray:
         m0, m1 = self.db.segments[segment]
@@ -520,7 +581,9 @@ def rank_intensity(values: np.ndarray) -> np.ndarray:
 def posture_angles(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Rotation angle (radians) of each joint but the root between ``shown (J, 4)`` and each of
     ``poses (n, J, 4)``: ``(n, J - 1)``."""
-    dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
+    # Each joint's 4-vector dot as one product with a column of ones: the same sums as einsum's
+    # (bit for bit), at two thirds of its cost on a shortlist of 64 poses of 100 joints.
+    dots = np.abs((poses[:, 1:] * shown[1:].astype(poses.dtype)) @ np.ones(4, dtype=poses.dtype))
     return 2.0 * np.arccos(np.minimum(dots, 1.0, out=dots), out=dots)
 
 

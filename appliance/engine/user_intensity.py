@@ -158,15 +158,21 @@ class UserIntensity:
         window later than one who livens up. In decades both steps show half-way at once.
         """
         length = max(length, self.settings.window_min_s if shortest is None else shortest)
-        times = self._times[:self._count]
-        lo, hi = np.searchsorted(times, [t_end - length, t_end])
+        lo, hi = self._times[:self._count].searchsorted((t_end - length, t_end)).tolist()
         if hi <= lo:
             return None
-        chunks = max(int(round(length / _CHUNK_S)), 1)
-        edges = np.linspace(lo, hi, min(chunks, hi - lo) + 1).astype(np.int64)
-        sums = np.add.reduceat(self._energy[lo:hi], edges[:-1] - lo)
-        means = np.maximum(sums / np.diff(edges), 10.0 ** _BIN_LOW)
-        return float(10.0 ** np.mean(np.log10(means)))
+        # The chunk edges of np.linspace(lo, hi, chunks + 1) truncated to samples, on Python floats
+        # (the same products and sums); each chunk's mean then in decades. A decision reads one
+        # window: at this size numpy's per-call cost, not the arithmetic, is what a window costs.
+        chunks = min(max(int(round(length / _CHUNK_S)), 1), hi - lo)
+        step = (hi - lo) / chunks
+        edges = [int(i * step + lo) for i in range(chunks)]
+        sums = np.add.reduceat(self._energy[lo:hi], [e - lo for e in edges]).tolist()
+        edges.append(hi)
+        floor, total = 10.0 ** _BIN_LOW, 0.0
+        for k, value in enumerate(sums):
+            total += math.log10(max(value / (edges[k + 1] - edges[k]), floor))
+        return 10.0 ** (total / chunks)
 
     def window_intensity(self, t_end: float, length: float) -> float:
         """Window energy mapped to [0, 1] (neutral without a sensor); updates the adaptive range."""
