@@ -31,6 +31,10 @@ from .errors import AudioError
 log = logging.getLogger(__name__)
 
 _WALL_SLACK_S = 0.25
+# SCHED_FIFO priority of PortAudio's callback thread: above every ordinary thread on the box (a
+# busy loop per CPU broke up most seconds of the sound of the booted box at normal priority),
+# below the kernel's threaded interrupts (50). The unit's LimitRTPRIO= allows it.
+AUDIO_RT_PRIORITY = 10
 AUDIO_EXTENSIONS = (".wav", ".flac", ".ogg", ".mp3", ".m4a", ".aac", ".opus")
 
 
@@ -248,8 +252,9 @@ class AlsaPlayer(Player):
     """The song through a sound card with PortAudio (`sounddevice`).
 
     The position is taken from the stream: each callback records which song frame reaches the
-    DAC at which stream time, and `position` extrapolates from there with the stream's clock, so
-    it is the sound being heard, latency included, and it never runs ahead of the card.
+    DAC at which stream time, and `position` extrapolates from there with the stream's clock
+    (:func:`heard_position`), so it is the sound being heard, latency included, and it never
+    runs ahead of the card.
 
     Raises
     ------
@@ -274,11 +279,16 @@ class AlsaPlayer(Player):
         self.volume = volume
         self._lock = threading.Lock()
         self._next_frame = 0  # next song frame the callback writes
+        self._pacer = CardPacer(song.rate)
         self._anchor: tuple[float, int] | None = None  # (DAC time, song frame at that time)
         self._last_position = 0.0
         self._started_at = 0.0
         self.underruns = 0
+        self.realtime = "not started"  # the callback thread's scheduling, once it runs
+        self._rt_thread: int | None = None
         self._stream = self._open_stream()
+        # For a host API that gives no DAC time: the written frame is heard a buffer later.
+        self._output_latency = float(getattr(self._stream, "latency", latency) or latency)
 
     def _open_stream(self):
         try:
@@ -295,22 +305,37 @@ class AlsaPlayer(Player):
                              f"(output devices here: {listing}; is the sound card plugged in?)") from None
 
     def _callback(self, outdata: np.ndarray, frames: int, time_info, status) -> None:
+        if self._rt_thread != threading.get_ident():  # PortAudio starts a thread per start()
+            self._rt_thread = threading.get_ident()
+            self.realtime = ask_realtime(AUDIO_RT_PRIORITY)
         if status.output_underflow:
             self.underruns += 1
         with self._lock:
             start = self._next_frame
             chunk = self.song.samples[start:start + frames]
             self._next_frame = start + len(chunk)
-            dac = time_info.outputBufferDacTime or time_info.currentTime
-            self._anchor = (dac, start)
+            dac = time_info.outputBufferDacTime or time_info.currentTime + self._output_latency
+            # Only a callback that wrote song frames moves the anchor: the silence written after
+            # the last frame would hold the clock a buffer short of the end for ever, and the
+            # song would never finish (a box stood at 29.96 s of a 30.01 s song).
+            if len(chunk):
+                self._anchor = (dac, start)
         outdata[:len(chunk)] = chunk if self.volume == 1.0 else (chunk * self.volume).astype(np.int16)
         outdata[len(chunk):] = 0
+        # A card that takes samples faster than it plays them (ALSA's null PCM, a broken driver)
+        # never blocks the callback, which then spins, and at real-time priority it starves
+        # every other thread on its CPU: the dance's own too (the kernel's real-time throttling
+        # may be off). Sleeping the excess paces it at real time.
+        wait = self._pacer.excess(frames, time.monotonic(), self._output_latency)
+        if wait > 0.0:
+            time.sleep(wait)
 
     def start(self) -> None:
         if self._stream.active:
             self._stream.abort()
         with self._lock:
             self._next_frame, self._anchor, self._last_position = 0, None, 0.0
+        self._pacer = CardPacer(self.song.rate)
         self._started_at = time.monotonic()
         try:
             self._stream.start()
@@ -323,10 +348,8 @@ class AlsaPlayer(Player):
             anchor = self._anchor
         if not self.playing or anchor is None:
             return self._last_position
-        dac_time, frame = anchor
-        now = self._stream.time
-        # Between callbacks the card plays on at its rate; never report ahead of what was written.
-        heard = frame / self.song.rate + max(now - dac_time, 0.0)
+        heard = heard_position(anchor, self._stream.time, self.song.rate)
+        # Never report ahead of what was written (the frames an underrun lost are written).
         written = self._next_frame / self.song.rate
         # A device that eats samples faster than real time (ALSA's null PCM, a broken driver)
         # must not fast-forward the dance: the wall clock bounds the card's clock from above.
@@ -350,6 +373,93 @@ class AlsaPlayer(Player):
 
     def describe(self) -> str:
         return f"alsa:{self.device or 'default'}"
+
+
+class CardPacer:
+    """How long the audio callback should wait so that a card never takes frames faster than
+    real time, counted over windows of ``window_s`` of the wall clock.
+
+    A real card blocks the callback until its buffer has room: the frames it took in a window are
+    the window's length plus at most a buffer. One that does not block is caught within the
+    window it starts. Counted per window, not since the start: a card's crystal may run a few
+    hundred parts per million off the wall clock, which over an hour-long piece would add up to
+    more than any buffer and hold back a card that is working.
+
+    Parameters
+    ----------
+    rate : int
+        Frames per second.
+    window_s : float
+        Seconds of wall clock per window.
+    """
+
+    def __init__(self, rate: int, window_s: float = 5.0):
+        self.rate, self.window_s = rate, window_s
+        self._since: float | None = None
+        self._frames = 0
+        self._carried = 0.0  # seconds ahead when the window began, at most a buffer
+
+    def excess(self, frames: int, now: float, buffer_s: float) -> float:
+        """Seconds to wait after handing over ``frames`` more at wall time ``now`` (0 if none),
+        for a card with ``buffer_s`` seconds of buffer."""
+        if self._since is None:
+            self._since = now
+        elif now - self._since >= self.window_s:
+            # What a full buffer holds carries over, so a card that never blocks is not let a
+            # buffer ahead again each window; what drift added beyond it does not.
+            self._carried = min(max(self._ahead(now), 0.0), buffer_s)
+            self._since, self._frames = now, 0
+        self._frames += frames
+        ahead = self._ahead(now)
+        if ahead <= 2.0 * buffer_s + 0.02:
+            return 0.0
+        return min(ahead - buffer_s, 0.1)
+
+    def _ahead(self, now: float) -> float:
+        return self._carried + self._frames / self.rate - (now - self._since)
+
+
+def ask_realtime(priority: int) -> str:
+    """Run the calling thread (PortAudio's callback thread) first-in-first-out at `priority`,
+    ahead of every ordinary thread on the box, and say what it got.
+
+    Without it the callback waits its turn behind whatever else wants the CPU, and the card runs
+    dry. Refused (no ``LimitRTPRIO=``, or no such call here), it stays as it was: logged once,
+    the sound plays on, as before, only less safely under load.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:  # EPERM without the rlimit; no SCHED_FIFO off Linux
+        why = getattr(exc, "strerror", None) or str(exc)
+        log.warning("audio thread: no real-time priority (%s); under CPU load the sound may break"
+                    " up (the dancebox unit sets LimitRTPRIO=%d for it)", why, priority)
+        return f"normal ({why})"
+    log.info("audio thread: real-time priority %d (SCHED_FIFO)", priority)
+    return f"SCHED_FIFO {priority}"
+
+
+def heard_position(anchor: tuple[float, int], now: float, rate: int) -> float:
+    """Seconds into the song of the frame at the DAC at stream time `now`.
+
+    Parameters
+    ----------
+    anchor : (float, int)
+        A callback's DAC time of its first frame (stream clock, seconds) and that song frame.
+    now : float
+        The stream's clock now.
+    rate : int
+        Frames per second.
+
+    The card plays the frames it was given one after another, so the frame heard now is the
+    anchor's moved by ``now - dac``: backwards while the anchor's frame still waits in the
+    buffer. The newest callback's frame always does (it is written a buffer ahead of the DAC):
+    holding the clock at it instead ran the dance ahead of the sound by most of the buffer, 0.07 s
+    with the shipped 0.1 s and 0.41 s with 0.5 s on the booted box. Before the first frame is
+    heard this is negative; after an underrun (silence the card was restarted on) it is behind
+    the last frame heard: the caller keeps its clock from going back.
+    """
+    dac_time, frame = anchor
+    return frame / rate + (now - dac_time)
 
 
 def _device_spec(device: str) -> str | int | None:
