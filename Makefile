@@ -51,10 +51,14 @@ bench: setup
 
 # The booted-box test (vmtest/): a Debian bookworm box in QEMU, installed and deployed to as a
 # technician would, its devices at the kernel, its faults. The image is cached in
-# ~/.cache/dancebox/vm-ARCH-HASH (rebuilt when vmtest/build_image.sh changes); out/appliance/
-# gets report.json and the screen dumps. ARCH=arm64 is refused for now (no second stage yet).
+# ~/.cache/dancebox/vm-ARCH-HASH (rebuilt when its recipe changes); out/appliance/ gets
+# report.json and the screen dumps. ARCH=arm64 (the Pi's): the same image made without binfmt
+# (debootstrap's second stage inside an emulated aarch64 guest, hence cpio, modinfo and debugfs
+# for its boot), install, deploy, `ctl status` and a 30 s run, in out/appliance-arm64/.
 ARCH ?= amd64
-VM_PACKAGES := qemu-system-x86 qemu-system-arm qemu-utils debootstrap openssh-client
+VM_OUT := out/$(if $(filter arm64,$(ARCH)),appliance-arm64,appliance)
+VM_PACKAGES := qemu-system-x86 qemu-system-arm qemu-utils debootstrap openssh-client \
+	cpio kmod e2fsprogs curl
 appliance-test: setup
 	@missing=$$(for p in $(VM_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
 		| grep -q '^install ok installed' || echo $$p; done); \
@@ -63,7 +67,7 @@ appliance-test: setup
 		$(SUDO) apt-get update -q && \
 		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
 	fi
-	$(SUDO) env PATH="$$PATH" DANCEBOX_DATA="$(DANCEBOX_DATA)" $(abspath $(BIN))/python -m vmtest.run --arch $(ARCH) $(if $(POWERCUTS),--power-cuts $(POWERCUTS))
+	$(SUDO) env PATH="$$PATH" DANCEBOX_DATA="$(DANCEBOX_DATA)" $(abspath $(BIN))/python -m vmtest.run --arch $(ARCH) --out $(VM_OUT) $(if $(POWERCUTS),--power-cuts $(POWERCUTS))
 
 clean:
 	rm -rf $(VENV) .stamp-* out .cache

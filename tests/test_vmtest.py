@@ -1,5 +1,6 @@
-"""The booted-box test's own parts that run without a VM: the song locator (cross-correlation),
-the uhid event layout and report descriptor of the guest's Wii Remote, and its reading of a take."""
+"""The booted-box test's own parts that run without a VM: the song locator (cross-correlation)
+and the sound-against-clock comparison, the uhid event layout and report descriptor of the
+guest's Wii Remote and its reading of a take, the image keys and recipes."""
 
 from __future__ import annotations
 
@@ -95,3 +96,86 @@ def test_install_steps_are_timed_from_the_stamped_log_slowest_first():
                      "not stamped", "200.5 done"])
     assert install_steps(log) == [(80.0, "apt-get update -q"), (15.5, "pip install dancebox"),
                                   (5.0, "python3 -m venv /opt/dancebox")]
+
+
+def _song_with_gap(rng, rate, start_s, gap_at_s, gap_s, seconds):
+    """A capture of a looping noise 'song' from start_s, with gap_s of silence inserted at
+    gap_at_s (an underrun: the sound stops, then goes on from where it was)."""
+    song = rng.normal(size=rate * 20)
+    looped = np.concatenate([song, song])
+    begin = int(start_s * rate)
+    before = looped[begin:begin + int(gap_at_s * rate)]
+    after = looped[begin + len(before):begin + len(before) + int((seconds - gap_at_s - gap_s) * rate)]
+    return song, np.concatenate([before, np.zeros(int(gap_s * rate)), after])
+
+
+def test_sync_lags_hold_the_sound_against_the_clock_at_the_same_moment():
+    from vmtest.run import sync_lags
+    rng = np.random.default_rng(5)
+    rate, t1 = 4000, 1000.0
+    song, capture = _song_with_gap(rng, rate, start_s=3.0, gap_at_s=2.0, gap_s=0.5, seconds=8)
+
+    def clock(t):  # the daemon's song clock: it pauses with the sound during the underrun
+        return 3.0 + min(t, 2.0) + max(t - 2.5, 0.0)
+    statuses = [{"published_at": t1 + t, "position": clock(t)} for t in np.arange(0.3, 8.0, 0.45)]
+    lags = sync_lags(capture, song, rate, t1, statuses)
+    assert len(lags) >= 8
+    assert max(abs(x) for x in lags) < 0.01
+    # Extrapolating the clock from before the capture reads the same sound as 0.5 s late.
+    k = 5
+    score, offset = locate(capture[k * rate:(k + 1) * rate], song)
+    assert score > 0.8 and abs((offset / rate - k - clock(0.0)) + 0.5) < 0.01
+
+
+def test_sync_lags_see_a_clock_ahead_of_the_sound_and_skip_the_silence():
+    from vmtest.run import sync_lags
+    rng = np.random.default_rng(6)
+    rate, t1 = 4000, 50.0
+    song, capture = _song_with_gap(rng, rate, start_s=18.0, gap_at_s=3.0, gap_s=1.5, seconds=8)
+    ahead = 0.4
+    statuses = [{"published_at": t1 + t, "position": (18.0 + t + ahead) % 20.0} for t in (1.0, 2.0)]
+    statuses.append({"published_at": t1 + 3.75, "position": 21.0})  # inside the gap: no sound to compare
+    lags = sync_lags(capture, song, rate, t1, statuses)
+    assert len(lags) == 2  # across the loop point, and not the status made in the silence
+    assert all(abs(x + ahead) < 0.01 for x in lags)
+
+
+def test_image_keys_move_only_with_their_own_recipe(tmp_path, monkeypatch):
+    import shutil
+    import vmtest.run as run
+    recipes = tmp_path / "vmtest"
+    shutil.copytree(REPO / "vmtest", recipes, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(run, "HERE", recipes)
+    amd64, arm64 = run.recipe_hash("amd64"), run.recipe_hash("arm64")
+    with open(recipes / "guest" / "second_stage.sh", "a") as handle:
+        handle.write("# changed\n")
+    assert run.recipe_hash("amd64") == amd64  # the cached amd64 image stays valid
+    assert run.recipe_hash("arm64") != arm64
+    with open(recipes / "build_image.sh", "a") as handle:
+        handle.write("# changed\n")  # the package lists both images are made from
+    assert run.recipe_hash("amd64") != amd64 and run.recipe_hash("arm64") != arm64
+
+
+def test_the_arm64_recipe_reads_the_package_lists_of_the_amd64_one():
+    import subprocess
+    script = REPO / "vmtest" / "build_image_arm64.sh"
+    # The same extraction the script makes, run alone: both lists, the kernel named for arm64.
+    extract = subprocess.run(["bash", "-c", 'KERNEL=linux-image-arm64; eval "$(sed -n \'/^PACKAGES=(/,/^)/p;'
+                              ' /^BOX_PACKAGES=(/,/^)/p\' "$1")"; echo "${PACKAGES[*]}"; echo "${BOX_PACKAGES[*]}"',
+                              "_", str(REPO / "vmtest" / "build_image.sh")], capture_output=True, text=True, check=True)
+    packages, box_packages = extract.stdout.splitlines()
+    assert "linux-image-arm64" in packages.split() and "openssh-server" in packages.split()
+    assert "python3-systemd" in box_packages.split()
+    assert "sed -n '/^PACKAGES=(/,/^)/p; /^BOX_PACKAGES=(/,/^)/p'" in script.read_text()
+
+
+def test_vm_scripts_pass_shellcheck():
+    import shutil
+    import subprocess
+    import pytest
+    if shutil.which("shellcheck") is None:
+        pytest.skip("shellcheck not installed")
+    scripts = [REPO / "vmtest" / "build_image.sh", REPO / "vmtest" / "build_image_arm64.sh",
+               REPO / "vmtest" / "guest" / "second_stage.sh"]
+    proc = subprocess.run(["shellcheck", "-S", "warning", *map(str, scripts)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout

@@ -114,9 +114,15 @@ class Box:
     # ------------------------------------------------------------------ power
     def command(self) -> list[str]:
         append = "root=/dev/vda rw console=ttyS0,115200 net.ifnames=0 quiet loglevel=4"
+        nic = "virtio-net-pci,netdev=net0,id=nic0"
         if self.image.arch == "arm64":
-            argv = ["qemu-system-aarch64", "-M", "virt", "-cpu", "max" if self.accel == "tcg" else "host"]
+            # pauth-impdef: the pointer-authentication hash TCG computes on every signed return
+            # (Debian's arm64 userland signs them) is QEMU's cheap one, not the architected QARMA.
+            argv = ["qemu-system-aarch64", "-M", "virt",
+                    "-cpu", "max,pauth-impdef=on" if self.accel == "tcg" else "host"]
             append = append.replace("ttyS0", "ttyAMA0")
+            # No boot ROM: the kernel is booted directly, and qemu-system-arm only recommends ipxe-qemu.
+            nic += ",romfile="
         else:
             argv = ["qemu-system-x86_64", "-M", "q35"]
             if self.accel == "kvm":
@@ -126,7 +132,7 @@ class Box:
             "-kernel", str(self.image.kernel), "-append", append,
             "-drive", f"file={self.overlay},if=virtio,format=qcow2,cache=writeback",
             "-netdev", f"user,id=net0,hostfwd=tcp:127.0.0.1:{self.port}-:22",
-            "-device", "virtio-net-pci,netdev=net0,id=nic0",
+            "-device", nic,
             # The only display (no default VGA): one DRM card, as on a box with one HDMI output.
             "-vga", "none", "-device", "virtio-gpu-pci,xres=640,yres=480",
             "-display", "none",

@@ -66,6 +66,21 @@ WIIMOTE_DRIVER_OFF = (
     f" [ ! -e {HID_PARAM} ] || echo 1 | sudo tee {HID_PARAM} >/dev/null)")
 WIIMOTE_DRIVER_ON = (f"sudo rm -f /etc/modprobe.d/dancebox-wiimote.conf && ([ ! -e {HID_PARAM} ] || "
                      f"echo 0 | sudo tee {HID_PARAM} >/dev/null) && sudo modprobe hid-wiimote")
+# What the arm64 box (emulated on an x86 workstation, several times slower than the amd64 one)
+# does not run for now, and why: the issue asks it for the image, install, deploy, `ctl status`
+# and a 30 s run; the rest is architecture-independent code the amd64 run checks.
+_SAME_ON_BOTH = "checked by the amd64 run"
+SKIPPED = {"arm64": {
+    "remote_uhid": "uhid, the HID core and the udev rule are the same kernel and userspace code on"
+                   f" both architectures, {_SAME_ON_BOTH}",
+    "remote_with_hid_wiimote": f"hid-wiimote's interplay is architecture-independent kernel code, {_SAME_ON_BOTH}",
+    "sigstop_watchdog": f"systemd's watchdog handling does not depend on the architecture, {_SAME_ON_BOTH}",
+    "sigkill_restart": f"systemd's Restart= does not depend on the architecture, {_SAME_ON_BOTH}",
+    "deploy_cut": f"dancebox-deploy's failure path runs on the workstation, {_SAME_ON_BOTH}",
+    "reboot": f"a second emulated arm64 boot and first frame cost minutes; boot-enabling is {_SAME_ON_BOTH}",
+    "power_cut_activation": f"the commit protocol and ext4 do not depend on the architecture, {_SAME_ON_BOTH}",
+    "power_cut": f"the commit protocol and ext4 do not depend on the architecture, {_SAME_ON_BOTH}",
+}}
 TCG_WATCHDOG_SEC = 60  # 30 s: a frame outlasted it on a host loaded 5-fold (watchdog kill mid-check)
 TCG_START_SEC = 600
 
@@ -104,9 +119,17 @@ class Report:
             raise StopTest(name)
         return ok
 
+    def skip(self, name: str, reason: str) -> None:
+        """A check not run on this architecture, with the reason, in the report as such."""
+        say(f"-- {name}: skipped ({reason})")
+        self.data["checks"].append({"name": name, "ok": None, "skipped": True, "seconds": 0.0,
+                                    "detail": f"skipped: {reason}"})
+        self.write()
+
     def write(self) -> None:
         self.data["total_seconds"] = round(time.monotonic() - self.started, 1)
-        self.data["passed"] = all(c["ok"] for c in self.data["checks"]) and bool(self.data["checks"])
+        ran = [c for c in self.data["checks"] if not c.get("skipped")]
+        self.data["passed"] = all(c["ok"] for c in ran) and bool(ran) and not self.data.get("interrupted")
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "report.json").write_text(json.dumps(self.data, indent=2) + "\n")
 
@@ -116,9 +139,16 @@ class StopTest(Exception):
 
 
 # ---------------------------------------------------------------------------------- image
+# The files each architecture's image is made from (arm64 reads build_image.sh's package lists).
+RECIPES = {"amd64": ("build_image.sh",),
+           "arm64": ("build_image.sh", "build_image_arm64.sh", "guest/second_stage.sh")}
+BUILDERS = {"amd64": "build_image.sh", "arm64": "build_image_arm64.sh"}
+
+
 def recipe_hash(arch: str) -> str:
     digest = hashlib.sha256(arch.encode())
-    digest.update((HERE / "build_image.sh").read_bytes())
+    for name in RECIPES[arch]:
+        digest.update((HERE / name).read_bytes())
     return digest.hexdigest()[:16]
 
 
@@ -135,7 +165,7 @@ def ensure_image(arch: str, report: Report) -> Image:
     log = image.directory.parent / f"{image.directory.name}.build.log"
     image.directory.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "wb") as handle:
-        result = subprocess.run([str(HERE / "build_image.sh"), str(image.directory), arch],
+        result = subprocess.run([str(HERE / BUILDERS[arch]), str(image.directory), arch],
                                 stdout=handle, stderr=subprocess.STDOUT)
     seconds = round(time.monotonic() - start, 1)
     if result.returncode != 0 or not image.ready():
@@ -152,6 +182,11 @@ def boot(box: Box, report: Report, timeout: float = 600) -> str:
     """Power on and wait for SSH; records the boot time. KVM is tried once, with a short
     deadline, and TCG is used from then on if it does not come up."""
     accel_info = report.data.setdefault("accel", {})
+    host = {"x86_64": "amd64", "aarch64": "arm64"}.get(os.uname().machine, os.uname().machine)
+    if box.accel == "kvm" and box.image.arch != host:
+        accel_info.update(kvm_ok=False, used="tcg",
+                          kvm_failure=f"KVM runs only the host's architecture ({host}), not {box.image.arch}")
+        box.accel = "tcg"
     if box.accel == "kvm" and "kvm_ok" not in accel_info:
         started, why = kvm_starts_kernel(box.image, box.workdir)
         if not started:
@@ -324,6 +359,40 @@ def locate(capture: np.ndarray, song: np.ndarray) -> tuple[float, int]:
     return float(score[best]), best % len(song)
 
 
+def sync_lags(capture: np.ndarray, song: np.ndarray, rate: int, first_sample_at: float,
+              statuses: list[dict]) -> list[float]:
+    """Sound minus the daemon's song clock, in seconds, at each status made during a capture.
+
+    Parameters
+    ----------
+    capture, song : np.ndarray [shape=(N,)], [shape=(M,)]
+        Mono samples at `rate`; the song loops.
+    first_sample_at : float
+        Wall-clock time of the capture's first sample.
+    statuses : list of dict
+        ``published_at`` (wall clock) and ``position`` (song seconds then).
+
+    Returns
+    -------
+    list of float
+        One per status whose moment lies in a clean second of the capture (normalised
+        correlation above 0.8 with the song): the song time heard then minus ``position``,
+        wrapped to half the song. A status made in a gap of silence (an underrun) is left out.
+    """
+    duration = len(song) / rate
+    lags = []
+    for st in statuses:
+        at = st["published_at"] - first_sample_at
+        if st.get("position") is None or at < 0.5 or (at + 0.5) * rate > len(capture):
+            continue
+        start = int(round((at - 0.5) * rate))
+        score, offset = locate(capture[start:start + rate], song)
+        if score > 0.8:
+            lag = (offset + (at * rate - start)) / rate - st["position"]
+            lags.append((lag + duration / 2) % duration - duration / 2)
+    return lags
+
+
 def load_png(path: Path) -> np.ndarray:
     from PIL import Image as PilImage
     with PilImage.open(path) as img:
@@ -355,24 +424,36 @@ class ApplianceTest:
             r.check("image", lambda: f"{image.directory} ({'cached' if r.data['image']['cached'] else 'built'}"
                     f", build {r.data['image'].get('build_seconds')} s)")
             self.box = Box(image, self.run_dir, accel=self.args.accel)
-            r.check("boot", lambda: boot(self.box, r))
+            # An emulated aarch64 boots several times slower than an emulated x86 box.
+            r.check("boot", lambda: boot(self.box, r, timeout=1500 if self.args.arch == "arm64" else 600))
             r.check("no_compiler", self.no_compiler)
             r.check("install", self.install)
             r.check("deploy", self.deploy)
             r.check("ctl_status", self.ctl_status)
+            if self.args.arch == "arm64":
+                # What the issue asks of the emulated arm64 box comes first (report.json is
+                # written after every check, so a run stopped for time still has it).
+                r.check("run_30s", self.run_30s)
+                r.check("guest_figures", self.figures, critical=False)
             r.check("audio", self.audio, critical=False)
             r.check("display", self.display, critical=False)
-            r.check("remote_uhid", self.remote, critical=False)
-            r.check("remote_with_hid_wiimote", self.remote_with_kernel_driver, critical=False)
-            r.check("sigstop_watchdog", self.sigstop, critical=False)
-            r.check("sigkill_restart", self.sigkill, critical=False)
-            r.check("deploy_cut", self.deploy_cut, critical=False)
-            r.check("reboot", self.reboot, critical=False)
-            r.check("power_cut_activation", self.power_cut, critical=False)
-            r.check("journal", self.journal, critical=False)
-            for n in range(self.args.power_cuts):
-                r.check(f"power_cut_{n + 1:02d}", lambda n=n: self.random_power_cut(n), critical=False)
-            r.check("guest_figures", self.figures, critical=False)
+            if self.args.arch != "arm64":
+                r.check("audio_under_load", self.audio_under_load, critical=False)
+            later = [("remote_uhid", self.remote), ("remote_with_hid_wiimote", self.remote_with_kernel_driver),
+                     ("sigstop_watchdog", self.sigstop), ("sigkill_restart", self.sigkill),
+                     ("deploy_cut", self.deploy_cut), ("reboot", self.reboot),
+                     ("power_cut_activation", self.power_cut), ("journal", self.journal)]
+            later += [(f"power_cut_{n + 1:02d}", lambda n=n: self.random_power_cut(n))
+                      for n in range(self.args.power_cuts)]
+            skipping = SKIPPED.get(self.args.arch, {})
+            for name, func in later:
+                kind = "power_cut" if name[len("power_cut_"):].isdigit() else name
+                if kind in skipping:
+                    r.skip(name, skipping[kind])
+                else:
+                    r.check(name, func, critical=False)
+            if self.args.arch != "arm64":
+                r.check("guest_figures", self.figures, critical=False)
         except StopTest as stop:
             say(f"stopping: '{stop}' failed and the rest depends on it")
         except BoxError as exc:
@@ -395,8 +476,11 @@ class ApplianceTest:
         r.write()
         if not self.args.keep:
             shutil.rmtree(self.run_dir, ignore_errors=True)
-        failed = [c["name"] for c in r.data["checks"] if not c["ok"]]
-        say(f"report: {self.out / 'report.json'}; {len(r.data['checks'])} checks, "
+        print(summary(r.data), flush=True)
+        failed = [c["name"] for c in r.data["checks"] if c["ok"] is False]
+        skipped = sum(1 for c in r.data["checks"] if c.get("skipped"))
+        say(f"report: {self.out / 'report.json'}; {len(r.data['checks'])} checks"
+            f"{f' ({skipped} skipped)' if skipped else ''}, "
             f"{'all passed' if not failed else 'FAILED: ' + ', '.join(failed)}; "
             f"{r.data['total_seconds']} s")
         return 0 if r.data["passed"] else 1
@@ -503,52 +587,129 @@ class ApplianceTest:
         return (f"song {st['song']}, position {first} -> {later['position']}, audio {st['audio']},"
                 f" display {st['display']}, fps {st['fps']}")
 
+    def run_30s(self) -> str:
+        """`dancebox run` under systemd for 30 s of the song: the same process all along, no
+        restart, frames drawn and the song clock going on (slowed only by underruns)."""
+        box = self.box
+        restarts = lambda: int(box.out("systemctl show -p NRestarts --value dancebox").strip() or 0)
+        pid, before = main_pid(box), restarts()
+        st0 = wait_for("the song to play", self.playing(), 300, every=5)
+        # Read every 2 s and add up the song's advance: a 30 s run of a 30 s song goes round its
+        # end, and one difference of the first and last positions (even modulo the song's length)
+        # loses that lap: 1.2 s of song "in 31.5 s" on the first arm64 run that got this far.
+        song, last = 0.0, st0
+
+        def add_up() -> dict | None:
+            nonlocal song, last
+            st = status(box)
+            if st.get("position") is not None and st["published_at"] > last["published_at"]:
+                step = st["position"] - last["position"]
+                song += step if step >= 0 else (last["duration"] - last["position"]) + st["position"]
+                last = st
+            return last if last["published_at"] >= st0["published_at"] + 30 else None
+        st1 = wait_for("a status 30 s after the first", add_up, 300, every=2)
+        wall = st1["published_at"] - st0["published_at"]
+        frames = st1["frames"] - st0["frames"]
+        assert main_pid(box) == pid and restarts() == before, (
+            f"the daemon restarted during the run: pid {pid} -> {main_pid(box)}, NRestarts {before} -> {restarts()}")
+        assert st1["playing"] and not st1["halted"], f"not playing after 30 s: {st1.get('halted')}"
+        assert frames > 0, f"no frame drawn in {wall:.0f} s (frames {st0['frames']} -> {st1['frames']})"
+        # The song clock is the sound card's: underruns of a starved emulated CPU pause it, but
+        # a clock far behind the wall says the sound hardly plays.
+        assert song > 0.5 * wall, f"the song advanced {song:.1f} s in {wall:.1f} s"
+        self.report.data["run_30s"] = {"wall_s": round(wall, 1), "song_s": round(song, 1), "frames": frames,
+                                       "fps": round(frames / wall, 2), "rss_mb": st1.get("rss_mb"), "pid": pid}
+        return (f"pid {pid} for {wall:.1f} s, no restart; song {st0['position']} -> {st1['position']} s "
+                f"({song:.1f} s of song in {wall:.1f} s), {frames} frames ({frames / wall:.2f} fps), "
+                f"RSS {st1.get('rss_mb')} MB")
+
     # -- c: audio and display
     def audio(self) -> str:
+        # The unit's LimitRTPRIO= lets the sound's thread ask for real-time priority.
+        said = self.box.out("sudo journalctl -u dancebox -o cat | grep 'audio thread:' | tail -1; true").strip()
+        assert "real-time priority" in said and "no real-time" not in said, (
+            f"the audio thread runs at normal priority: {said or 'no audio thread line in the journal'}")
+        return f"{said}; " + self.capture_and_compare("audio")
+
+    def audio_under_load(self) -> str:
+        """The same while a busy loop on every CPU of the box competes with the daemon (a gallery
+        box runs other things too): the sound may break up (with two loops per CPU, five of eight
+        seconds did), and the dance must follow it as it goes."""
+        self.box.ssh("for i in $(seq $(nproc)); do nohup timeout 120 sh -c 'while :; do :; done'"
+                     " >/dev/null 2>&1 & done")
+        try:
+            return self.capture_and_compare("audio_under_load", whole=False)
+        finally:
+            self.box.ssh("pkill -u tech -f 'while :; do :; done'; true", check=False)
+
+    def capture_and_compare(self, key: str, whole: bool = True) -> str:
+        """Record the loopback's other side, find the song in it second by second, and hold the
+        sound against the daemon's song clock at the same moments. `whole`: at least half the
+        seconds must be clean (off under load, where only the comparison must hold)."""
         box = self.box
         song, rate = read_wav(self.songs[0])
         cards = box.out("cat /proc/asound/cards; aplay -l 2>&1 | head -20")
         seconds = 8
         with wave.open(str(self.songs[0]), "rb") as handle:
             channels = handle.getnchannels()
+        # Not across the song's end: the box notices it at the next frame (seconds apart on an
+        # emulated CPU) and starts again from the top, and a capture of that gap has no song in it.
+        seen: list[str] = []
+
+        def far_from_the_end() -> bool:
+            st = status(box)
+            seen.append(f"{st.get('song')} {st.get('position')}/{st.get('duration')} s")
+            return st["duration"] - st["position"] > seconds + 8
+        try:
+            wait_for("the song far enough from its end for a capture", far_from_the_end, 120, every=1)
+        except AssertionError as exc:
+            # What the daemon said while we waited: a clock stuck at the end, or no answers at all.
+            raise AssertionError(f"{exc}; the daemon's song clock meanwhile: {seen[-8:] or 'no status'}") from None
         # Recorded by the box's own Python (sounddevice), which says when the first sample was
-        # taken and reads the daemon's status just before: the loopback's other side, hw:0,1.
+        # taken and reads the daemon's status before and during it: the loopback's other side, hw:0,1.
         command = (f"sudo /opt/dancebox/bin/python {GUEST_REPO}/vmtest/guest/capture.py /tmp/capture.wav"
                    f" --device hw:0,1 --rate {rate} --channels {channels} --seconds {seconds}")
         result = json.loads(box.out(command, timeout=300).strip().splitlines()[-1])
         st0, t1 = result["status"], result["first_sample_at"]
         box.copy_from("/tmp/capture.wav", self.run_dir / "capture.wav")
-        shutil.copy(self.run_dir / "capture.wav", self.out / "capture.wav")
+        shutil.copy(self.run_dir / "capture.wav", self.out / f"capture-{key}.wav")
         capture, crate = read_wav(self.run_dir / "capture.wav")
         assert crate == rate, f"captured at {crate} Hz, the song is {rate} Hz"
         level = float(np.sqrt(np.mean(capture ** 2)))
         assert level > 30, f"the loopback capture is silent (RMS {level:.1f}); cards:\n{cards}"
-        # Second by second: an emulated CPU starves the audio thread now and then (an underrun
-        # is a gap of silence, after which the song goes on a little later), so the whole
-        # capture is not one piece of the song; each clean second is.
+        # Second by second: a starved CPU makes underruns (a gap of silence, after which the song
+        # goes on a little later), so the whole capture is not one piece of the song; each clean
+        # second is.
         duration = len(song) / rate
         windows = [(k, *locate(capture[k * rate:(k + 1) * rate], song)) for k in range(len(capture) // rate)]
         clean = [(k, offset) for k, score, offset in windows if score > 0.8]
         scores = [round(score, 2) for _, score, _ in windows]
-        assert len(clean) >= len(windows) / 2, (
+        assert len(clean) >= (len(windows) / 2 if whole else 1), (
             f"the capture is not the song: {len(clean)} of {len(windows)} seconds match it "
             f"(normalised correlation per second {scores})")
-        # Where the song should have been when the capture began, from the daemon's position.
-        # (The status is as old as the frame that made it: seconds, on a loaded emulated CPU.)
+        wrap = lambda x: (x + duration / 2) % duration - duration / 2
+        # The daemon's clock extrapolated from the status read before the capture, for the record
+        # only: an underrun after that read pauses the sound and, rightly, the clock with it (by a
+        # whole buffer: PortAudio restarts the card on a buffer of silence), which this cannot see.
         expected = (st0["position"] + (t1 - st0["published_at"])) % duration
-        lags = [((offset / rate - k - expected) + duration / 2) % duration - duration / 2 for k, offset in clean]
-        # Underruns only delay the sound (and the dance's clock with it) after the status was
-        # read: the first clean second is the one to hold the daemon's word against.
-        lag = lags[0]
-        self.report.data["audio"] = {"windows_correlation": scores, "lag_s": [round(x, 3) for x in lags],
-                                     "status_age_s": round(t1 - st0["published_at"], 2),
-                                     "device": st0.get("audio"), "rms": round(level, 1), "fps": st0.get("fps")}
-        assert abs(lag) < 0.35, (f"sound and dance out of sync by {lag:+.2f} s: second {clean[0][0]} of the "
-                                 f"capture is at song time {clean[0][1] / rate:.2f} s (lags {lags})")
+        since_before = [wrap(offset / rate - k - expected) for k, offset in clean]
+        # What the visitor sees against what they hear: each status made during the capture
+        # (its song position, and when it was made) against the sound at that moment, from a
+        # clean second of the capture centred there.
+        lags = sync_lags(capture, song, rate, t1, result.get("during", []))
+        self.report.data[key] = {"windows_correlation": scores, "lag_s": [round(x, 3) for x in lags],
+                                 "lag_vs_status_before_s": [round(x, 3) for x in since_before],
+                                 "status_age_s": round(t1 - st0["published_at"], 2), "statuses": len(result.get("during", [])),
+                                 "device": st0.get("audio"), "rms": round(level, 1), "fps": st0.get("fps")}
+        assert lags, (f"no status made during the capture fell in a clean second of it "
+                      f"({len(result.get('during', []))} statuses, correlation per second {scores})")
+        worst = max(lags, key=abs)
+        assert abs(worst) < 0.35, (f"sound and dance out of sync by {worst:+.2f} s at a status during the "
+                                   f"capture (lags {[round(x, 3) for x in lags]})")
         return (f"{len(clean)} of {len(windows)} captured seconds are {self.songs[0].name} (correlation "
-                f"{scores}); sound vs the dance's clock {lag * 1000:+.0f} ms (later seconds "
-                f"{[round(x * 1000) for x in lags[1:]]} ms); status {t1 - st0['published_at']:.1f} s before the"
-                f" first sample; {st0.get('audio')}, fps {st0.get('fps')}")
+                f"{scores}); sound vs the dance's clock at {len(lags)} statuses during the capture: "
+                f"{[round(x * 1000) for x in lags]} ms; vs the status before, extrapolated: "
+                f"{[round(x * 1000) for x in since_before]} ms; {st0.get('audio')}, fps {st0.get('fps')}")
 
     def display(self) -> str:
         box = self.box
@@ -866,6 +1027,28 @@ class ApplianceTest:
                                      "over_budget": st.get("over_budget"), "accel": box.accel}
         return f"fps {st.get('fps')}, RSS {int(rss) / 1024:.0f} MB, {st.get('frames')} frames, accel {box.accel}"
 
+def summary(data: dict) -> str:
+    """The report as a table (check, result, seconds, detail) and the times, for the console."""
+    lines = [f"== appliance test, {data['arch']}, accel {data.get('accel', {}).get('used', '?')}"]
+    for c in data["checks"]:
+        result = "skipped" if c.get("skipped") else ("ok" if c["ok"] else "FAILED")
+        detail = (c["detail"].splitlines() or [""])[0]
+        lines.append(f"  {c['name']:<24} {result:<7} {c['seconds']:>7.1f} s  {detail[:110]}")
+    image = data.get("image", {})
+    guest = data.get("guest", {})
+    times = [f"image {'cached' if image.get('cached') else 'built'} (build {image.get('build_seconds')} s)",
+             f"boots {data.get('boot_seconds')} s",
+             f"install {data.get('install', {}).get('seconds')} s",
+             f"deploy {data.get('deploy_seconds')} s"]
+    if "run_30s" in data:
+        times.append(f"30 s run {data['run_30s']['fps']} fps")
+    if guest:
+        times.append(f"fps {guest.get('fps')}, RSS {guest.get('vmrss_kb', 0) / 1024:.0f} MB")
+    times.append(f"whole test {data.get('total_seconds')} s")
+    lines.append("  times: " + "; ".join(times))
+    return "\n".join(lines)
+
+
 def _mkdir(path: Path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -883,18 +1066,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=int(time.time()) % 100000,
                         help="the random moments of the power cuts (printed in the report)")
     args = parser.parse_args(argv)
-    if args.arch == "arm64":
-        # build_image.sh makes the first debootstrap stage for arm64 (--foreign: no binfmt here);
-        # booting it to run the second stage inside the guest is not written yet.
-        print("vmtest: ARCH=arm64 is not supported yet: the image's second debootstrap stage has to"
-              " run inside an aarch64 guest first", file=sys.stderr)
-        return 2
     if os.geteuid() != 0:
         print("vmtest: run as root (debootstrap builds the image)", file=sys.stderr)
         return 2
-    missing = [t for t in ("qemu-img", "debootstrap", "ssh", "scp",
-                           "qemu-system-x86_64" if args.arch == "amd64" else "qemu-system-aarch64")
-               if shutil.which(t) is None]
+    tools = ["qemu-img", "debootstrap", "ssh", "scp"]
+    tools += ["qemu-system-x86_64"] if args.arch == "amd64" else ["qemu-system-aarch64", "cpio", "modinfo", "debugfs"]
+    missing = [t for t in tools if shutil.which(t) is None]
     if missing:
         print(f"vmtest: missing {' '.join(missing)} (make appliance-test installs them)", file=sys.stderr)
         return 2
@@ -911,6 +1088,7 @@ def main(argv: list[str] | None = None) -> int:
         return test.run()
     except KeyboardInterrupt:
         say("interrupted: powering the box off")
+        test.report.data["interrupted"] = True  # what ran is in the report, but it did not pass
         return test.finish() or 130
 
 

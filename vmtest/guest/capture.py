@@ -4,9 +4,10 @@
     sudo /opt/dancebox/bin/python capture.py OUT.wav --device hw:0,1 --rate 16000 --seconds 8
 
 Prints one JSON line: the wall-clock time (time.time) of the first sample, from PortAudio's ADC
-time of the first buffer mapped through the stream's clock, the frames recorded, and the daemon's
+time of the first buffer mapped through the stream's clock, the frames recorded, the daemon's
 status read over its control socket just before the capture (`ctl status` from the shell would
-be a Python start, seconds, away). arecord cannot say when it started: the shell's stamps around
+be a Python start, seconds, away) and the statuses read every --poll seconds during it (each
+says when it was made and where the song was then, to be held against the sound at that moment). arecord cannot say when it started: the shell's stamps around
 it were 0.3-1.5 s off on an emulated box. Runs with the box's own venv (sounddevice, numpy, the
 installed dancebox): nothing is installed for the test.
 """
@@ -32,6 +33,7 @@ def main() -> int:
     parser.add_argument("--rate", type=int, required=True)
     parser.add_argument("--channels", type=int, default=1)
     parser.add_argument("--seconds", type=float, default=8.0)
+    parser.add_argument("--poll", type=float, default=0.5, help="seconds between status reads")
     args = parser.parse_args()
     want = int(args.rate * args.seconds)
     chunks: list[np.ndarray] = []
@@ -51,16 +53,22 @@ def main() -> int:
     stream = sd.InputStream(samplerate=args.rate, channels=args.channels, dtype="int16",
                             device=args.device, callback=callback)
     before = send_command(DEFAULT_SOCKET, {"cmd": "status"}, timeout=120)
+    during: list[dict] = []
+    limit = time.monotonic() + args.seconds * 4 + 30
     with stream:
-        if not done.wait(args.seconds * 4 + 30):
-            raise SystemExit(f"capture.py: only {got[0]} of {want} frames in {args.seconds * 4 + 30:.0f} s")
+        while not done.wait(args.poll):
+            if time.monotonic() > limit:
+                raise SystemExit(f"capture.py: only {got[0]} of {want} frames in {args.seconds * 4 + 30:.0f} s")
+            st = send_command(DEFAULT_SOCKET, {"cmd": "status"}, timeout=60)
+            if not during or st.get("published_at") != during[-1].get("published_at"):
+                during.append({k: st.get(k) for k in ("published_at", "position", "playing", "fps")})
     data = np.concatenate(chunks)[:want]
     with wave.open(args.out, "wb") as handle:
         handle.setnchannels(args.channels)
         handle.setsampwidth(2)
         handle.setframerate(args.rate)
         handle.writeframes(data.tobytes())
-    print(json.dumps({"first_sample_at": first[0], "frames": len(data), "status": before}))
+    print(json.dumps({"first_sample_at": first[0], "frames": len(data), "status": before, "during": during}))
     return 0
 
 
