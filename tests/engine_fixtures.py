@@ -130,6 +130,42 @@ def synthetic_database(path: str | Path, *, segments: int = 4, segment_s: float 
                                stride=20, with_transitions=with_transitions, song="synthetic")
 
 
+BODY = [("hips", -1, (0, 0, 0)), ("left_thigh", 0, (0.1, 0, 0)), ("left_shin", 1, (0, -0.45, 0)),
+         ("left_foot", 2, (0, -0.45, 0)), ("right_thigh", 0, (-0.1, 0, 0)), ("right_shin", 4, (0, -0.45, 0)),
+         ("right_foot", 5, (0, -0.45, 0)), ("spine", 0, (0, 0.3, 0)), ("left_arm", 7, (0.18, 0.2, 0)),
+         ("left_forearm", 8, (0.28, 0, 0)), ("right_arm", 7, (-0.18, 0.2, 0)), ("right_forearm", 10, (-0.28, 0, 0))]
+
+
+def drifting_clip(start_deg: float, drift_deg_s: float, seconds: float = 6.0, fps: float = 60.0) -> Motion:
+    """A figure with thighs, shins and arms (so it has a facing) stepping on the spot (one foot lifted, then the other) whose heading drifts at a steady rate."""
+    t = np.arange(int(seconds * fps)) / fps
+    joints = len(BODY)
+    yaw = np.radians(start_deg + drift_deg_s * t)
+    rotations = np.tile(np.array([1.0, 0, 0, 0]), (len(t), joints, 1))
+    rotations[:, 0] = quat.from_axis_angle(np.broadcast_to([0.0, 1.0, 0.0], (len(t), 3)), yaw)
+    x_axis = np.broadcast_to([1.0, 0.0, 0.0], (len(t), 3))
+    for thigh, phase in ((1, 0.0), (4, np.pi)):   # one knee up, then the other, once a second
+        lift = np.maximum(np.sin(2 * np.pi * t + phase), 0.0)
+        rotations[:, thigh] = quat.from_axis_angle(x_axis, -0.6 * lift)
+        rotations[:, thigh + 1] = quat.from_axis_angle(x_axis, 1.1 * lift)
+    root = np.stack([np.zeros_like(t), np.full_like(t, 0.95), np.zeros_like(t)], axis=1)
+    return Motion(joint_names=[n for n, _, _ in BODY], parents=np.array([p for _, p, _ in BODY]),
+                  offsets=np.array([o for _, _, o in BODY], dtype=float), rotations=rotations,
+                  root_translation=root, frame_time=1.0 / fps, end_site_parents=np.array([3, 6, 9, 11]),
+                  end_site_offsets=np.array([[0, -0.05, 0.1], [0, -0.05, 0.1], [0.2, 0, 0], [-0.2, 0, 0]]),
+                  name=f"drift{drift_deg_s:+g}")
+
+
+def drifting_database(path: str | Path, *, segments: int = 6, segment_s: float = 2.0) -> Path:
+    """Clips of `drifting_clip` whose headings drift at 15-30 degrees a second: the dancer turns, and
+    the display camera turns after it."""
+    motions = [drifting_clip(start, rate) for start, rate in ((0, 25), (60, 20), (120, 30), (-90, 15))]
+    bounds = np.arange(segments + 1) * segment_s
+    beats = np.arange(0.25, bounds[-1], 0.5)
+    return build_test_database(path, motions, beats, np.stack([bounds[:-1], bounds[1:]], axis=1),
+                               stride=20, song="drifting")
+
+
 def real_database(path: str | Path, bvh_files: list[Path], *, seconds: float = 24.0, tempo: float = 120.0,
                   segment_bars: int = 4, max_frames: int = 1800, stride: int = 12) -> Path:
     """A database from real BVH clips at a steady tempo (segments of ``segment_bars`` 4/4 bars)."""

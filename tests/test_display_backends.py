@@ -142,6 +142,40 @@ def test_bad_scene_and_wrong_thread_are_refused(offscreen):
         offscreen.snapshot()
 
 
+def test_two_framebuffers_give_the_frame_before_the_last():
+    display = open_display("offscreen", WIDTH, HEIGHT, framebuffers=2)
+    try:
+        display.draw(scene())
+        with pytest.raises(DisplayError, match="two frames drawn"):
+            display.previous_rgba()
+        first = display.snapshot_rgba().copy()
+        walked = tpose()
+        walked[:, 0] += 60.0  # far enough that the camera, lagging, leaves the figure off centre
+        display.draw(scene(walked, time=1 / 30))
+        assert np.array_equal(display.previous_rgba(), first)
+        assert not np.array_equal(display.snapshot_rgba(), first)
+    finally:
+        display.close()
+    with pytest.raises(DisplayError, match="framebuffers must be 1 or 2"):
+        open_display("offscreen", WIDTH, HEIGHT, framebuffers=3)
+
+
+def test_a_skeleton_beyond_one_batch_of_bones_draws_the_same(offscreen, monkeypatch):
+    # Drivers with little vertex uniform space get the capsules in several draws.
+    from appliance.display import renderer
+
+    offscreen.draw(scene())
+    whole = offscreen.snapshot()
+    monkeypatch.setattr(renderer, "_bones_per_batch", lambda vectors: 4)
+    batched = open_display("offscreen", WIDTH, HEIGHT)
+    try:
+        assert batched._renderer._batch_bones == 4
+        batched.draw(scene())
+        assert np.array_equal(batched.snapshot(), whole)
+    finally:
+        batched.close()
+
+
 def _capture(failures, call, *args):
     try:
         call(*args)

@@ -14,7 +14,7 @@ from appliance.engine.blending import RootAlignment
 from appliance.engine.facing import best_turn, facing_yaw, side_joints, turned, wrap
 from appliance.motion import Motion
 from appliance.motion import quaternions as quat
-from engine_fixtures import build_test_database, real_database
+from engine_fixtures import build_test_database, drifting_clip, real_database
 
 
 def test_a_turn_about_a_planted_foot_leaves_that_foot_where_it_is():
@@ -78,36 +78,10 @@ def test_the_engine_keeps_a_salsa_dancer_facing_the_viewer(salsa_db):
     assert steered < 45.0 and steered < free - 10.0, (free, steered)
 
 
-_BODY = [("hips", -1, (0, 0, 0)), ("left_thigh", 0, (0.1, 0, 0)), ("left_shin", 1, (0, -0.45, 0)),
-         ("left_foot", 2, (0, -0.45, 0)), ("right_thigh", 0, (-0.1, 0, 0)), ("right_shin", 4, (0, -0.45, 0)),
-         ("right_foot", 5, (0, -0.45, 0)), ("spine", 0, (0, 0.3, 0)), ("left_arm", 7, (0.18, 0.2, 0)),
-         ("left_forearm", 8, (0.28, 0, 0)), ("right_arm", 7, (-0.18, 0.2, 0)), ("right_forearm", 10, (-0.28, 0, 0))]
-
-
-def _drifting_clip(start_deg: float, drift_deg_s: float, seconds: float = 6.0, fps: float = 60.0) -> Motion:
-    """A figure stepping on the spot (one foot lifted, then the other) whose heading drifts at a steady rate."""
-    t = np.arange(int(seconds * fps)) / fps
-    joints = len(_BODY)
-    yaw = np.radians(start_deg + drift_deg_s * t)
-    rotations = np.tile(np.array([1.0, 0, 0, 0]), (len(t), joints, 1))
-    rotations[:, 0] = quat.from_axis_angle(np.broadcast_to([0.0, 1.0, 0.0], (len(t), 3)), yaw)
-    x_axis = np.broadcast_to([1.0, 0.0, 0.0], (len(t), 3))
-    for thigh, phase in ((1, 0.0), (4, np.pi)):   # one knee up, then the other, once a second
-        lift = np.maximum(np.sin(2 * np.pi * t + phase), 0.0)
-        rotations[:, thigh] = quat.from_axis_angle(x_axis, -0.6 * lift)
-        rotations[:, thigh + 1] = quat.from_axis_angle(x_axis, 1.1 * lift)
-    root = np.stack([np.zeros_like(t), np.full_like(t, 0.95), np.zeros_like(t)], axis=1)
-    return Motion(joint_names=[n for n, _, _ in _BODY], parents=np.array([p for _, p, _ in _BODY]),
-                  offsets=np.array([o for _, _, o in _BODY], dtype=float), rotations=rotations,
-                  root_translation=root, frame_time=1.0 / fps, end_site_parents=np.array([3, 6, 9, 11]),
-                  end_site_offsets=np.array([[0, -0.05, 0.1], [0, -0.05, 0.1], [0.2, 0, 0], [-0.2, 0, 0]]),
-                  name=f"drift{drift_deg_s:+g}")
-
-
 def test_a_dance_whose_heading_drifts_is_kept_facing_the_viewer_without_pops(tmp_path):
     # Every clip turns the same way: the root alignment of each switch carries the heading on, so
     # left alone the dancer goes round and round (mean angle near 90 degrees).
-    motions = [_drifting_clip(start, rate) for start, rate in ((0, 25), (60, 20), (120, 30), (-90, 15))]
+    motions = [drifting_clip(start, rate) for start, rate in ((0, 25), (60, 20), (120, 30), (-90, 15))]
     bounds = np.arange(13) * 2.0
     beats = np.arange(0.25, bounds[-1], 0.5)
     path = build_test_database(tmp_path / "drift.dbx", motions, beats, np.stack([bounds[:-1], bounds[1:]], axis=1),

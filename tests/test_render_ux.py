@@ -6,7 +6,6 @@ import json
 import resource
 import shutil
 import subprocess
-import wave
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ import pytest
 from appliance.cli import main as dancebox
 from appliance.sensors import recording
 from engine_fixtures import synthetic_database
+from fault_fixtures import write_wav
 from offline_tools.sensor_take import make_take
 
 needs_ffmpeg = pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="Debian's ffmpeg is not installed")
@@ -39,19 +39,11 @@ def _streams(video) -> list[dict]:
     return json.loads(probe.stdout)["streams"]
 
 
-def _tone(path, seconds: float = 9.0) -> None:
-    rate = 8000
-    samples = (0.2 * np.sin(2 * np.pi * 440 * np.arange(int(rate * seconds)) / rate) * 32767).astype(np.int16)
-    with wave.open(str(path), "wb") as out:
-        out.setnchannels(1), out.setsampwidth(2), out.setframerate(rate)
-        out.writeframes(samples.tobytes())
-
-
 @needs_ffmpeg
 def test_the_video_has_the_song_found_beside_the_database(tmp_path, db_path, capsys):
     db = tmp_path / "song.dbx"
     shutil.copy(db_path, db)
-    _tone(tmp_path / "synthetic.wav")    # the header's song name, as dancebox-deploy places it
+    write_wav(tmp_path / "synthetic.wav", seconds=9.0)    # the header's song name, as dancebox-deploy places it
     video = tmp_path / "dance.mp4"
     assert dancebox(["render", "--db", str(db), "--out", str(tmp_path / "d.bvh"), "--video", str(video),
                      "--seconds", "1"]) == 0
@@ -87,6 +79,57 @@ def test_video_is_drawn_at_its_own_rate_upright_and_cheaply(tmp_path, db_path):
     # CPU (this process, its GL threads and ffmpeg) per second of song: under 1 s, i.e. at least
     # 2x real time on two free cores (the old 960x540, 60 fps, RGB path took about 1.8 s).
     assert cpu / 4.0 < 1.0, f"{cpu / 4.0:.2f} CPU seconds per song second"
+
+
+def _frames(video, width: int = 640, height: int = 360) -> np.ndarray:
+    raw = subprocess.run(["ffmpeg", "-v", "error", "-i", str(video), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
+                         capture_output=True, check=True).stdout
+    return np.frombuffer(raw, np.uint8).reshape(-1, height, width, 3)
+
+
+@needs_ffmpeg
+def test_every_video_frame_shows_the_dancer_in_order_with_the_song(tmp_path, db_path):
+    # The render reads each frame back one frame late (two framebuffers): the video must still hold
+    # every frame, the last one too, each where it belongs; compared with the same dance drawn
+    # straight into a display and read back at once.
+    from appliance.display import open_display
+    from appliance.engine import DanceEngine
+    from appliance.display.video_jobs import draw_piece
+    from appliance.engine.render import _VideoOut, dancer_height, render_frames
+    from appliance.database import SongDatabase
+    from display_helpers import figure_mask
+
+    write_wav(tmp_path / "song.wav", seconds=9.0)
+    video = tmp_path / "dance.mp4"
+    assert dancebox(["render", "--db", str(db_path), "--out", str(tmp_path / "d.bvh"), "--video", str(video),
+                     "--audio", str(tmp_path / "song.wav"), "--seconds", "2", "--fps", "30"]) == 0
+    assert {s["codec_type"] for s in _streams(video)} == {"video", "audio"}
+    encoded = _frames(video).astype(np.int16)
+
+    class Frames:
+        drawn = []
+
+        def write(self, pixels):
+            self.drawn.append(pixels[::-1, :, :3].copy())  # RGBA bottom row first, as piped
+
+    db = SongDatabase.load(db_path)
+    engine = DanceEngine(db)
+    engine.set_sensor_present(False)
+    writer = Frames()
+    out = _VideoOut(db, dancer_height(db), 30.0, 0.0)
+    render_frames(engine, None, 0.0, 30.0, 61, video=out)
+    with open_display("offscreen", 640, 360) as display:
+        draw_piece(out.frames, 0, out.frames.count, display, writer)
+    drawn = np.stack(writer.drawn).astype(np.int16)
+    assert encoded.shape == drawn.shape == (61, 360, 640, 3)
+    for image in encoded:
+        assert figure_mask(image).mean() > 0.005  # the dancer in every frame
+    # Each frame is closest to its own drawing (x264 blurs, a frame early or late differs more).
+    error = np.array([[np.abs(encoded[k] - drawn[j]).mean() for j in (k - 1, k, k + 1)] for k in range(1, 60)])
+    moving = np.array([np.abs(drawn[k + 1] - drawn[k - 1]).mean() > 0.5 for k in range(1, 60)])
+    assert moving.sum() > 30
+    assert (error[moving].argmin(axis=1) == 1).mean() > 0.9
+    assert np.abs(encoded[-1] - drawn[-1]).mean() < np.abs(encoded[-1] - drawn[-2]).mean()
 
 
 def test_a_take_shorter_than_the_render_is_announced(tmp_path, db_path, capsys):

@@ -31,7 +31,8 @@ def open_display(kind: str, width: int = 1280, height: int = 720, **opts) -> Dis
     width, height : int
         Frame size in pixels (``hdmi`` uses the screen's own mode unless told otherwise).
     **opts
-        Backend options: ``camera_azimuth`` (degrees) for all drawing backends; ``title`` and
+        Backend options: ``camera_azimuth`` (degrees) for all drawing backends; ``framebuffers``
+        (1 or 2, see `OffscreenDisplay`) for ``offscreen``; ``title`` and
         ``fullscreen`` for ``window``; ``device`` (e.g. ``/dev/dri/card1``) and ``vsync`` for
         ``hdmi``.
 
@@ -47,7 +48,7 @@ def open_display(kind: str, width: int = 1280, height: int = 720, **opts) -> Dis
 
         return NullDisplay(width, height)
     if kind == "offscreen":
-        _no_options(kind, opts, ("camera_azimuth",))
+        _no_options(kind, opts, ("camera_azimuth", "framebuffers"))
         from .egl_offscreen import OffscreenDisplay
 
         return OffscreenDisplay(width, height, **opts)

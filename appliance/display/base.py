@@ -43,6 +43,15 @@ class Display:
         self._draw(scene.checked())
         self.frames_drawn += 1
 
+    def advance(self, scene: Scene) -> None:
+        """Move the camera and floor on as `draw` would, drawing nothing (see `Renderer.advance`).
+
+        For a video drawn in pieces: a piece passes the frames before it through here. Backends
+        without a camera do nothing.
+        """
+        self._check_usable("advance")
+        self._advance(scene.checked())
+
     def snapshot(self) -> np.ndarray:
         """Return the last drawn frame as np.ndarray [shape=(height, width, 3), dtype=uint8]."""
         self._check_usable("snapshot")
@@ -75,6 +84,9 @@ class Display:
 
     def _draw(self, scene: Scene) -> None:
         raise NotImplementedError
+
+    def _advance(self, scene: Scene) -> None:
+        pass
 
     def _snapshot(self) -> np.ndarray:
         raise NotImplementedError

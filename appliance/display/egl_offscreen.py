@@ -3,7 +3,9 @@
 Tried in order: Mesa's surfaceless platform (no device node, no X: works in containers and CI),
 then EGL's default display. The context is OpenGL ES 2; frames go to a framebuffer object with
 colour and depth renderbuffers, so no EGL surface is needed (a 1x1 pbuffer is made only when the
-driver cannot make a context current without one).
+driver cannot make a context current without one). With ``framebuffers=2`` frames are drawn into
+two FBOs in turn, so the one drawn before the last can be read back while the last is still being
+rasterized (llvmpipe rasterizes in its own threads): the video render reads frames one behind.
 """
 
 from __future__ import annotations
@@ -29,19 +31,26 @@ class OffscreenDisplay(Display):
     width, height : int
     camera_azimuth : float
         Degrees; see `Renderer`.
+    framebuffers : int
+        1, or 2 to draw into two framebuffers in turn (see `previous_rgba`).
     """
 
     kind = "offscreen"
 
-    def __init__(self, width: int = 1280, height: int = 720, camera_azimuth: float = 0.0):
+    def __init__(self, width: int = 1280, height: int = 720, camera_azimuth: float = 0.0,
+                 framebuffers: int = 1):
         super().__init__(width, height)
+        if framebuffers not in (1, 2):
+            raise DisplayError(f"offscreen display: framebuffers must be 1 or 2, got {framebuffers!r}")
+        self.framebuffers = framebuffers
         self._egl = egl()
         self._context = _EglContext(self._egl)
         try:
             self._context.make_current()
             self._gl = gles2()
             self._frame_gl = frame_gles2()
-            self._framebuffer = _Framebuffer(self._gl, self.width, self.height)
+            self._framebuffers = [_Framebuffer(self._gl, self.width, self.height) for _ in range(framebuffers)]
+            self._framebuffer = self._framebuffers[0]  # the one drawn last
             from .renderer import Renderer
 
             self._renderer = Renderer(self.width, self.height, camera_azimuth=camera_azimuth)
@@ -52,6 +61,7 @@ class OffscreenDisplay(Display):
 
     def _draw(self, scene: Scene) -> None:
         self._context.make_current()
+        self._framebuffer = self._framebuffers[self.frames_drawn % len(self._framebuffers)]
         self._framebuffer.bind()
         self._renderer.draw(scene)
         # One check per frame (PyOpenGL's per-call checks may be off, see _gl.batch_rendering).
@@ -60,6 +70,10 @@ class OffscreenDisplay(Display):
             raise DisplayError(f"GL error 0x{error:04x} while drawing a frame offscreen")
         # Start rasterizing now (llvmpipe works in other threads) while Python builds the next frame.
         self._frame_gl.glFlush()
+
+    def _advance(self, scene: Scene) -> None:
+        self._context.make_current()  # a new skeleton uploads its mesh
+        self._renderer.advance(scene)
 
     def _snapshot(self) -> np.ndarray:
         self._context.make_current()
@@ -77,6 +91,22 @@ class OffscreenDisplay(Display):
         self._framebuffer.bind()
         return self._renderer.read_rgba(out)
 
+    def previous_rgba(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The frame drawn before the last one, as `snapshot_rgba` gives it.
+
+        Needs ``framebuffers=2`` and two frames drawn. That frame was handed to the rasterizer a
+        whole frame ago, so reading it rarely waits, and the last one goes on rendering meanwhile.
+        """
+        self._check_usable("previous_rgba")
+        if len(self._framebuffers) < 2 or self.frames_drawn < 2:
+            raise DisplayError(f"offscreen display: previous_rgba needs framebuffers=2 and two frames drawn "
+                               f"(has {len(self._framebuffers)} framebuffer(s), {self.frames_drawn} frame(s))")
+        self._context.make_current()
+        self._framebuffers[(self.frames_drawn - 2) % 2].bind()
+        pixels = self._renderer.read_rgba(out)
+        self._framebuffer.bind()
+        return pixels
+
     def finish(self) -> None:
         """Wait until every frame drawn so far is rendered (for timing measurements)."""
         self._check_usable("finish")
@@ -87,7 +117,8 @@ class OffscreenDisplay(Display):
         try:
             self._context.make_current()
             self._renderer.release()
-            self._framebuffer.delete()
+            for framebuffer in self._framebuffers:
+                framebuffer.delete()
         finally:
             self._context.destroy()
 

@@ -6,8 +6,9 @@ figure's height, so a skeleton in cm and one in metres look alike.
 A capsule around the bone from ``p0`` to ``p1`` with radius ``r`` is exactly
 ``p0 + u * (p1 - p0) + r * (R @ d)`` over a unit mesh of ``(u, d)`` pairs (u = 0 at one end, 1 at
 the other; d on the unit sphere, the lower hemisphere with u = 0), where R is any frame whose third
-axis is the bone's direction; the normal is ``R @ d``. So one (V, 4) unit mesh and one einsum
-give every vertex and normal of every bone in a single buffer.
+axis is the bone's direction; the normal is ``R @ d``. The renderer's vertex shader places one
+static unit mesh so on every bone from the bone ends alone; `capsule_vertices` is the same
+placement in numpy, the reference the shader follows (and the tests check).
 """
 
 from __future__ import annotations
@@ -188,7 +189,7 @@ def layout_figure(
 def capsule_vertices(
     mesh: CapsuleMesh, p0: np.ndarray, p1: np.ndarray, radii: np.ndarray, out: np.ndarray | None = None
 ) -> np.ndarray:
-    """Place the unit capsule on every bone at once.
+    """Place the unit capsule on every bone at once (what the renderer's vertex shader does per vertex).
 
     Parameters
     ----------

@@ -14,7 +14,7 @@ import numpy as np
 # Ring radii in figure heights; the shadow map is sampled inside INNER_RINGS only.
 RING_RADII = np.array([0.0, 0.12, 0.3, 0.5, 0.75, 1.05, 1.4, 1.8, 2.3, 2.9, 3.7, 4.7, 6.0, 7.5, 9.0])
 INNER_RINGS = 7  # rings 0..6: radius up to 1.4 heights, where blob shadows fall
-SEGMENTS = 64
+SEGMENTS = 24
 LIGHT_RADIUS = 2.2  # figure heights over which the stage light falls to its rim level
 LIGHT_RIM = 0.45
 FOG_START, FOG_END = 2.3, 9.0

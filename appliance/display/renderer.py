@@ -3,9 +3,12 @@
 One 3D shader source, compiled three ways (dancer: lit capsules; floor: procedural grid, stage-light
 falloff and the blob shadow; shadow map: the blobs summed top-down into a 64x64 texture), and a 2D
 one for text and meters. Separate programs rather than a mode uniform, because a software
-rasterizer flattens such branches and would pay every mode's cost on every pixel. Per frame the dancer is one
-vertex upload and one indexed draw (all capsules placed by numpy at once), the overlay one more;
-GLES2 has no instancing, and per-bone draw calls would cost more Python than the GPU saves.
+rasterizer flattens such branches and would pay every mode's cost on every pixel. Per frame the
+dancer is one uniform upload of the bone ends and one indexed draw: the vertex shader places a
+static unit capsule on each bone (:mod:`.figure` gives the maths), so Python sends joint positions,
+not vertices. GLES2 has no instancing; the vertex buffer holds one unit capsule per bone, each
+vertex tagged with its bone's slot in a uniform array (skeletons larger than the driver's uniform
+space are drawn in several batches).
 """
 
 from __future__ import annotations
@@ -60,6 +63,34 @@ void main() {
     v_color = a_color;
 #endif
     gl_Position = u_view_proj * vec4(a_position, 1.0);
+}
+"""
+
+# The dancer: every vertex of a unit capsule (offset d, end u) placed on its bone, as
+# figure.capsule_vertices does in numpy; the frame is rebuilt per vertex, which costs the vertex
+# stage (a few thousand vertices) far less than numpy and a vertex upload cost Python every frame.
+_BODY_VERTEX = """
+attribute vec4 a_unit;   // unit offset d (xyz) and capsule end u (w)
+attribute float a_bone;  // the vertex's bone: its slot in u_bones
+attribute vec3 a_color;
+uniform mat4 u_view_proj;
+uniform vec4 u_bones[2 * BONES];  // per bone: (start, radius), (end, 0)
+varying vec3 v_world;
+varying vec3 v_normal;
+varying vec3 v_color;
+void main() {
+    int slot = 2 * int(a_bone + 0.5);
+    vec4 start = u_bones[slot];
+    vec3 axis = u_bones[slot + 1].xyz - start.xyz;
+    float length_ = length(axis);
+    // A ball (zero length) still needs a frame; any unit axis will do.
+    vec3 z = length_ > 1e-9 ? axis / length_ : vec3(0.0, 1.0, 0.0);
+    vec3 x = normalize(abs(z.x) >= 0.9 ? vec3(z.z, 0.0, -z.x) : vec3(0.0, -z.z, z.y));
+    vec3 normal = a_unit.x * x + a_unit.y * cross(z, x) + a_unit.z * z;
+    v_world = start.xyz + start.w * normal + a_unit.w * axis;
+    v_normal = normal;
+    v_color = a_color;
+    gl_Position = u_view_proj * vec4(v_world, 1.0);
 }
 """
 
@@ -180,7 +211,9 @@ class Renderer:
         self._camera_turn = CameraFollow(self.azimuth)  # used when scenes carry the dancer's facing
         self._mesh = figure.capsule_mesh()
         attributes = ["a_position", "a_normal", "a_color"]
-        self._body_program = _Program(_SCENE_VERTEX, _SCENE_FRAGMENT, attributes)
+        self._batch_bones = _bones_per_batch(int(np.asarray(gl.glGetIntegerv(gl.GL_MAX_VERTEX_UNIFORM_VECTORS)).ravel()[0]))
+        self._body_program = _Program(f"#define BONES {self._batch_bones}\n" + _BODY_VERTEX, _SCENE_FRAGMENT,
+                                      ["a_unit", "a_bone", "a_color"])
         floor = "#define FLOOR\n"
         self._floor_program = _Program(floor + _SCENE_VERTEX, floor + _SCENE_FRAGMENT, attributes)
         shadowed = "#define FLOOR\n#define SHADOWED\n"
@@ -189,9 +222,7 @@ class Renderer:
         self._shadow_program = _Program(_SCENE_VERTEX, "#define SHADOW_MAP\n" + _SCENE_FRAGMENT, attributes)
         self._overlay_program = _Program(_OVERLAY_VERTEX, _OVERLAY_FRAGMENT,
                                          ["a_pixel", "a_uv", "a_rgba"])
-        self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo, self._overlay_vbo = (
-            int(b) for b in gl.glGenBuffers(5)
-        )
+        self._body_vbo, self._index_vbo, self._floor_vbo, self._overlay_vbo = (int(b) for b in gl.glGenBuffers(4))
         self._floor_mesh_vbo, self._floor_inner_ibo, self._floor_outer_ibo = (int(b) for b in gl.glGenBuffers(3))
         for buffer, indices in ((self._floor_inner_ibo, self._floor_mesh.inner_indices),
                                 (self._floor_outer_ibo, self._floor_mesh.outer_indices)):
@@ -204,8 +235,7 @@ class Renderer:
         self._bound = np.zeros(1, dtype=np.int32)
         self._layout_key = None
         self._layout: figure.FigureLayout | None = None
-        self._index_count = 0
-        self._vertices = None
+        self._bones = np.zeros((0, 2, 4), dtype=np.float32)  # per bone: (start, radius), (end, 0)
         self._overlay_key = None
         self._overlay_count = 0
         self._target = None
@@ -228,15 +258,7 @@ class Renderer:
             return
         height = scene.figure_height
         has_figure = scene.positions.shape[0] > 0
-        if has_figure:
-            self._layout_for(scene)
-        if has_figure and advance:
-            dt = self._frame_interval(scene.time)
-            self._follow(scene, dt)
-            if scene.facing is not None:
-                self.azimuth = self._camera_turn.update(float(scene.facing), dt)
-        elif self._target is None:
-            self._target, self._floor_y, self._framing = np.zeros(3, np.float32), 0.0, height
+        self._step(scene, advance)
         eye, view_proj = self._camera(self._framing or height)
         fgl.glDisable(gl.GL_BLEND)
         # The shadow map first: switching framebuffers in the middle of a frame would split it.
@@ -248,6 +270,29 @@ class Renderer:
         if has_figure:
             self._draw_figure(scene, eye, view_proj)
         self._draw_overlay(scene)
+
+    def advance(self, scene: Scene) -> None:
+        """Move the camera and the tracked floor on as `draw` would for ``scene``, drawing nothing.
+
+        The camera follows the dancer with a lag and the floor rises slowly, so a frame depends on
+        every frame before it: a video drawn in pieces (``dancebox render --video-jobs``) passes each
+        piece's preceding frames through here, which costs a few microseconds a frame instead of a
+        draw, and then draws exactly the frames one serial render would.
+        """
+        if not scene.dark:
+            self._step(scene, True)
+
+    def _step(self, scene: Scene, advance: bool) -> None:
+        has_figure = scene.positions.shape[0] > 0
+        if has_figure:
+            self._layout_for(scene)
+        if has_figure and advance:
+            dt = self._frame_interval(scene.time)
+            self._follow(scene, dt)
+            if scene.facing is not None:
+                self.azimuth = self._camera_turn.update(float(scene.facing), dt)
+        elif self._target is None:
+            self._target, self._floor_y, self._framing = np.zeros(3, np.float32), 0.0, scene.figure_height
 
     def read_pixels(self) -> np.ndarray:
         """Read the bound framebuffer: np.ndarray [shape=(H, W, 3), dtype=uint8], top row first."""
@@ -272,9 +317,8 @@ class Renderer:
 
     def release(self) -> None:
         """Free GL objects (the context must still be current)."""
-        gl.glDeleteBuffers(8, [self._body_vbo, self._color_vbo, self._index_vbo, self._floor_vbo,
-                               self._overlay_vbo, self._floor_mesh_vbo, self._floor_inner_ibo,
-                               self._floor_outer_ibo])
+        gl.glDeleteBuffers(7, [self._body_vbo, self._index_vbo, self._floor_vbo, self._overlay_vbo,
+                               self._floor_mesh_vbo, self._floor_inner_ibo, self._floor_outer_ibo])
         gl.glDeleteTextures(1, [self._font_texture])
         self._shadow_target.delete()
         for program in (self._body_program, self._floor_program, self._shadowed_floor_program,
@@ -422,24 +466,26 @@ class Renderer:
 
     def _draw_figure(self, scene: Scene, eye, view_proj) -> None:
         layout = self._layout_for(scene)
-        positions = scene.positions
-        self._vertices = figure.capsule_vertices(
-            self._mesh, positions[layout.starts], positions[layout.ends], layout.radii, self._vertices
-        )
+        bones = self._bones
+        bones[:, 0, :3] = scene.positions[layout.starts]
+        bones[:, 1, :3] = scene.positions[layout.ends]
         program = self._body_program
         fgl.glEnable(gl.GL_DEPTH_TEST)
         fgl.glUseProgram(program.id)
         _set_camera(program, eye, view_proj)
         fgl.glUniform3f(program.uniform("u_light"), *_light_direction(self.azimuth))
         fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._body_vbo)
-        fgl.glBufferData(gl.GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, gl.GL_STREAM_DRAW)
-        _attribute(program.attribute("a_position"), 3, 24, 0)
-        _attribute(program.attribute("a_normal"), 3, 24, 12)
-        fgl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._color_vbo)
-        _attribute(program.attribute("a_color"), 3, 12, 0)
+        _attribute(program.attribute("a_unit"), 4, 32, 0)
+        _attribute(program.attribute("a_bone"), 1, 32, 16)
+        _attribute(program.attribute("a_color"), 3, 32, 20)
         fgl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, self._index_vbo)
         fgl.glEnable(gl.GL_CULL_FACE)
-        fgl.glDrawElements(gl.GL_TRIANGLES, self._index_count, gl.GL_UNSIGNED_SHORT, None)
+        per_bone = self._mesh.triangles.size
+        slots = program.uniform("u_bones")
+        for first in range(0, bones.shape[0], self._batch_bones):
+            count = min(self._batch_bones, bones.shape[0] - first)
+            fgl.glUniform4fv(slots, 2 * count, bones[first:].ctypes.data)
+            fgl.glDrawElements(gl.GL_TRIANGLES, count * per_bone, gl.GL_UNSIGNED_SHORT, first * per_bone * 2)
 
     def _layout_for(self, scene: Scene) -> figure.FigureLayout:
         names = tuple(scene.joint_names) if scene.joint_names is not None else None
@@ -454,21 +500,26 @@ class Renderer:
         return self._layout
 
     def _upload_topology(self, layout: figure.FigureLayout) -> None:
-        bones = layout.starts.shape[0]
-        per_bone = self._mesh.u.shape[0]
-        if bones * per_bone > 65535:
+        mesh = self._mesh
+        count, per_bone = layout.starts.shape[0], mesh.u.shape[0]
+        if count * per_bone > 65535:
             raise DisplayError(
-                f"skeleton with {bones} bones needs {bones * per_bone} vertices; GLES2 indices"
+                f"skeleton with {count} bones needs {count * per_bone} vertices; GLES2 indices"
                 " allow 65535 (about 800 bones)"
             )
-        indices = (self._mesh.triangles[None] + (np.arange(bones) * per_bone)[:, None, None]).astype(np.uint16)
-        colors = np.repeat(layout.colors, per_bone, axis=0).astype(np.float32)
+        # Per vertex: unit offset d, end u, the bone's slot within its batch, the bone's colour.
+        vertices = np.empty((count, per_bone, 8), dtype=np.float32)
+        vertices[:, :, :3] = mesh.d
+        vertices[:, :, 3] = mesh.u
+        vertices[:, :, 4] = (np.arange(count) % self._batch_bones)[:, None]
+        vertices[:, :, 5:] = layout.colors[:, None, :]
+        indices = (mesh.triangles[None] + (np.arange(count) * per_bone)[:, None, None]).astype(np.uint16)
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._body_vbo)
+        gl.glBufferData(gl.GL_ARRAY_BUFFER, vertices.nbytes, vertices, gl.GL_STATIC_DRAW)
         gl.glBindBuffer(gl.GL_ELEMENT_ARRAY_BUFFER, self._index_vbo)
         gl.glBufferData(gl.GL_ELEMENT_ARRAY_BUFFER, indices.nbytes, indices, gl.GL_STATIC_DRAW)
-        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, self._color_vbo)
-        gl.glBufferData(gl.GL_ARRAY_BUFFER, colors.nbytes, colors, gl.GL_STATIC_DRAW)
-        self._index_count = indices.size
-        self._vertices = None
+        self._bones = np.zeros((count, 2, 4), dtype=np.float32)
+        self._bones[:, 0, 3] = layout.radii
 
     def _draw_overlay(self, scene: Scene) -> None:
         key = (scene.status, round(float(scene.user_intensity), 3), round(float(scene.motion_intensity), 3),
@@ -572,6 +623,12 @@ def _set_camera(program: "_Program", eye: np.ndarray, view_proj: np.ndarray) -> 
     column_major = np.ascontiguousarray(view_proj.T, dtype=np.float32)
     fgl.glUniformMatrix4fv(program.uniform("u_view_proj"), 1, 0, column_major.ctypes.data)
     fgl.glUniform3f(program.uniform("u_eye"), *map(float, eye))
+
+
+def _bones_per_batch(vertex_uniform_vectors: int) -> int:
+    """Bones one capsule draw places: two uniform vectors each, besides the camera's four (and
+    a margin for the driver's own), at most 128 so the shader's array stays small."""
+    return max(1, min(128, (vertex_uniform_vectors - 8) // 2))
 
 
 def _light_direction(azimuth: float) -> tuple[float, float, float]:

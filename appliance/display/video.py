@@ -2,11 +2,14 @@
 
 ffmpeg is a separate process, so encoding runs on the other core while the renderer draws; its
 messages go to a temporary file (a pipe could fill up and stall both sides) and are quoted in
-the error if it fails.
+the error if it fails. The pipe into ffmpeg is widened to hold a whole frame where the system
+allows it: with the default 64 KiB a write waits until ffmpeg has encoded the frame before and read
+nearly all of this one, so the renderer and the encoder take turns instead of working at once.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import subprocess
@@ -41,6 +44,10 @@ class VideoWriter:
         pass that converts to YUV, which is cheaper than doing it in numpy.
     preset : str
         x264 speed preset; ``veryfast`` encodes a 960x540 frame in a few milliseconds.
+    threads : int
+        x264 threads; 0 lets x264 choose (frame threads on every core). One thread costs less CPU
+        per frame (no threads to feed and join; at ``ultrafast`` it decodes to the same frames) and leaves
+        the other core to the renderer, which keeps it busy.
 
     Examples
     --------
@@ -51,10 +58,8 @@ class VideoWriter:
 
     def __init__(self, path, width: int, height: int, fps: float, audio=None,
                  audio_offset: float = 0.0, quality: int = 20, rgba_bottom_up: bool = False,
-                 preset: str = "veryfast"):
-        ffmpeg = shutil.which("ffmpeg")
-        if ffmpeg is None:
-            raise DisplayError("video: ffmpeg not found on PATH; install Debian's ffmpeg package")
+                 preset: str = "veryfast", threads: int = 1):
+        ffmpeg = find_ffmpeg()
         if width % 2 or height % 2:
             raise DisplayError(f"video: frame size {width}x{height} must be even for H.264 (yuv420p)")
         if not fps > 0:
@@ -75,7 +80,7 @@ class VideoWriter:
             command += ["-vf", "vflip"]
         if audio is not None:
             command += ["-map", "1:a:0", *_audio_codec(ffmpeg, audio), "-shortest"]
-        command += ["-c:v", "libx264", "-preset", preset, "-crf", str(int(quality)),
+        command += ["-c:v", "libx264", "-preset", preset, "-crf", str(int(quality)), "-threads", str(int(threads)),
                     "-pix_fmt", "yuv420p", "-movflags", "+faststart", self.path]
         self._log = tempfile.TemporaryFile()
         try:
@@ -84,6 +89,7 @@ class VideoWriter:
         except OSError as exc:
             self._log.close()
             raise DisplayError(f"video: cannot start ffmpeg ({exc})") from exc
+        _widen_pipe(self._process.stdin.fileno(), self.width * self.height * self._channels)
 
     def write(self, frame: np.ndarray) -> None:
         """Append one frame, np.ndarray [shape=(height, width, 3), dtype=uint8] (``(.., 4)`` RGBA bottom
@@ -130,6 +136,78 @@ class VideoWriter:
         self._process.kill()
         self._process.wait()
         self._log.close()
+
+
+def find_ffmpeg() -> str:
+    """The ffmpeg on PATH; DisplayError saying how to install it when there is none."""
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        raise DisplayError("video: ffmpeg not found on PATH; install Debian's ffmpeg package")
+    return ffmpeg
+
+
+def join_segments(segments, path, audio=None, audio_offset: float = 0.0, duration: float | None = None) -> None:
+    """Join video-only MP4 ``segments`` into ``path`` by stream copy, muxing in ``audio`` if given.
+
+    The segments must be written by `VideoWriter` with the same size, rate and encoder options (the
+    pieces of one video drawn in parallel): ffmpeg's concat demuxer then copies their frames one
+    after the other without re-encoding, so joining costs next to nothing. ``audio`` and
+    ``audio_offset`` mean what they mean for `VideoWriter`: the song from that second on, MP3 and
+    AAC copied, anything else encoded to AAC, and the result cut to the shorter of the two.
+    ``duration`` (seconds, the frames' own) cuts the sound where the pictures end: ``-shortest``
+    alone lets it run a few hundred milliseconds on when the video is copied.
+
+    Raises
+    ------
+    DisplayError
+        No ffmpeg, a missing audio file, or ffmpeg failing (its message quoted).
+    """
+    ffmpeg = find_ffmpeg()
+    if audio is not None and not os.path.isfile(audio):
+        raise DisplayError(f"video: audio file {os.fspath(audio)} does not exist")
+    path, segments = os.fspath(path), [os.path.abspath(os.fspath(s)) for s in segments]
+    if not segments:
+        raise DisplayError(f"video: no pieces to join into {path}")
+    # The list goes beside the segments: they are temporary, and removed with it.
+    with tempfile.NamedTemporaryFile("w", suffix=".txt", dir=os.path.dirname(segments[0]),
+                                     prefix=".dancebox-concat-", delete=False) as listing:
+        for segment in segments:
+            quoted = segment.replace("'", "'\\''")
+            listing.write(f"file '{quoted}'\n")
+    command = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "concat", "-safe", "0", "-i", listing.name]
+    if audio is not None:
+        command += ["-ss", f"{audio_offset:.3f}", "-i", os.fspath(audio)]
+    command += ["-map", "0:v:0", "-c:v", "copy"]
+    if audio is not None:
+        command += ["-map", "1:a:0", *_audio_codec(ffmpeg, audio), "-shortest"]
+        if duration is not None:
+            command += ["-t", f"{duration:.6f}"]
+    command += ["-movflags", "+faststart", path]
+    try:
+        done = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)
+    except OSError as exc:
+        raise DisplayError(f"video: cannot start ffmpeg ({exc})") from exc
+    finally:
+        os.unlink(listing.name)
+    if done.returncode != 0:
+        said = " | ".join(done.stderr.strip().splitlines()[-5:]) or "no message"
+        raise DisplayError(f"video: ffmpeg failed joining the pieces of {path} (exit {done.returncode}): {said}")
+
+
+def _widen_pipe(fd: int, frame_bytes: int) -> None:
+    """Make the pipe ``fd`` hold ``frame_bytes`` (Linux; up to /proc/sys/fs/pipe-max-size, 1 MiB by
+    default); where that is refused the pipe keeps its size, which is only slower."""
+    if not hasattr(fcntl, "F_SETPIPE_SZ"):
+        return
+    try:
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, frame_bytes)
+    except OSError:
+        try:
+            with open("/proc/sys/fs/pipe-max-size", encoding="ascii") as limit:
+                fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, int(limit.read()))
+        except (OSError, ValueError):
+            pass
 
 
 # Sound MP4 holds as it is: copying it spares the AAC encoder (5.4 CPU s for a 172 s song, a fifth of

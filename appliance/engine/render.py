@@ -8,6 +8,7 @@ render of one take is reproducible to the bit.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -20,6 +21,9 @@ import numpy as np
 from ..errors import ConfigError, DanceboxError
 
 _STATUS_EVERY_S = 0.5
+# Video frames between two looks at the drawing jobs while the engine dances (a look costs a few
+# microseconds; a free job waits at most this long for its next piece).
+_POLL_EVERY = 10
 # ultrafast at x264's default quality (CRF 23): about half superfast's encoding CPU per frame, for
 # files of about 1.3 MB per 10 s at 640x360 (bench/bench_video.py).
 VIDEO_PRESET, VIDEO_CRF = "ultrafast", 23
@@ -55,6 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--x264-preset", default=VIDEO_PRESET, choices=X264_PRESETS,
                    help=f"x264 speed preset of --video (default {VIDEO_PRESET}: the fastest; superfast or veryfast make "
                         "files 1.5-3x smaller and take 1.5-2x the encoding time)")
+    p.add_argument("--video-jobs", type=int, default=None, metavar="N",
+                   help="draw and encode --video in N parallel processes, each a contiguous piece of the "
+                        "frames (default: one per usable core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(handler=run_render)
@@ -96,13 +103,20 @@ def run_render(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seconds/--start: nothing to render ({seconds:.3f} s from {args.start} s)")
     count = int(np.floor(seconds * args.fps)) + 1
     warn_short_take(samples, args.start, seconds)
-    video = open_video(args, db) if args.video else None
-    bar = _progress_bar(count, args.fps, args.video, args.json or args.no_progress)
-    try:
-        result = render_frames(engine, samples, args.start, args.fps, count, video=video, progress=bar)
-    finally:
-        if bar is not None:
-            bar.close()
+    plan = plan_video(args, db) if args.video else None
+    quiet = args.json or args.no_progress
+    began, cpu_began = time.perf_counter(), time.process_time()
+    video = _VideoOut(db, dancer_height(db), plan.settings.fps, args.start) if plan else None
+    with _video_jobs(args.video, plan, video.count(args.start, args.fps, count) if video else 0) as jobs:
+        if jobs is not None:
+            video.jobs = jobs  # handed pieces of the dance as it goes
+        with _progress_bar(count, args.fps, "dancebox render: dance" if plan else "dancebox render", quiet) as bar:
+            result = render_frames(engine, samples, args.start, args.fps, count, video=video, progress=bar)
+        dance_wall, dance_cpu = time.perf_counter() - began, time.process_time() - cpu_began
+        if jobs is not None:
+            with _progress_bar(video.frames.count, plan.settings.fps, "dancebox render: video", quiet) as bar:
+                jobs.encode(video.frames, audio=plan.audio, audio_offset=args.start, progress=bar)
+    wall = time.perf_counter() - began
     motion = replace(db.skeleton(result["rotations"], result["root"]), frame_time=1.0 / args.fps)
     from ..motion import save_bvh
 
@@ -117,9 +131,12 @@ def run_render(args: argparse.Namespace) -> int:
         "ok": True, "out": args.out, "log": args.log, "video": args.video, "frames": count,
         "seconds": round(seconds, 3), "fps": args.fps, "decisions": len(result["decisions"]),
         "sensor": args.sensor, "samples": 0 if samples is None else len(samples),
-        "wall_seconds": round(result["wall"], 3),
-        "realtime_factor": round(seconds / max(result["wall"], 1e-9), 1),
-        "video_frames": video.frames if video is not None else 0,
+        "wall_seconds": round(wall, 3),
+        # The dance alone (before the video is drawn): the part of the render that runs on one core.
+        "dance_wall_seconds": round(dance_wall, 3), "dance_cpu_seconds": round(dance_cpu, 3),
+        "realtime_factor": round(seconds / max(wall, 1e-9), 1),
+        "video_frames": video.frames.count if video is not None else 0,
+        "video_jobs": plan.jobs if plan is not None else 0,
         "frame_ms_p50": round(float(np.percentile(result["frame_ms"], 50)), 4),
         "frame_ms_p99": round(float(np.percentile(result["frame_ms"], 99)), 4),
         "decision_ms_p99": round(float(np.percentile(result["decision_ms"], 99)), 4)
@@ -221,19 +238,26 @@ class _Progress:
         self.stream.write("\r" + " " * 100 + "\r")
         self.stream.flush()
 
+    def __enter__(self) -> "_Progress":
+        return self
 
-def _progress_bar(count: int, fps: float, video: str | None, quiet: bool) -> _Progress | None:
-    """A progress line over the frames on stderr, when stderr is a terminal."""
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _progress_bar(count: int, fps: float, label: str, quiet: bool):
+    """A progress line over ``count`` frames on stderr when stderr is a terminal; ``with`` it, it
+    gives the bar (None when not shown) and clears the line at the end."""
     if quiet or not sys.stderr.isatty():
-        return None
-    return _Progress(count, fps, "dancebox render: video" if video else "dancebox render")
+        return contextlib.nullcontext()
+    return _Progress(count, fps, label)
 
 
 def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, count: int,
                   video=None, progress=None) -> dict:
     """Run ``engine`` for ``count`` frames from ``start``; returns poses, decisions and timings.
 
-    ``video`` (a :class:`_VideoOut`) is handed each frame and draws those its own frame rate
+    ``video`` (a :class:`_VideoOut`) is offered each frame and keeps those its own frame rate
     needs; ``progress`` (an object with ``update(frames)``) is advanced as frames are done.
     Besides the poses it keeps per frame the user's meter ``meter (count,)`` and whether the
     engine made a decision in it, ``decided (count,) bool`` (benches time the two apart).
@@ -270,8 +294,6 @@ def render_frames(engine, samples: np.ndarray | None, start: float, fps: float, 
             video.offer(frame)
         if progress is not None and k % 30 == 29:
             progress.update(30)
-    if video is not None:
-        video.close()
     engine.on_decision = None
     return {"rotations": rotations, "root": roots, "decisions": decisions, "frame_ms": frame_ms,
             "decision_ms": np.array(decision_ms), "meter": meter, "decided": decided,
@@ -303,59 +325,6 @@ def write_log(path: str | os.PathLike, decisions: list[dict]) -> None:
             handle.write(json.dumps(record) + "\n")
 
 
-class _VideoOut:
-    """Offscreen display + ffmpeg writer, offered every PoseFrame and drawing those the video's rate needs.
-
-    Frames are read back as GL holds them (RGBA, bottom row first) into one reused buffer and
-    piped as they are; ffmpeg flips them and drops alpha in its YUV conversion.
-    """
-
-    def __init__(self, display, writer, db, figure_height: float, fps: float, start: float):
-        self.display, self.writer, self.db = display, writer, db
-        self.parents = np.asarray(db.parents)
-        self.names = db.joint_names
-        self.height = figure_height
-        self.song = db.header.get("song", {}).get("name", "")
-        self.period = 1.0 / fps
-        self.next_t = start
-        from .facing import side_joints
-
-        # The dancer's facing goes with each frame: the camera turns gently after it.
-        self.sides = side_joints(db.skeleton())
-        self.frames = 0
-        self._pixels = None
-
-    def offer(self, frame) -> None:
-        """Draw ``frame`` if the video's clock has reached it (half an engine frame early at most)."""
-        if frame.t + 1e-6 < self.next_t:
-            return
-        self.draw(frame)
-        self.next_t += self.period
-
-    def draw(self, frame) -> None:
-        from ..display import Scene
-
-        status = f"{self.song}  t={frame.t:6.2f}s  {frame.clip}  d={frame.d:.2f}"
-        self.display.draw(Scene(positions=frame.positions, parents=self.parents, figure_height=self.height,
-                                status=status, user_intensity=frame.user_intensity,
-                                motion_intensity=frame.motion_intensity, joint_names=self.names,
-                                time=frame.t, facing=self._facing(frame.positions)))
-        self._pixels = self.display.snapshot_rgba(self._pixels)
-        self.writer.write(self._pixels)
-        self.frames += 1
-
-    def _facing(self, positions: np.ndarray) -> float | None:
-        if self.sides is None:
-            return None
-        from .facing import facing_yaw
-
-        return float(facing_yaw(positions, *self.sides))
-
-    def close(self) -> None:
-        self.writer.close()
-        self.display.close()
-
-
 def song_audio(given: str | None, database: str, song: dict) -> str | None:
     """The audio muxed into the video: ``--audio``, else the song the database was built from.
 
@@ -383,32 +352,112 @@ def song_audio(given: str | None, database: str, song: dict) -> str | None:
         return None
 
 
-def open_video(args: argparse.Namespace, db) -> _VideoOut:
-    try:
-        from ..display import _gl, open_display
-        from ..display.video import VideoWriter
+class _VideoOut:
+    """Offered every PoseFrame, keeps what the video's frames need of those its frame rate takes.
 
-        _gl.batch_rendering()
-    except ImportError as exc:
-        raise DanceboxError(f"--video: the display module is not available here ({exc})") from None
+    A frame is taken once the video's clock has reached it (`_due`).
+    With ``jobs`` (a :class:`~appliance.display.video_jobs.VideoJobs`) set, free jobs are handed the
+    pieces the frames kept so far complete, so the video is drawn in parallel as the engine dances.
+    """
+
+    def __init__(self, db, figure_height: float, fps: float, start: float):
+        from ..display.video_jobs import VideoFrames
+        from .facing import side_joints
+
+        self.frames = VideoFrames(db.parents, db.joint_names, figure_height)
+        self.jobs = None  # VideoJobs to hand pieces to as the frames come
+        self.song = db.header.get("song", {}).get("name", "")
+        self.period = 1.0 / fps
+        self.next_t = start
+        # The dancer's facing goes with each frame: the camera turns gently after it.
+        self.sides = side_joints(db.skeleton())
+
+    def offer(self, frame) -> None:
+        """Keep ``frame`` if the video's clock has reached it."""
+        if not _due(frame.t, self.next_t):
+            return
+        status = f"{self.song}  t={frame.t:6.2f}s  {frame.clip}  d={frame.d:.2f}"
+        self.frames.add(frame.positions, frame.t, status, frame.user_intensity, frame.motion_intensity,
+                        self._facing(frame.positions))
+        self.next_t += self.period
+        if self.jobs is not None and self.frames.count % _POLL_EVERY == 0:
+            self.jobs.poll(self.frames)
+
+    def count(self, start: float, fps: float, frames: int) -> int:
+        """The video frames `offer` will keep of ``frames`` engine frames at ``fps`` from ``start``
+        (the same clock, run ahead: the jobs' pieces are cut before the dance)."""
+        kept, next_t = 0, self.next_t
+        for k in range(frames):
+            if _due(start + k / fps, next_t):
+                kept += 1
+                next_t += self.period
+        return kept
+
+    def _facing(self, positions: np.ndarray) -> float | None:
+        if self.sides is None:
+            return None
+        from .facing import facing_yaw
+
+        return float(facing_yaw(positions, *self.sides))
+
+
+def _due(t: float, next_t: float) -> bool:
+    """Whether an engine frame at song second ``t`` is the video's next frame, due at ``next_t``
+    (taken up to a microsecond early: the engine's ``k / fps`` clock rounds)."""
+    return t + 1e-6 >= next_t
+
+
+def _video_jobs(path: str | None, plan: "VideoPlan | None", frames: int):
+    """The drawing jobs of ``--video`` for ``frames`` video frames, started now so they draw
+    while the engine dances (a context manager that gives None without video)."""
+    if plan is None:
+        return contextlib.nullcontext()
+    from ..display.video_jobs import VideoJobs
+
+    return VideoJobs(path, plan.settings, plan.jobs, frames)
+
+
+class VideoPlan:
+    """What ``--video`` asks for, checked before the dance is rendered: encoder settings
+    (a VideoSettings), the number of jobs and the audio to mux in."""
+
+    def __init__(self, settings, jobs: int, audio: str | None):
+        self.settings, self.jobs, self.audio = settings, jobs, audio
+
+
+def plan_video(args: argparse.Namespace, db) -> VideoPlan:
+    """Check the video options (and that ffmpeg is there) before the render, which may take minutes.
+
+    An EGL display is opened only by the jobs, which start with the dance: that error comes
+    during the dance, with the same message.
+    """
+    from ..display.video import find_ffmpeg
+    from ..display.video_jobs import VideoSettings, usable_cores
+
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise ConfigError(f"--size {args.size!r}: expected WIDTHxHEIGHT, e.g. 960x540") from None
-    audio = song_audio(args.audio, args.db, db.header.get("song", {}))
-    figure_height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
-    if not figure_height > 0:
-        from ..motion import figure_height as measure
-
-        figure_height = measure(db.skeleton())
+    if not (16 <= width <= 8192 and 16 <= height <= 8192):
+        raise ConfigError(f"--size {args.size}: expected 16..8192 pixels per side")
+    if width % 2 or height % 2:
+        raise ConfigError(f"--size {args.size}: both sides must be even for H.264 (yuv420p)")
     video_fps = float(args.video_fps)
     if not 0 < video_fps <= args.fps:
         raise ConfigError(f"--video-fps: expected a number in (0, --fps = {args.fps:g}], got {video_fps:g}")
-    display = open_display("offscreen", width, height)
-    try:
-        writer = VideoWriter(args.video, width, height, video_fps, audio=audio, audio_offset=args.start,
-                             rgba_bottom_up=True, preset=args.x264_preset, quality=VIDEO_CRF)
-    except Exception:
-        display.close()
-        raise
-    return _VideoOut(display, writer, db, figure_height, video_fps, args.start)
+    jobs = usable_cores() if args.video_jobs is None else args.video_jobs
+    if jobs < 1:
+        raise ConfigError(f"--video-jobs: expected at least 1, got {jobs}")
+    find_ffmpeg()
+    audio = song_audio(args.audio, args.db, db.header.get("song", {}))
+    return VideoPlan(VideoSettings(width, height, video_fps, args.x264_preset, VIDEO_CRF), jobs, audio)
+
+
+def dancer_height(db) -> float:
+    """The figure height the video frames the dancer by: the build's, else measured on the skeleton."""
+    height = float(db.header.get("skeleton", {}).get("figure_height") or 0.0)
+    if height > 0:
+        return height
+    from ..motion import figure_height
+
+    return figure_height(db.skeleton())
