@@ -40,21 +40,26 @@ class SegmentLine:
     root_end: np.ndarray
 
     def __post_init__(self) -> None:
-        # Per frame the line is start * (cos(u h), sin(u h) axis) = cos(u h) start + sin(u h) side
-        # with side = start * (0, axis): keep h, start and side, so a frame spends a few
-        # elementwise numpy calls on it and no quaternion product.
         step = np.asarray(self.step, dtype=np.float64)
         half = 0.5 * np.sqrt(np.einsum("ij,ij->i", step, step))
+        self._derive(half, step * (0.5 / np.maximum(half, 1e-300))[:, None])
+
+    def _derive(self, half: np.ndarray, unit: np.ndarray) -> None:
+        """Keep what a frame needs of the line, from each joint's half angle ``(J,)`` and unit axis ``(J, 3)``.
+
+        Per frame the line is start * (cos(u h), sin(u h) axis) = cos(u h) start + sin(u h) side
+        with side = start * (0, axis): keep h, start and side, so a frame spends a few elementwise
+        numpy calls on it and no quaternion product.
+        """
         axis = np.zeros((len(half), 4))
-        axis[:, 1:] = step * (0.5 / np.maximum(half, 1e-300))[:, None]
+        axis[:, 1:] = unit
         start = np.asarray(self.start, dtype=np.float64)
-        object.__setattr__(self, "_half", half)
-        object.__setattr__(self, "_start", start)
-        object.__setattr__(self, "_side", _quat.qmul(start, axis))
-        object.__setattr__(self, "_norm2", np.einsum("ij,ij->i", start, start))   # |line(u)|^2, any u
         root_start = np.asarray(self.root_start, dtype=np.float64)
-        object.__setattr__(self, "_root_start", root_start.tolist())
-        object.__setattr__(self, "_root_step", (np.asarray(self.root_end, dtype=np.float64) - root_start).tolist())
+        for name, value in (("_half", half), ("_start", start), ("_side", _quat.qmul(start, axis)),
+                            ("_norm2", np.einsum("ij,ij->i", start, start)),   # |line(u)|^2, any u
+                            ("_root_start", root_start.tolist()),
+                            ("_root_step", (np.asarray(self.root_end, dtype=np.float64) - root_start).tolist())):
+            object.__setattr__(self, name, value)
 
     def along(self, u: float) -> np.ndarray:
         """Rotations ``(J, 4)`` of the line at fraction ``u`` (one pose; see :meth:`at`)."""
@@ -64,44 +69,26 @@ class SegmentLine:
     @classmethod
     def between(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
                 root_last: np.ndarray) -> "SegmentLine":
-        """The line from pose ``first (J, 4)`` to pose ``last (J, 4)`` and roots ``(3,)``."""
-        first = np.asarray(first, dtype=np.float64)
-        step = _quat.qlog(_quat.qmul(_quat.qconj(first), np.asarray(last, dtype=np.float64)))
-        return cls(first, step, np.asarray(root_first, dtype=np.float64),
-                   np.asarray(root_last, dtype=np.float64))
+        """The line from pose ``first (J, 4)`` to pose ``last (J, 4)`` and roots ``(3,)``.
 
-    @classmethod
-    def from_ends(cls, first: np.ndarray, last: np.ndarray, root_first: np.ndarray,
-                  root_last: np.ndarray) -> "SegmentLine":
-        """:meth:`between` for float64 poses ``(J, 4)``, as a decision prepares a segment: the
-        line's half angle and axis are read straight off ``q_s^-1 q_e`` instead of back from its
-        logarithm (the same values to rounding, in half the numpy calls)."""
-        r = _quat.qmul_conj(first, last)
+        As a decision prepares a segment: each joint's half angle and axis are read straight off
+        ``q_s^-1 q_e`` rather than back from its logarithm (the same to rounding, in half the numpy
+        calls), and the step is built from them.
+        """
+        first = np.asarray(first, dtype=np.float64)
+        r = _quat.qmul_conj(first, np.asarray(last, dtype=np.float64))
         w = r[:, 0]
         v = r[:, 1:] * np.copysign(1.0, w)[:, None]       # the shorter arc
         vnorm = np.sqrt(np.einsum("ij,ij->i", v, v))
         half = np.arctan2(vnorm, np.abs(w))
         unit = v * (1.0 / np.maximum(vnorm, 1e-300))[:, None]
-        axis = np.zeros((len(w), 4))
-        axis[:, 1:] = unit
         line = object.__new__(cls)
-        root_first = np.asarray(root_first, dtype=np.float64)
-        root_last = np.asarray(root_last, dtype=np.float64)
-        for name, value in (("start", first), ("step", unit * (2.0 * half)[:, None]), ("root_start", root_first),
-                            ("root_end", root_last), ("_half", half), ("_start", first),
-                            ("_side", _quat.qmul(first, axis)), ("_norm2", np.einsum("ij,ij->i", first, first)),
-                            ("_root_start", root_first.tolist()), ("_root_step", (root_last - root_first).tolist())):
+        for name, value in (("start", first), ("step", unit * (2.0 * half)[:, None]),
+                            ("root_start", np.asarray(root_first, dtype=np.float64)),
+                            ("root_end", np.asarray(root_last, dtype=np.float64))):
             object.__setattr__(line, name, value)
+        line._derive(half, unit)
         return line
-
-    @classmethod
-    def of_candidate(cls, rotations: np.ndarray, roots: np.ndarray, start: int, frames: int,
-                     step: np.ndarray) -> "SegmentLine":
-        """The line of the candidate at pool frames ``start .. start + frames - 1``, with its
-        ``step (J, 3)`` from :func:`line_steps` (so a decision computes no logarithm)."""
-        last = start + max(frames, 1) - 1
-        return cls(np.asarray(rotations[start], dtype=np.float64), np.asarray(step, dtype=np.float64),
-                   np.asarray(roots[start], dtype=np.float64), np.asarray(roots[last], dtype=np.float64))
 
     def at(self, u: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """Rotations ``(..., J, 4)`` and root ``(..., 3)`` of the line at fractions ``u (...)``."""
@@ -109,31 +96,6 @@ class SegmentLine:
         rotations = quat.qmul(self.start, quat.qexp(u[..., None, None] * self.step))
         root = self.root_start + u[..., None] * (self.root_end - self.root_start)
         return rotations, root
-
-
-def line_steps(rotations: np.ndarray, starts: np.ndarray, frames: np.ndarray,
-               chunk: int = 2048) -> np.ndarray:
-    """Geodesic steps ``log(q_s^-1 q_e)`` of every candidate's line, ``(C, J, 3)`` float32.
-
-    Computed once when the engine starts (in chunks, so memory stays small), so that preparing a
-    chosen segment inside a decision costs no quaternion logarithm.
-
-    Parameters
-    ----------
-    rotations : np.ndarray [shape=(P, J, 4)]
-        The pool's local rotations.
-    starts, frames : np.ndarray [shape=(C,)]
-        First pool frame and length of each candidate.
-    """
-    starts = np.asarray(starts, dtype=np.int64)
-    lasts = starts + np.maximum(np.asarray(frames, dtype=np.int64), 1) - 1
-    out = np.empty((len(starts), rotations.shape[1], 3), dtype=np.float32)
-    for lo in range(0, len(starts), chunk):
-        hi = min(lo + chunk, len(starts))
-        first = np.asarray(rotations[starts[lo:hi]], dtype=np.float64)
-        last = np.asarray(rotations[lasts[lo:hi]], dtype=np.float64)
-        out[lo:hi] = quat.qlog(quat.qmul(quat.qconj(first), last))
-    return out
 
 
 def displace(rotations: np.ndarray, root: np.ndarray, u: np.ndarray | float, line: SegmentLine,

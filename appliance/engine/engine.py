@@ -665,7 +665,7 @@ class DanceEngine:
         ends = [start, start + max(frames, 1) - 1]
         first, last = self._rotations[ends].astype(np.float64)
         root_first, root_last = self._roots[ends].astype(np.float64)
-        return SegmentLine.from_ends(first, last, root_first, root_last)
+        return SegmentLine.between(first, last, root_first, root_last)
 
     def _switch(self, incoming: _Playing, t: float, shown: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Make ``incoming`` the playing segment at ``t``, to be joined on the pose now shown.
