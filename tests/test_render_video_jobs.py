@@ -157,6 +157,19 @@ def test_two_jobs_give_the_frames_of_one_joined_with_the_song(db_path, tmp_path,
 
 
 @needs_ffmpeg
+def test_a_missing_song_file_is_named_by_the_writer_and_by_the_join(tmp_path):
+    from appliance.display.video import VideoWriter, join_segments
+    from appliance.errors import DisplayError
+
+    missing = tmp_path / "gone.wav"
+    with pytest.raises(DisplayError, match=r"audio file .*gone\.wav does not exist"):
+        VideoWriter(tmp_path / "v.mp4", WIDTH, HEIGHT, 30.0, audio=missing)
+    with pytest.raises(DisplayError, match=r"audio file .*gone\.wav does not exist"):
+        join_segments([tmp_path / "segment000.mp4"], tmp_path / "v.mp4", audio=missing)
+    assert not (tmp_path / "v.mp4").exists()
+
+
+@needs_ffmpeg
 def test_a_job_that_cannot_open_egl_fails_clearly_and_leaves_nothing(db_path, tmp_path, monkeypatch, capsys):
     # No EGL vendor library for the jobs (glvnd reads this variable): each job fails as a serial
     # render on a box without Mesa's EGL would.

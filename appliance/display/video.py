@@ -64,23 +64,17 @@ class VideoWriter:
             raise DisplayError(f"video: frame size {width}x{height} must be even for H.264 (yuv420p)")
         if not fps > 0:
             raise DisplayError(f"video: frames per second must be positive, got {fps}")
-        if audio is not None and not os.path.isfile(audio):
-            raise DisplayError(f"video: audio file {os.fspath(audio)} does not exist")
+        song_in, song_out = _song_options(ffmpeg, audio, audio_offset)
         self.path = os.fspath(path)
         self.width, self.height = int(width), int(height)
         self.frames = 0
         self._channels = 4 if rgba_bottom_up else 3
         command = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y",
                    "-f", "rawvideo", "-pix_fmt", "rgba" if rgba_bottom_up else "rgb24",
-                   "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "pipe:0"]
-        if audio is not None:
-            command += ["-ss", f"{audio_offset:.3f}", "-i", os.fspath(audio)]
-        command += ["-map", "0:v:0"]
+                   "-s", f"{width}x{height}", "-r", f"{fps:g}", "-i", "pipe:0", *song_in, "-map", "0:v:0"]
         if rgba_bottom_up:
             command += ["-vf", "vflip"]
-        if audio is not None:
-            command += ["-map", "1:a:0", *_audio_codec(ffmpeg, audio), "-shortest"]
-        command += ["-c:v", "libx264", "-preset", preset, "-crf", str(int(quality)), "-threads", str(int(threads)),
+        command += [*song_out, "-c:v", "libx264", "-preset", preset, "-crf", str(int(quality)), "-threads", str(int(threads)),
                     "-pix_fmt", "yuv420p", "-movflags", "+faststart", self.path]
         self._log = tempfile.TemporaryFile()
         try:
@@ -122,8 +116,7 @@ class VideoWriter:
 
     def _ffmpeg_says(self) -> str:
         self._log.seek(0)
-        lines = self._log.read().decode(errors="replace").strip().splitlines()
-        return " | ".join(lines[-5:]) or "no message"
+        return last_words(self._log.read().decode(errors="replace"))
 
     def __enter__(self) -> "VideoWriter":
         return self
@@ -163,8 +156,7 @@ def join_segments(segments, path, audio=None, audio_offset: float = 0.0, duratio
         No ffmpeg, a missing audio file, or ffmpeg failing (its message quoted).
     """
     ffmpeg = find_ffmpeg()
-    if audio is not None and not os.path.isfile(audio):
-        raise DisplayError(f"video: audio file {os.fspath(audio)} does not exist")
+    song_in, song_out = _song_options(ffmpeg, audio, audio_offset)
     path, segments = os.fspath(path), [os.path.abspath(os.fspath(s)) for s in segments]
     if not segments:
         raise DisplayError(f"video: no pieces to join into {path}")
@@ -174,14 +166,10 @@ def join_segments(segments, path, audio=None, audio_offset: float = 0.0, duratio
         for segment in segments:
             quoted = segment.replace("'", "'\\''")
             listing.write(f"file '{quoted}'\n")
-    command = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "concat", "-safe", "0", "-i", listing.name]
-    if audio is not None:
-        command += ["-ss", f"{audio_offset:.3f}", "-i", os.fspath(audio)]
-    command += ["-map", "0:v:0", "-c:v", "copy"]
-    if audio is not None:
-        command += ["-map", "1:a:0", *_audio_codec(ffmpeg, audio), "-shortest"]
-        if duration is not None:
-            command += ["-t", f"{duration:.6f}"]
+    command = [ffmpeg, "-hide_banner", "-loglevel", "error", "-y", "-f", "concat", "-safe", "0", "-i", listing.name,
+               *song_in, "-map", "0:v:0", "-c:v", "copy", *song_out]
+    if audio is not None and duration is not None:
+        command += ["-t", f"{duration:.6f}"]
     command += ["-movflags", "+faststart", path]
     try:
         done = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -191,8 +179,31 @@ def join_segments(segments, path, audio=None, audio_offset: float = 0.0, duratio
     finally:
         os.unlink(listing.name)
     if done.returncode != 0:
-        said = " | ".join(done.stderr.strip().splitlines()[-5:]) or "no message"
-        raise DisplayError(f"video: ffmpeg failed joining the pieces of {path} (exit {done.returncode}): {said}")
+        raise DisplayError(f"video: ffmpeg failed joining the pieces of {path} (exit {done.returncode}): "
+                           f"{last_words(done.stderr)}")
+
+
+def last_words(text: str) -> str:
+    """A process's last five lines of ``text`` on one line, for an error message."""
+    return " | ".join(text.strip().splitlines()[-5:]) or "no message"
+
+
+def _song_options(ffmpeg: str, audio, audio_offset: float) -> tuple[list[str], list[str]]:
+    """ffmpeg's input and output options that mux ``audio`` in from ``audio_offset`` on (both
+    empty without audio): the song's codec copied or encoded (:func:`_audio_codec`), the result
+    cut to the shorter of sound and pictures.
+
+    Raises
+    ------
+    DisplayError
+        ``audio`` is not a file.
+    """
+    if audio is None:
+        return [], []
+    if not os.path.isfile(audio):
+        raise DisplayError(f"video: audio file {os.fspath(audio)} does not exist")
+    return (["-ss", f"{audio_offset:.3f}", "-i", os.fspath(audio)],
+            ["-map", "1:a:0", *_audio_codec(ffmpeg, audio), "-shortest"])
 
 
 def _widen_pipe(fd: int, frame_bytes: int) -> None:

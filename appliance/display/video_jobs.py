@@ -423,8 +423,10 @@ class _Job:
             if not (isinstance(kind, type) and issubclass(kind, DanceboxError)):
                 kind = DanceboxError
             return kind(self.error[1])
+        from .video import last_words
+
         self.log.seek(0)
-        said = " | ".join(self.log.read().decode(errors="replace").strip().splitlines()[-5:]) or "no message"
+        said = last_words(self.log.read().decode(errors="replace"))
         return DanceboxError(f"video: drawing job {self.index + 1} stopped (exit {self.process.returncode}): {said}")
 
 
