@@ -104,6 +104,22 @@ def test_default_config_loads_and_matches_the_unit_and_the_deploy_tool():
     assert config["display.width"] == 1280 and config["display.height"] == 720
 
 
+def test_the_shipped_config_dances_with_the_engine_defaults_the_benches_measure():
+    # The benches (and the figures in the README) measure EngineSettings' defaults; an [engine]
+    # value written into the shipped file would quietly keep a box on an older choice when a
+    # default moves (beta stayed 1.0 here after the engine's moved to 2.0).
+    import tomllib
+    from dataclasses import fields
+
+    from appliance.engine import EngineSettings
+
+    written = tomllib.loads((DEPLOY / "config.toml").read_text())["engine"]
+    defaults = {f.name: f.default for f in fields(EngineSettings)}
+    assert written, "the shipped config shows the steering settings a technician tunes"
+    for key, value in written.items():
+        assert key in defaults and value == defaults[key], f"engine.{key} = {value!r}, default {defaults.get(key)!r}"
+
+
 def test_sysusers_creates_the_user_in_its_device_groups(tmp_path):
     if shutil.which("systemd-sysusers") is None:
         pytest.skip("systemd-sysusers not installed")
