@@ -13,7 +13,7 @@ Example::
     loop = true
 
     [engine]
-    alpha = 1.0
+    alpha = 1.5
 """
 
 from __future__ import annotations

@@ -497,7 +497,7 @@ def test_a_config_with_only_some_sections_takes_defaults_and_a_take_not_yet_ther
     path.write_text(f'[sensor]\nurl = "replay://{tmp_path / "later.jsonl"}?speed=2"\n')
     config = load_config(path)
     assert config["sensor.url"] == [f"replay://{tmp_path / 'later.jsonl'}?speed=2"]
-    assert config["engine.alpha"] == 1.0 and config["display.fps"] == 30.0
+    assert config["engine.alpha"] == 1.5 and config["display.fps"] == 30.0
     assert load_config(tmp_path / "empty.toml", missing_ok=True)["audio.backend"] == "alsa"
 
 

@@ -26,8 +26,14 @@ class EngineSettings:
     alpha : float
         Eq. 4: how strongly a change of the user's intensity moves the motion's intensity. Both
         are on [0, 1] and the motion's is forecast over the window it will be seen in (after the
-        warp and displacement), so 1 means "as much more as the user"; larger values saturate the
-        target at the ends of the scale and lose the proportion eq. 4 is after.
+        warp and displacement), so 1 means "as much more as the user"; much larger values
+        saturate the target at the ends of the scale and lose the proportion eq. 4 is after. The
+        default 1.5 aims past the visitor's change because what is danced falls short of the aim
+        (the segment's candidates, d's caps and the blend's turn rarely reach it): chosen on ten
+        GTZAN clips against both libraries (1.2-1.7 all did better than 1; 1.5 sits in the
+        middle), it raised the held-out 62 pairs' intensity-change correlation from 0.68 to 0.72
+        (modern 0.62 to 0.67) and their steps within a bar from 73 to 78 of 124, at a beat
+        alignment of 4.53x random real dance instead of 4.59x (worst 2.56x instead of 2.75x).
     anchor : float
         Pull of the target motion intensity towards the user's absolute level, per decision, in
         [0, 1]. 0 is the paper's pure eq. 4 (a random walk of the motion intensity over a long
@@ -135,7 +141,7 @@ class EngineSettings:
         otherwise make them slide more than the captured dancer's.
     """
 
-    alpha: float = 1.0
+    alpha: float = 1.5
     anchor: float = 0.2
     beta: float = 2.0
     threshold: float = 0.08
