@@ -107,17 +107,17 @@ def test_default_config_loads_and_matches_the_unit_and_the_deploy_tool():
 def test_the_shipped_config_dances_with_the_engine_defaults_the_benches_measure():
     # The benches (and the figures in the README) measure EngineSettings' defaults; an [engine]
     # value written into the shipped file would quietly keep a box on an older choice when a
-    # default moves (beta stayed 1.0 here after the engine's moved to 2.0).
-    import tomllib
-    from dataclasses import fields
-
+    # default moves (beta stayed 1.0 here after the engine's moved to 2.0). Read as the box reads it.
     from appliance.engine import EngineSettings
 
-    written = tomllib.loads((DEPLOY / "config.toml").read_text())["engine"]
-    defaults = {f.name: f.default for f in fields(EngineSettings)}
+    config = load_config(DEPLOY / "config.toml")
+    written = sorted(key for key in config.given if key.startswith("engine."))
+    defaults = EngineSettings()
     assert written, "the shipped config shows the steering settings a technician tunes"
-    for key, value in written.items():
-        assert key in defaults and value == defaults[key], f"engine.{key} = {value!r}, default {defaults.get(key)!r}"
+    for key in written:
+        name = key.partition(".")[2]
+        assert hasattr(defaults, name), f"{key} is not an engine setting"
+        assert config[key] == getattr(defaults, name), f"{key} = {config[key]!r}, default {getattr(defaults, name)!r}"
 
 
 def test_sysusers_creates_the_user_in_its_device_groups(tmp_path):

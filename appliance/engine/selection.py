@@ -587,15 +587,6 @@ def posture_angles(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(np.minimum(dots, 1.0, out=dots), out=dots)
 
 
-def posture_distance(shown: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Mean rotation angle (radians) between ``shown (J, 4)`` and each of ``poses (n, J, 4)``.
-
-    The root joint is left out: its heading is re-aligned at a switch anyway.
-    """
-    dots = np.abs(np.einsum("jk,njk->nj", shown[1:].astype(poses.dtype), poses[:, 1:]))
-    return 2.0 * np.arccos(np.minimum(dots, 1.0, out=dots), out=dots).mean(axis=1)
-
-
 def window_effort_range(effort_sum: np.ndarray, starts: np.ndarray, frames: np.ndarray, fps: float,
                         window_s: float, samples_per_candidate: int = 8,
                         percentiles: tuple[float, float] = (5.0, 95.0)) -> tuple[float, float]:
