@@ -25,9 +25,9 @@ def drive(engine, samples: np.ndarray, count: int, fps: float, keep: bool = Fals
     out = {"decision_cpu": [], "decision_wall": [], "frame_cpu": [], "frame_wall": []}
     decide = engine._decide
 
-    def timed(*args):
+    def timed(*args, **kwargs):
         cpu, wall = time.thread_time(), time.perf_counter()
-        decide(*args)
+        decide(*args, **kwargs)
         out["decision_cpu"].append((time.thread_time() - cpu) * 1e3)
         out["decision_wall"].append((time.perf_counter() - wall) * 1e3)
 

@@ -7,7 +7,8 @@ render the song with it on a virtual clock, and score the render with ``dancebox
 functions. Printed, with PASS/FAIL:
 
 * engine start (the database already loaded): at most 0.2 s;
-* per decision (selection + preparing the next segment): p99 at most 0.5 ms;
+* per decision (eq. 4's selection; the segment it switches to is prepared on the frames before
+  the switch plays, and counted there): p99 at most 0.5 ms;
 * per displayed frame, pose synthesis: p99 at most 0.5 ms (43 and 100 joints);
 * beat alignment (Bailando, sigma 0.05 s) at least 2x that of random real dance (the library's
   clips laid on the song at random offsets, see ``evaluate.random_baseline``);

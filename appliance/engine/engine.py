@@ -8,7 +8,8 @@ Timeline. The song's music segments each get one candidate motion segment, time-
 beats. A *decision* is taken ``margin_s`` before each segment ends (eq. 4 among the allowed
 transitions; the switch itself happens at the boundary) and, with ``switch_at = "bar" | "beat"``,
 also at every bar or beat inside a segment (carry on or switch to a better-fitting candidate of the
-same segment). Each decision also sets the target of the displacement factor d (eq. 6), which is
+same segment; taken ``_INSIDE_LEAD_S`` ahead, so that a switch is prepared on the frames before its
+bar and plays on it, as a segment end's does). Each decision also sets the target of the displacement factor d (eq. 6), which is
 ramped in continuously. A switch aligns the incoming root on the shown one and blends the rest.
 The opening, chosen before anything was heard, is corrected once the visitor has been heard for
 ``_OPENING_S``; with ``react_change`` set, the visitor is also looked at on every beat between
@@ -72,6 +73,10 @@ _GOVERN_CLOSE = 0.96     # a held frame whose largest step is this share of the 
 _GOVERN_AIM = 0.99       # share of the cap a step of the share aims at (the step is not quite linear)
 _OPENING_S = 0.5         # the blind opening is corrected once the visitor has been heard this long
 _REACT_WINDOW_S = 0.5    # what the visitor did over this long is what a reaction reads
+# A bar's decision is taken this long before its bar, so that a switch it makes is prepared on the
+# frames in between (its warp on one, its line on the next), as a segment end's is, and plays on the
+# bar itself: three frames at 60 fps, a fortieth of a bar at 120 BPM of the visitor unread.
+_INSIDE_LEAD_S = 0.05
 _CATCH_UP = 8192         # candidates per frame the memory of recent choices is brought up to date for
 
 
@@ -198,6 +203,7 @@ class DanceEngine:
         self._schedule = self._build_schedule()
         self._playing: _Playing | None = None
         self._pending: tuple[float, _Playing | _Scheduled] | None = None
+        self._pending_d: float | None = None   # the d a pending switch inside a segment plays with
         self._loop, self._next = 0, 0
         self._last_t: float | None = None
         self._shown: tuple[np.ndarray, np.ndarray] | None = None
@@ -259,6 +265,7 @@ class DanceEngine:
 
     def _start(self, t: float) -> None:
         self._pending = None
+        self._pending_d = None
         self._seek_schedule(t)
         self._last_decision_t = t
         self._user_level = self.user.meter(t)
@@ -422,21 +429,25 @@ class DanceEngine:
     def _run_events(self, t: float) -> None:
         while True:
             decision_t = self._next_decision_time()
+            kind = int(self._schedule[self._next, 1])
+            due = decision_t - _INSIDE_LEAD_S if kind == _INSIDE else decision_t
             switch_t = self._pending[0] if self._pending is not None else math.inf
-            if min(decision_t, switch_t) > t:
+            if min(due, switch_t) > t:
                 return
-            if switch_t <= decision_t:
+            if switch_t <= due:
                 self._advance_pending(finish=True)
                 when, incoming = self._pending
                 self._pending = None
                 self._switch(incoming, when)
+                if self._pending_d is not None:
+                    self._d_target, self._pending_d = self._pending_d, None
             else:
                 row = self._schedule[self._next]
                 offset = self._loop * self._period
                 self._next += 1
                 self._wrap_schedule()
                 started = time.perf_counter()
-                self._decide(decision_t, int(row[1]), int(row[2]), offset)
+                self._decide(due, kind, int(row[2]), offset, at=decision_t)
                 self.last_decision_seconds = time.perf_counter() - started
 
     # ================================================================ decisions
@@ -485,7 +496,11 @@ class DanceEngine:
             return loop * self._period + float(self._beats[index])
         return (loop + 1) * self._period + float(self._beats[0])
 
-    def _decide(self, t: float, kind: int, segment: int, offset: float, reaction: bool = False) -> None:
+    def _decide(self, t: float, kind: int, segment: int, offset: float, reaction: bool = False,
+                at: float | None = None) -> None:
+        """Eq. 4 at ``t`` on the visitor's window since the last decision; a decision inside a
+        segment chooses what plays from ``at`` (default ``t``) on, and a switch it makes waits
+        there, prepared on the frames until then (:meth:`_advance_pending`)."""
         playing = self._playing
         level = self.user.window_intensity(t, t - self._last_decision_t)
         change = level - self._user_level
@@ -505,11 +520,19 @@ class DanceEngine:
             # The outgoing segment plays the last margin with this d too: keep it under its cap.
             self._d_target = min(choice.d, float(self._d_cap[playing.candidate]))
         else:
-            choice = self._choose_inside(playing, t, until, target, d6)
-            if choice.candidate != playing.candidate:
-                self._switch(self._prepare(choice.candidate, playing.segment, playing.offset), t)
-            self._playing.intensity = choice.intensity
-            self._d_target = choice.d
+            at = t if at is None or self._pending is not None else max(at, t)
+            choice = self._choose_inside(playing, at, until, target, d6)
+            if choice.candidate == playing.candidate or at <= t:
+                if choice.candidate != playing.candidate:
+                    self._switch(self._prepare(choice.candidate, playing.segment, playing.offset), t)
+                self._playing.intensity = choice.intensity
+                self._d_target = choice.d
+            else:
+                self._pending = (at, _Scheduled(choice.candidate, playing.segment, playing.offset,
+                                                choice.intensity))
+                # Until it plays, the outgoing segment goes on with this d, under its own cap.
+                self._d_target = min(choice.d, float(self._d_cap[playing.candidate]))
+                self._pending_d = choice.d
         if choice.candidate != playing.candidate:
             self.selector.remember(choice.candidate)
         self._user_level = level
