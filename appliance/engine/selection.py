@@ -314,8 +314,9 @@ class Selector:
         if cost.min() + self.settings.switch_hysteresis >= keep.cost:
             return keep
         best = self._shortlist(pool[1:], cost, recent, ranks[1:], d[1:], shown, frame_of, "switch",
-                               target if window is not None else None)
-        return best if best.cost + self.settings.switch_hysteresis < keep.cost else keep
+                               target if window is not None else None,
+                               beat=keep.cost - self.settings.switch_hysteresis)
+        return best if best is not None and best.cost + self.settings.switch_hysteresis < keep.cost else keep
 
     def free(self, segment: int, target: float, shown: np.ndarray, frame_of, how: str,
              pool: np.ndarray | None = None, window: Window | None = None) -> Choice:
@@ -332,8 +333,13 @@ class Selector:
                                target if window is not None else None)
 
     def _shortlist(self, pool: np.ndarray, cost: np.ndarray, recent: np.ndarray, ranks: np.ndarray,
-                   d: np.ndarray, shown: np.ndarray, frame_of, how: str, target: float | None = None) -> Choice:
+                   d: np.ndarray, shown: np.ndarray, frame_of, how: str, target: float | None = None,
+                   beat: float = math.inf) -> Choice | None:
         """The best of the ``shortlist`` cheapest once the posture distance to ``shown`` is added.
+
+        Only a total under ``beat`` is of use to the caller (carrying on costs that much): the
+        candidates whose cost alone reaches it are not priced, and None is returned when every
+        priced total reaches it.
 
         With a forecast window, the blend from ``shown`` is priced in eq. 4 too: it turns each
         joint through its posture offset once, and the window's Weight Effort shows about half of
@@ -357,13 +363,18 @@ class Selector:
         total, shown_ranks = np.full(len(short), np.inf), ranks.copy()
         order = np.argsort(cost, kind="stable")
         head, tail = order[:_PRICED_FIRST], order[_PRICED_FIRST:]
+        head = head[cost[head] < beat]
+        if len(head) == 0:
+            return None
         total[head], shown_ranks[head] = self._priced(pool[short[head]], cost[head], ranks[head], shown, frame_of,
                                                       target)
-        tail = tail[cost[tail] <= total[head].min() + _TIE_NOISE]
+        tail = tail[(cost[tail] <= total[head].min() + _TIE_NOISE) & (cost[tail] < beat)]
         if len(tail):
             total[tail], shown_ranks[tail] = self._priced(pool[short[tail]], cost[tail], ranks[tail], shown, frame_of,
                                                           target)
         pick = self._argmin(total)
+        if total[pick] >= beat:
+            return None
         best = int(short[pick])
         return Choice(int(pool[best]), float(total[pick]), how, float(shown_ranks[pick]), float(d[best]))
 
