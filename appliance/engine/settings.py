@@ -118,10 +118,14 @@ class EngineSettings:
         How far the dance slows into every beat (:class:`~appliance.engine.timewarp.BeatClock`): the
         warped motion, blends, d's ramp and the facing turn run at ``1 - beat_ease`` of their speed on
         a beat and up to ``1 + beat_ease / 2`` mid-way, so the body's stops land on the beats (a
-        dancer hitting the accents). 0.85 was chosen by song: on 7 songs x 2 libraries (60 s each)
-        the beat alignment rose with it (4.1x random real dance at 0.5, 4.6x at 0.7, 4.9x at 0.85,
-        5.0x at 0.95) while the frames the governor holds back grew (3.6 % to 5.2 %); 0.85 is the
-        smallest value within 5 % of the best. Other songs were scored with it (bench_dance.py).
+        dancer hitting the accents). The beat alignment rises with it on every kind of song (first
+        measured on 7 songs x 2 libraries, 60 s each: 4.1x random real dance at 0.5, 4.6x at 0.7,
+        4.9x at 0.85, 5.0x at 0.95), most on fast ones, whose beats come faster than real dance
+        stops. 0.95, the top of its range, was chosen on ten GTZAN clips against both libraries
+        (bench_dance.py's tuning set: mean 4.37x -> 4.50x, worst 2.36x -> 2.49x against 0.85) and
+        reported on the other 62 pairs: mean 4.54x -> 4.66x, worst 2.39x -> 2.58x (metal.00051, 219
+        BPM), better on 79 of all 82, the intensity-change correlation 0.729 -> 0.727 and the steps
+        as before; the governor holds back 14.4 % of the frames instead of 13.7 %.
     react_change : float
         Between decisions (bars), answer on the next beat a visitor whose last half second is this
         far (on the [0, 1] scale) from the level the last decision acted on; 0 (default) answers at
@@ -170,7 +174,7 @@ class EngineSettings:
     neutral_intensity: float = 0.5
     max_warp: float = 0.25
     beat_snap_fraction: float = 0.45
-    beat_ease: float = 0.85
+    beat_ease: float = 0.95
     react_change: float = 0.0
     warp_keys: str = "kinematic"
     foot_lock: bool = True
