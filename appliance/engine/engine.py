@@ -9,8 +9,8 @@ beats. A *decision* is taken ``margin_s`` before each segment ends (eq. 4 among 
 transitions; the switch itself happens at the boundary) and, with ``switch_at = "bar" | "beat"``,
 also at every bar or beat inside a segment (carry on or switch to a better-fitting candidate of the
 same segment; taken ``_INSIDE_LEAD_S`` ahead, so that a switch is prepared on the frames before its
-bar and plays on it, as a segment end's does). Each decision also sets the target of the displacement factor d (eq. 6), which is
-ramped in continuously. A switch aligns the incoming root on the shown one and blends the rest.
+bar and plays on it, as a segment end's does). Each decision also sets the target of the
+displacement factor d (eq. 6), which is ramped in continuously. A switch aligns the incoming root on the shown one and blends the rest.
 The opening, chosen before anything was heard, is corrected once the visitor has been heard for
 ``_OPENING_S``; with ``react_change`` set, the visitor is also looked at on every beat between
 decisions, and one who moved that far from the level the last decision acted on gets a decision on
