@@ -484,6 +484,20 @@ def test_the_shortlist_picks_what_pricing_every_candidate_picks(synthetic_db):
         total, _ = selector._priced(pool[short], cost[short], ranks[short], shown, frame_of, None)
         assert choice.candidate == pool[short][np.argmin(total)]
         assert choice.cost == pytest.approx(total.min(), abs=1e-12)
+        # Under a bound (what carrying on costs) it is the same pick when that beats the bound,
+        # and nothing when no total does.
+        for beat in (total.min() - 1e-3, total.min(), total.min() + 1e-3, float(np.quantile(total, 0.2))):
+            bounded = selector._shortlist(pool, cost, np.zeros(len(pool)), ranks, np.ones(len(pool)), shown,
+                                          frame_of, "switch", beat=beat)
+            if total.min() >= beat:
+                assert bounded is None
+            else:
+                assert (bounded.candidate, bounded.cost) == (choice.candidate, choice.cost)
+    # Without a bound (a free choice, which must never leave the dance without a segment) there is
+    # always a pick, even when nothing is priced finite.
+    stuck = selector._shortlist(pool, np.full(len(pool), np.inf), np.zeros(len(pool)), ranks, np.ones(len(pool)),
+                                shown, frame_of, "fallback")
+    assert stuck is not None and stuck.candidate in pool
 
 
 def test_the_memory_of_recent_choices_is_the_overlap_with_the_last_ones(synthetic_db):

@@ -363,17 +363,21 @@ class Selector:
         total, shown_ranks = np.full(len(short), np.inf), ranks.copy()
         order = np.argsort(cost, kind="stable")
         head, tail = order[:_PRICED_FIRST], order[_PRICED_FIRST:]
-        head = head[cost[head] < beat]
-        if len(head) == 0:
-            return None
+        bounded = beat < math.inf   # free choices pass no bound: they always return a choice
+        if bounded:
+            head = head[cost[head] < beat]
+            if len(head) == 0:
+                return None
         total[head], shown_ranks[head] = self._priced(pool[short[head]], cost[head], ranks[head], shown, frame_of,
                                                       target)
-        tail = tail[(cost[tail] <= total[head].min() + _TIE_NOISE) & (cost[tail] < beat)]
+        tail = tail[cost[tail] <= total[head].min() + _TIE_NOISE]
+        if bounded:
+            tail = tail[cost[tail] < beat]
         if len(tail):
             total[tail], shown_ranks[tail] = self._priced(pool[short[tail]], cost[tail], ranks[tail], shown, frame_of,
                                                           target)
         pick = self._argmin(total)
-        if total[pick] >= beat:
+        if bounded and total[pick] >= beat:
             return None
         best = int(short[pick])
         return Choice(int(pool[best]), float(total[pick]), how, float(shown_ranks[pick]), float(d[best]))
