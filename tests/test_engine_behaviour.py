@@ -101,36 +101,29 @@ def test_dance_is_continuous_across_every_switch(salsa_db):
     assert floor_steps.max() * 120.0 < 3.0 * 1.0   # under 3 m/s for a metre-scale skeleton
 
 
-def test_a_switch_inside_a_segment_is_prepared_before_its_bar_and_plays_on_it(salsa_db):
+def test_a_switch_inside_a_segment_is_prepared_before_its_bar_and_plays_on_it(salsa_db, monkeypatch):
     # A bar's decision comes _INSIDE_LEAD_S early; the segment it switches to is prepared on the
     # frames after it, not inside the decision, and starts on the very frame that reaches the bar.
     from appliance.engine import engine as engine_module
 
-    engine = DanceEngine(salsa_db, settings=EngineSettings(switch_at="beat", switch_hysteresis=0.0), seed=0)
     prepared, deciding = [], [False]
-    prepare, decide = engine._prepare, engine._decide
+    prepare, decide = DanceEngine._prepare, DanceEngine._decide
 
-    def counted_prepare(*args, **kwargs):
+    def counted_prepare(self, *args, **kwargs):
         prepared.append(deciding[0])
-        return prepare(*args, **kwargs)
+        return prepare(self, *args, **kwargs)
 
-    def flagged_decide(*args, **kwargs):
+    def flagged_decide(self, *args, **kwargs):
         deciding[0] = True
         try:
-            decide(*args, **kwargs)
+            decide(self, *args, **kwargs)
         finally:
             deciding[0] = False
 
-    engine._prepare, engine._decide = counted_prepare, flagged_decide
-    samples, fps, fed = alternating(32.0, every_s=1.0), 60.0, 0   # the 16 s song twice
-    playing = []
-    for k in range(int(32.0 * fps)):
-        t = k / fps
-        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
-        engine.push_samples(samples[fed:upto])
-        fed = upto
-        frame = engine.frame(t)
-        playing.append((t, frame.candidate, frame.segment))
+    monkeypatch.setattr(DanceEngine, "_prepare", counted_prepare)
+    monkeypatch.setattr(DanceEngine, "_decide", flagged_decide)
+    engine, frames = run(salsa_db, 32.0, samples=alternating(32.0, every_s=1.0),   # the 16 s song twice
+                         settings=EngineSettings(switch_at="beat", switch_hysteresis=0.0))
     beats, period = np.asarray(salsa_db.beats), float(salsa_db.segments[-1][1])
     switches = [d for d in engine.decisions if d["how"] == "switch" and d["kind"] == "beat"]
     assert len(switches) >= 3
@@ -140,8 +133,8 @@ def test_a_switch_inside_a_segment_is_prepared_before_its_bar_and_plays_on_it(sa
         bar = loop + beats[np.argmin(np.abs(loop + beats - (d["t"] + lead)))]
         assert abs(bar - d["t"] - lead) < 1e-6   # decided a lead before a beat
         # The candidate it chose is on screen from the first frame at or after that beat, not before.
-        first = next(i for i, (t, _, _) in enumerate(playing) if t >= bar - 1e-9)
-        assert playing[first][1] == d["candidate"] and playing[first - 1][1] != d["candidate"]
+        first = next(i for i, f in enumerate(frames) if f.t >= bar - 1e-9)
+        assert frames[first].candidate == d["candidate"] and frames[first - 1].candidate != d["candidate"]
     # No switch inside a segment was prepared inside its decision (a segment's start is, once).
     assert prepared.count(True) <= 1 and prepared.count(False) >= len(switches)
 

@@ -10,7 +10,8 @@ transitions; the switch itself happens at the boundary) and, with ``switch_at = 
 also at every bar or beat inside a segment (carry on or switch to a better-fitting candidate of the
 same segment; taken ``_INSIDE_LEAD_S`` ahead, so that a switch is prepared on the frames before its
 bar and plays on it, as a segment end's does). Each decision also sets the target of the
-displacement factor d (eq. 6), which is ramped in continuously. A switch aligns the incoming root on the shown one and blends the rest.
+displacement factor d (eq. 6), which is ramped in continuously. A switch aligns the incoming root
+on the shown one and blends the rest.
 The opening, chosen before anything was heard, is corrected once the visitor has been heard for
 ``_OPENING_S``; with ``react_change`` set, the visitor is also looked at on every beat between
 decisions, and one who moved that far from the level the last decision acted on gets a decision on
@@ -429,7 +430,8 @@ class DanceEngine:
     def _run_events(self, t: float) -> None:
         while True:
             decision_t = self._next_decision_time()
-            kind = int(self._schedule[self._next, 1])
+            row = self._schedule[self._next]
+            kind = int(row[1])
             due = decision_t - _INSIDE_LEAD_S if kind == _INSIDE else decision_t
             switch_t = self._pending[0] if self._pending is not None else math.inf
             if min(due, switch_t) > t:
@@ -442,7 +444,6 @@ class DanceEngine:
                 if self._pending_d is not None:
                     self._d_target, self._pending_d = self._pending_d, None
             else:
-                row = self._schedule[self._next]
                 offset = self._loop * self._period
                 self._next += 1
                 self._wrap_schedule()
@@ -520,7 +521,7 @@ class DanceEngine:
             # The outgoing segment plays the last margin with this d too: keep it under its cap.
             self._d_target = min(choice.d, float(self._d_cap[playing.candidate]))
         else:
-            at = t if at is None or self._pending is not None else max(at, t)
+            at = t if at is None or self._pending is not None else at
             choice = self._choose_inside(playing, at, until, target, d6)
             if choice.candidate == playing.candidate or at <= t:
                 if choice.candidate != playing.candidate:

@@ -316,7 +316,7 @@ class Selector:
         best = self._shortlist(pool[1:], cost, recent, ranks[1:], d[1:], shown, frame_of, "switch",
                                target if window is not None else None,
                                beat=keep.cost - self.settings.switch_hysteresis)
-        return best if best is not None and best.cost + self.settings.switch_hysteresis < keep.cost else keep
+        return keep if best is None else best   # a best is under keep's cost less the hysteresis
 
     def free(self, segment: int, target: float, shown: np.ndarray, frame_of, how: str,
              pool: np.ndarray | None = None, window: Window | None = None) -> Choice:
