@@ -46,7 +46,16 @@ test: setup
 demo: setup
 	$(BIN)/python -m offline_tools.demo --data "$(DANCEBOX_DATA)" --out out
 
+# valgrind: bench_engine.py --instructions counts the decisions' instructions under callgrind.
+BENCH_PACKAGES := valgrind
 bench: setup
+	@missing=$$(for p in $(BENCH_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
+		| grep -q '^install ok installed' || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages: $$missing"; \
+		$(SUDO) apt-get update -q && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
+	fi
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # The booted-box test (vmtest/): a Debian bookworm box in QEMU, installed and deployed to as a

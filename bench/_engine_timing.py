@@ -7,7 +7,8 @@ not touch ``sys.path`` for that reason.
 
 Run: ``PYTHONPATH=CODE python bench/_engine_timing.py DB TAKE SECONDS [RUNS]`` (prints one JSON
 object; with RUNS > 1 also ``least_*`` figures: per frame and per decision the least of RUNS
-identical runs, see :func:`least_of`).
+identical runs, see :func:`least_of`), or ``... _engine_timing.py --count DB TAKE SECONDS`` under
+callgrind (see :func:`count_decisions`).
 """
 
 from __future__ import annotations
@@ -94,9 +95,37 @@ def least_of(runs: list[dict]) -> dict:
     return out
 
 
+def count_decisions(db_path: str, take: str, seconds: float) -> int:
+    """Play the song with every decision made inside a call of the C builtin ``filter``, which
+    nothing else on the engine's path calls: run under ``valgrind --tool=callgrind
+    --toggle-collect=filter_next``, callgrind counts the instructions of the decisions alone
+    (the same count on every run, whatever else the machine is doing). Returns the decisions made."""
+    from appliance.engine.render import load_sensor
+
+    samples = load_sensor(take)
+    db, engine, _ = start(db_path)
+    decide = engine._decide
+
+    def inside_filter(*args, **kwargs):
+        next(filter(lambda _: decide(*args, **kwargs), (None,)), None)
+
+    engine._decide = inside_filter
+    fps, fed = 60.0, 0
+    for k in range(int(min(seconds, float(db.segments[-1, 1])) * fps)):
+        t = k / fps
+        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
+        engine.push_samples(samples[fed:upto])
+        fed = upto
+        engine.frame(t)
+    return len(engine.decisions)
+
+
 def main() -> int:
     from appliance.engine.render import load_sensor
 
+    if sys.argv[1] == "--count":
+        print(json.dumps({"decisions": count_decisions(sys.argv[2], sys.argv[3], float(sys.argv[4]))}))
+        return 0
     db_path, take, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
     repeats = int(sys.argv[4]) if len(sys.argv) > 4 else 1
     fps = 60.0

@@ -27,7 +27,12 @@ With ``--least-of K`` each of those runs plays the song K times and also reports
 per decision, the least of the K times ("least" rows): the code's own cost, with most of what
 other processes on a shared machine add (interruptions, evicted caches) filtered out.
 
-Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--library NAME] [--json] [--baseline DIR [--repeats N] [--least-of K]]``
+``--instructions`` (with ``--baseline``) counts instead the instructions each engine's decisions
+execute, under callgrind (valgrind's; ``make bench`` installs it): the same count on every run,
+for the changes a shared machine's timings cannot resolve. It is work, not time (a cold cache's
+cost is not in it), and slow (about 5 minutes for 30 s of song).
+
+Run: ``.venv/bin/python bench/bench_engine.py [--work DIR] [--quick] [--library NAME] [--json] [--baseline DIR [--repeats N] [--least-of K] [--instructions]]``
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ import argparse
 import hashlib
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -154,9 +161,14 @@ def main() -> int:
     parser.add_argument("--least-of", type=int, default=1,
                         help="with --baseline: each run also takes, per frame and per decision, the least time of "
                              "this many identical runs (filters a shared machine's interruptions)")
+    parser.add_argument("--instructions", action="store_true",
+                        help="with --baseline: count the decisions' instructions under callgrind instead of timing "
+                             "them (slow: use --seconds 30)")
     args = parser.parse_args()
     data, work = data_dir(), Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    if args.baseline and args.instructions:
+        return count_instructions(data, work, Path(args.baseline), args)
     if args.baseline:
         return compare(data, work, Path(args.baseline), args)
     rows = []
@@ -226,6 +238,45 @@ def compare(data: Path, work: Path, baseline: Path, args) -> int:
                 v = row[key]
                 print(f"    {label:22s} baseline {v['baseline']:9.4f}  this {v['this']:9.4f}  = {v['ratio']}x faster",
                       flush=True)
+    if args.json:
+        print(json.dumps(results))
+    return 0
+
+
+def count_instructions(data: Path, work: Path, baseline: Path, args) -> int:
+    """Instructions per decision of ``baseline``'s engine and this one's, counted by callgrind
+    (``_engine_timing.count_decisions``): the same figure on every run, so a change of a few
+    per cent shows, where the timings of a shared machine move by tens of per cent from run to
+    run. It counts work, not time: what a cold cache adds to a decision is not in it."""
+    if shutil.which("valgrind") is None:
+        print("valgrind is not installed (apt-get install valgrind): no instruction counts", file=sys.stderr)
+        return 1
+    results = []
+    for song, library in _runs(args):
+        db_path, take, seconds = prepare(data, work, song, library, args.seconds)
+        jobs = {}
+        for name, code, path in (("baseline", baseline, _for_baseline(db_path, baseline)), ("this", REPO, db_path)):
+            out = work / f"callgrind.{name}.out"
+            command = ["valgrind", "--tool=callgrind", "--toggle-collect=filter_next", f"--callgrind-out-file={out}",
+                       sys.executable, str(REPO / "bench" / "_engine_timing.py"), "--count", str(path), take,
+                       str(seconds)]
+            jobs[name] = (subprocess.Popen(command, env=dict(os.environ, PYTHONPATH=str(code)), text=True,
+                                           stdout=subprocess.PIPE, stderr=subprocess.PIPE), out)
+        row = {"db": db_path.name, "seconds": seconds}
+        for name, (job, out) in jobs.items():   # both at once: a count does not depend on the other's load
+            stdout, stderr = job.communicate()
+            out.unlink(missing_ok=True)
+            counted = re.search(r"Collected : (\d+)", stderr)
+            if job.returncode != 0 or counted is None:
+                raise RuntimeError(f"callgrind run of the {name} engine failed:\n{stderr[-2000:]}")
+            decisions = json.loads(stdout.strip().splitlines()[-1])["decisions"]
+            row[name] = {"decisions": decisions, "instructions_per_decision": int(counted.group(1)) // max(decisions, 1)}
+        old, new = row["baseline"]["instructions_per_decision"], row["this"]["instructions_per_decision"]
+        row["ratio"] = round(old / new, 3) if new else None
+        results.append(row)
+        if not args.json:
+            print(f"{row['db']} ({seconds:.0f} s, {row['this']['decisions']} decisions): instructions per decision "
+                  f"baseline {old:,}  this {new:,}  = {row['ratio']}x fewer", flush=True)
     if args.json:
         print(json.dumps(results))
     return 0
