@@ -173,6 +173,9 @@ class DanceEngine:
         self._fps = float(db.fps)
         self._roots = db.pool_root
         self._segments = np.asarray(db.segments, dtype=np.float64)
+        # The same bounds as Python floats for a decision's scalar arithmetic (numpy scalars cost
+        # several times as much per operation and comparison, the same doubles).
+        self._bounds = [tuple(bounds) for bounds in self._segments.tolist()]
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
@@ -557,7 +560,7 @@ class DanceEngine:
         starts, spans, sums = self.selector._starts, self._spans, self._sums
         # Over the next window: the outgoing segment's last frames, then the incoming one's first.
         outgoing = self._played_effort(playing, t, min(end, until))
-        m0, m1 = self._segments[next_segment]
+        m0, m1 = self._bounds[next_segment]
         share = max(until - end, 0.0) / max(m1 - m0, 1e-6)
         seconds = (until - t) * self.db.fps
 
@@ -575,7 +578,7 @@ class DanceEngine:
         return choice, _Scheduled(choice.candidate, next_segment, next_offset, choice.intensity)
 
     def _choose_inside(self, playing: _Playing, t: float, until: float, target: float, d6: float) -> Choice:
-        m0, m1 = self._segments[playing.segment] + playing.offset
+        m0, m1 = (bound + playing.offset for bound in self._bounds[playing.segment])
         fraction = (t - m0) / max(m1 - m0, 1e-6)
         later = (min(until, m1) - m0) / max(m1 - m0, 1e-6)
         starts, spans, sums = self.selector._starts, self._spans, self._sums
@@ -602,13 +605,13 @@ class DanceEngine:
         label = "start" if choice.how == "start" else (
             "segment" if kind == _END else "beat" if reaction else self.settings.switch_at)
         record = {
-            "t": round(t, 6), "kind": label,
+            "t": _round6(t), "kind": label,
             "how": choice.how, "music_segment": int(self._segment_of(c, kind)), "candidate": c,
             **self._candidate_record(c),
-            "I_usr": round(level, 6), "dI_usr": round(change, 6),
-            "I_motion": round(float(self.selector.intensity[c] if choice.intensity is None else choice.intensity), 6),
-            "target": round(target, 6),
-            "d": round(self._d_target, 6), "cost": round(choice.cost, 6),
+            "I_usr": _round6(level), "dI_usr": _round6(change),
+            "I_motion": _round6(float(self.selector.intensity[c] if choice.intensity is None else choice.intensity)),
+            "target": _round6(target),
+            "d": _round6(self._d_target), "cost": _round6(choice.cost),
         }
         self.decisions.append(record)
         if self.on_decision is not None:
@@ -1101,6 +1104,13 @@ def stored_misfit(db: SongDatabase, pool: dict[str, np.ndarray]) -> tuple[dict, 
     if not isinstance(used, dict) or "cand_rhythm_misfit" not in pool:
         return None
     return used, np.asarray(pool["cand_rhythm_misfit"], dtype=np.float64)
+
+
+def _round6(value: float) -> float:
+    """``round(value, 6)`` within its last digit, for the decision log: Python rounds a float to
+    digits through its decimal string, and the log's seven roundings were 3 % of a decision's
+    instructions."""
+    return round(value * 1e6) / 1e6 if math.isfinite(value) else value
 
 
 def _check_database(db: SongDatabase) -> None:

@@ -46,7 +46,7 @@ _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a 
 _POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
 _BLEND_SHOWS = 0.5          # share of a blend's posture offset that shows in the window's W
 _NEAR_WIDTH = 128           # a free choice looks at the 2 x this candidates nearest the target
-_PRICED_FIRST = 8          # the shortlist prices its cheapest this many first (see Selector._shortlist)
+_PRICED_FIRST = 24         # the shortlist prices its cheapest this many first (see Selector._shortlist)
 _CARRY_COST = 0.5           # per unit of |log d| beyond eq. 6's trim band (d carrying what the library lacks)
 
 
@@ -121,7 +121,7 @@ class Selector:
         self.effort_sum = np.concatenate([[0.0], np.cumsum(np.asarray(db.pool_weight_effort, dtype=np.float64))])
         self.fixed_sum = np.zeros(len(self.effort_sum))
         self.joint_weights = np.full(len(db.parents), 1.0 / max(len(db.parents), 1))
-        self._posture_w: np.ndarray | None = None
+        self._pricing: np.ndarray | None = None
         self._swing: np.ndarray | None = None
         self._speed_limit = np.inf
         self._effort_range = window_effort_range(self.effort_sum, self._starts, self._frames, db.fps,
@@ -154,7 +154,7 @@ class Selector:
         self.fixed_sum = np.concatenate([[0.0], np.cumsum(np.asarray(fixed, dtype=np.float64))])
         if joint_weights is not None:
             self.joint_weights = np.asarray(joint_weights, dtype=np.float64)
-            self._posture_w = None
+            self._pricing = None
 
     def set_speed_caps(self, caps: np.ndarray) -> None:
         """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""
@@ -294,7 +294,7 @@ class Selector:
         near = self._near(segment, target)
         pool = np.concatenate([[current], near[near != current]])
         eq4, ranks, d = self.forecast(pool, target, window)
-        extra = np.zeros(len(pool))
+        extra = None
         if window is not None and np.abs(ranks - target).min() > _FITS:
             # Nothing of this segment fits the user: borrow from the whole library, at the cost
             # of playing a foreign candidate at the rate this segment's length imposes.
@@ -304,13 +304,13 @@ class Selector:
                 more = self.forecast(borrowed, target, window)
                 pool = np.concatenate([pool, borrowed])
                 eq4, ranks, d = (np.concatenate([a, b]) for a, b in zip((eq4, ranks, d), more))
-                extra = np.concatenate([extra, self._rate_cost(borrowed, segment)])
+                extra = np.concatenate([np.zeros(len(pool) - len(borrowed)), self._rate_cost(borrowed, segment)])
         keep = Choice(current, float(eq4[0]), "keep", float(ranks[0]), float(d[0]))
         if len(pool) == 1:
             return keep
         # Posture only adds cost: when even the cheapest by eq. 4 cannot beat carrying on, stop here.
         recent = self._recent_cost(pool[1:])
-        cost = eq4[1:] + recent + extra[1:]
+        cost = eq4[1:] + recent if extra is None else eq4[1:] + recent + extra[1:]
         if cost.min() + self.settings.switch_hysteresis >= keep.cost:
             return keep
         best = self._shortlist(pool[1:], cost, recent, ranks[1:], d[1:], shown, frame_of, "switch",
@@ -353,29 +353,27 @@ class Selector:
             cost = np.where(fresh, cost, np.inf)
         else:
             pool_size = len(pool)
-        keep = min(self.settings.shortlist, pool_size)
-        short = np.argpartition(cost, keep - 1)[:keep] if keep < len(pool) else np.arange(len(pool))
+        # The shortlist in order of cost: one sort of the pool (a few hundred) costs less than
+        # picking the cheapest and then sorting them, two calls a decision pays cold.
+        short = np.argsort(cost)[:min(self.settings.shortlist, pool_size)]
         cost, ranks = cost[short], ranks[short]
         # Posture, pop and blend only ever add to a cost, so a candidate whose cost alone exceeds
         # the best total found (by more than the tie-breaking noise) cannot be picked: the
-        # cheapest _PRICED_FIRST are priced first, then only the rest that could still win (about
-        # 5 of a shortlist of 30 on the 100-joint library). The pick is the one pricing all gives.
+        # cheapest _PRICED_FIRST are priced first, then only the rest that could still win (often
+        # none: a second call is what a cold decision pays most for). In cost order both are a
+        # run of the shortlist; the pick is the one pricing all of it gives.
         total, shown_ranks = np.full(len(short), np.inf), ranks.copy()
-        order = np.argsort(cost, kind="stable")
-        head, tail = order[:_PRICED_FIRST], order[_PRICED_FIRST:]
         bounded = beat < math.inf   # free choices pass no bound: they always return a choice
-        if bounded:
-            head = head[cost[head] < beat]
-            if len(head) == 0:
-                return None
-        total[head], shown_ranks[head] = self._priced(pool[short[head]], cost[head], ranks[head], shown, frame_of,
-                                                      target)
-        tail = tail[cost[tail] <= total[head].min() + _TIE_NOISE]
-        if bounded:
-            tail = tail[cost[tail] < beat]
-        if len(tail):
-            total[tail], shown_ranks[tail] = self._priced(pool[short[tail]], cost[tail], ranks[tail], shown, frame_of,
-                                                          target)
+        usable = int(np.searchsorted(cost, beat)) if bounded else len(short)   # cost < beat
+        if usable == 0:
+            return None
+        head = min(_PRICED_FIRST, usable)
+        total[:head], shown_ranks[:head] = self._priced(pool[short[:head]], cost[:head], ranks[:head], shown,
+                                                        frame_of, target)
+        end = min(int(np.searchsorted(cost, total[:head].min() + _TIE_NOISE, side="right")), usable)
+        if end > head:
+            total[head:end], shown_ranks[head:end] = self._priced(pool[short[head:end]], cost[head:end],
+                                                                  ranks[head:end], shown, frame_of, target)
         pick = self._argmin(total)
         if bounded and total[pick] >= beat:
             return None
@@ -390,13 +388,15 @@ class Selector:
         # The pool's float32 angles, widened once: both products below are float64 and would each
         # widen them again (a mixed-type product costs twice the float64 one at this size).
         angles = posture_angles(shown, self.db.pool_rotations[frame_of(candidates)]).astype(np.float64)
-        # One product gives both the mean posture angle and the blend's eq. 1 weighted turn.
-        pose, turn = (angles @ self._posture_weights()).T
+        # One product gives the mean posture angle, the blend's eq. 1 weighted turn and (with the
+        # swing matrix) how far the blend carries each point below a joint.
+        product = _single_threaded_product(angles, self._pricing_matrix())
+        pose, turn = product[:, 0], product[:, 1]
         total = cost + self.settings.pose_weight * pose
         if self._swing is not None:
             # A blend this short that swings a limb faster than the library ever moves is a pop:
             # such candidates are taken only when nothing else is left.
-            swing = _single_threaded_product(angles, self._swing).max(axis=1) * (1.5 / max(self.settings.blend_s, 1e-6))
+            swing = product[:, 2:].max(axis=1) * (1.5 / max(self.settings.blend_s, 1e-6))
             total = total + _POP_COST * (swing > self._speed_limit)
         window = self._window
         if window is not None and target is not None:
@@ -426,13 +426,18 @@ class Selector:
                 a = int(parents[a])
         self._swing = carry[1:][:, _undominated(parents, carry[1:])]
         self._speed_limit = float(speed_limit)
+        self._pricing = None
 
-    def _posture_weights(self) -> np.ndarray:
-        """``(J - 1, 2)``: a mean over the joints but the root, and their eq. 1 weights."""
-        if self._posture_w is None:
+    def _pricing_matrix(self) -> np.ndarray:
+        """``(J - 1, 2 + K)``: a mean over the joints but the root, their eq. 1 weights, then the
+        swing matrix's K columns (none before :meth:`set_swing`)."""
+        if self._pricing is None:
             joints = len(self.joint_weights) - 1
-            self._posture_w = np.stack([np.full(joints, 1.0 / max(joints, 1)), self.joint_weights[1:]], axis=1)
-        return self._posture_w
+            columns = [np.full((joints, 1), 1.0 / max(joints, 1)), self.joint_weights[1:, None]]
+            if self._swing is not None:
+                columns.append(self._swing)
+            self._pricing = np.ascontiguousarray(np.concatenate(columns, axis=1))
+        return self._pricing
 
     def first(self, segment: int, level: float) -> Choice:
         """The opening candidate: the one nearest the user's level (neutral without a sensor)."""
