@@ -197,9 +197,7 @@ class DanceEngine:
                                           np.asarray(pool["joint_weights"], dtype=np.float64))
         self._effort_sum = self.selector.effort_sum
         self._fixed_sum = self.selector.fixed_sum
-        # Both side by side (P + 1, 2), so that a forecast reads a candidate's W and its unscaled
-        # part with one gather per end; and each candidate's last frame as an offset.
-        self._sums = np.stack([self._effort_sum, self._fixed_sum], axis=1)
+        # Each candidate's last frame as an offset from its first.
         self._spans = self.selector._frames - 1
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
         self._clip_memo: dict[int, str] = {}
@@ -557,7 +555,7 @@ class DanceEngine:
         if next_segment >= len(self._segments):
             next_segment, next_offset = 0, offset + self._period
         end = float(self._segments[segment, 1]) + offset
-        starts, spans, sums = self.selector._starts, self._spans, self._sums
+        starts, spans, effort, fixed = self.selector._starts, self._spans, self._effort_sum, self._fixed_sum
         # Over the next window: the outgoing segment's last frames, then the incoming one's first.
         outgoing = self._played_effort(playing, t, min(end, until))
         m0, m1 = self._bounds[next_segment]
@@ -567,8 +565,8 @@ class DanceEngine:
         def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             first = starts[cands]
             last = first + (share * spans[cands]).astype(np.int64)
-            both = (outgoing + sums[last] - sums[first]) / seconds
-            return both[:, 0], both[:, 1]
+            return ((outgoing[0] + effort[last] - effort[first]) / seconds,
+                    (outgoing[1] + fixed[last] - fixed[first]) / seconds)
 
         choice = self.selector.at_boundary(playing.candidate, next_segment, target,
                                            # eq. 6 keeps a segment's ends: the junction pose is its last frame
@@ -581,7 +579,7 @@ class DanceEngine:
         m0, m1 = (bound + playing.offset for bound in self._bounds[playing.segment])
         fraction = (t - m0) / max(m1 - m0, 1e-6)
         later = (min(until, m1) - m0) / max(m1 - m0, 1e-6)
-        starts, spans, sums = self.selector._starts, self._spans, self._sums
+        starts, spans, effort, fixed = self.selector._starts, self._spans, self._effort_sum, self._fixed_sum
         kept = self._played_effort(playing, t, min(until, m1))
         seconds = (min(until, m1) - t) * self.db.fps
 
@@ -589,11 +587,16 @@ class DanceEngine:
             return starts[cands] + (at * spans[cands]).astype(np.int64)
 
         def effort_of(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # Gathers from the two 1-d running sums: rows of an (n, 2) table cost numpy's
+            # general index path several times as much.
             base, span = starts[cands], spans[cands]
-            both = sums[base + (later * span).astype(np.int64)] - sums[base + (fraction * span).astype(np.int64)]
-            both[cands == playing.candidate] = kept   # carrying on plays the warped frames
-            both /= seconds
-            return both[:, 0], both[:, 1]
+            first, last = base + (fraction * span).astype(np.int64), base + (later * span).astype(np.int64)
+            window, steady = effort[last] - effort[first], fixed[last] - fixed[first]
+            carrying_on = cands == playing.candidate   # carrying on plays the warped frames
+            window[carrying_on], steady[carrying_on] = kept
+            window /= seconds
+            steady /= seconds
+            return window, steady
 
         shown = self._shown[0] if self._shown is not None else self._raw_pose(playing, t)[0]
         return self.selector.within_segment(playing.candidate, playing.segment, target, shown, frame_of,
