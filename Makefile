@@ -17,18 +17,23 @@ DEBIAN_PACKAGES := libsystemd-dev pkg-config build-essential python3-dev python3
 	libsndfile1 systemd shellcheck
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
+# The Debian packages of $(1) that are not installed yet, installed.
+define apt_install
+@missing=$$(for p in $(1); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
+	| grep -q '^install ok installed' || echo $$p; done); \
+if [ -n "$$missing" ]; then \
+	echo "installing Debian packages: $$missing"; \
+	$(SUDO) apt-get update -q && \
+	DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
+fi
+endef
+
 .PHONY: setup debian venv test demo bench clean appliance-test
 setup: debian venv
 
 debian: .stamp-debian
 .stamp-debian: Makefile
-	@missing=$$(for p in $(DEBIAN_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
-		| grep -q '^install ok installed' || echo $$p; done); \
-	if [ -n "$$missing" ]; then \
-		echo "installing Debian packages: $$missing"; \
-		$(SUDO) apt-get update -q && \
-		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
-	fi
+	$(call apt_install,$(DEBIAN_PACKAGES))
 	@touch $@
 
 venv: .stamp-venv
@@ -49,13 +54,7 @@ demo: setup
 # valgrind: bench_engine.py --instructions counts the decisions' instructions under callgrind.
 BENCH_PACKAGES := valgrind
 bench: setup
-	@missing=$$(for p in $(BENCH_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
-		| grep -q '^install ok installed' || echo $$p; done); \
-	if [ -n "$$missing" ]; then \
-		echo "installing Debian packages: $$missing"; \
-		$(SUDO) apt-get update -q && \
-		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
-	fi
+	$(call apt_install,$(BENCH_PACKAGES))
 	for b in bench/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 # The booted-box test (vmtest/): a Debian bookworm box in QEMU, installed and deployed to as a
@@ -69,13 +68,7 @@ VM_OUT := out/$(if $(filter arm64,$(ARCH)),appliance-arm64,appliance)
 VM_PACKAGES := qemu-system-x86 qemu-system-arm qemu-utils debootstrap openssh-client \
 	cpio kmod e2fsprogs curl
 appliance-test: setup
-	@missing=$$(for p in $(VM_PACKAGES); do dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null \
-		| grep -q '^install ok installed' || echo $$p; done); \
-	if [ -n "$$missing" ]; then \
-		echo "installing Debian packages: $$missing"; \
-		$(SUDO) apt-get update -q && \
-		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -q --no-install-recommends $$missing; \
-	fi
+	$(call apt_install,$(VM_PACKAGES))
 	$(SUDO) env PATH="$$PATH" DANCEBOX_DATA="$(DANCEBOX_DATA)" $(abspath $(BIN))/python -m vmtest.run --arch $(ARCH) --out $(VM_OUT) $(if $(POWERCUTS),--power-cuts $(POWERCUTS))
 
 clean:
