@@ -536,3 +536,19 @@ def test_the_device_prior_keeps_a_calm_visitor_low_and_an_energetic_one_high():
     lively = UserIntensity(EngineSettings())
     lively.push(_take(rng, 2, 100, 1.2))
     assert lively.window_intensity(1.5, 1.0) > 0.8   # in the first bar already
+
+
+def test_the_decision_log_rounds_to_six_decimals_and_keeps_what_is_not_finite():
+    """The log's rounding (``round(x * 1e6) / 1e6``, not Python's decimal-string ``round(x, 6)``)
+    stays within half a millionth, prints as the short decimal, and passes an infinite cost (every
+    candidate priced out) through instead of raising."""
+    from appliance.engine.engine import _round6
+
+    rng = np.random.default_rng(5)
+    for x in np.concatenate([rng.uniform(-3.0, 3.0, 2000), rng.uniform(-1e4, 1e4, 200), [0.0, 1.0, 0.1234565]]):
+        rounded = _round6(float(x))
+        assert abs(rounded - x) <= 5e-7 + 1e-12 * abs(x)
+        assert abs(rounded - round(float(x), 6)) <= 1.01e-6
+        assert rounded == float(f"{rounded:.6f}")   # the 6-decimal number itself, not a neighbour
+    assert _round6(float("inf")) == float("inf") and _round6(float("-inf")) == float("-inf")
+    assert np.isnan(_round6(float("nan")))
