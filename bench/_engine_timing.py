@@ -102,21 +102,15 @@ def count_decisions(db_path: str, take: str, seconds: float) -> int:
     (the same count on every run, whatever else the machine is doing). Returns the decisions made."""
     from appliance.engine.render import load_sensor
 
-    samples = load_sensor(take)
     db, engine, _ = start(db_path)
     decide = engine._decide
 
     def inside_filter(*args, **kwargs):
         next(filter(lambda _: decide(*args, **kwargs), (None,)), None)
 
-    engine._decide = inside_filter
-    fps, fed = 60.0, 0
-    for k in range(int(min(seconds, float(db.segments[-1, 1])) * fps)):
-        t = k / fps
-        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
-        engine.push_samples(samples[fed:upto])
-        fed = upto
-        engine.frame(t)
+    engine._decide = inside_filter   # drive() times it from outside the filter: not counted
+    fps = 60.0
+    drive(engine, load_sensor(take), int(min(seconds, float(db.segments[-1, 1])) * fps), fps)
     return len(engine.decisions)
 
 

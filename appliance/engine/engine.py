@@ -173,7 +173,7 @@ class DanceEngine:
         self._fps = float(db.fps)
         self._roots = db.pool_root
         self._segments = np.asarray(db.segments, dtype=np.float64)
-        # The same bounds as Python floats for a decision's scalar arithmetic (numpy scalars cost
+        # The same bounds as Python floats, for every scalar read of one (numpy scalars cost
         # several times as much per operation and comparison, the same doubles).
         self._bounds = [tuple(bounds) for bounds in self._segments.tolist()]
         self._period = float(self._segments[-1, 1])
@@ -518,7 +518,7 @@ class DanceEngine:
             choice, incoming = self._choose_next(playing, segment, offset, target, t, until, d6)
             # It plays from the segment's end, margin_s on: prepared on the frames until then
             # (_advance_pending), not inside the decision.
-            self._pending = (float(self._segments[segment, 1]) + offset, incoming)
+            self._pending = (self._bounds[segment][1] + offset, incoming)
             # The outgoing segment plays the last margin with this d too: keep it under its cap.
             self._d_target = min(choice.d, float(self._d_cap[playing.candidate]))
         else:
@@ -554,7 +554,7 @@ class DanceEngine:
         next_segment, next_offset = segment + 1, offset
         if next_segment >= len(self._segments):
             next_segment, next_offset = 0, offset + self._period
-        end = float(self._segments[segment, 1]) + offset
+        end = self._bounds[segment][1] + offset
         starts, spans, effort, fixed = self.selector._starts, self._spans, self._effort_sum, self._fixed_sum
         # Over the next window: the outgoing segment's last frames, then the incoming one's first.
         outgoing = self._played_effort(playing, t, min(end, until))
@@ -667,7 +667,7 @@ class DanceEngine:
     def _warp(self, candidate: int, segment: int, offset: float) -> Warp:
         """The time warp of ``candidate`` onto ``segment``'s beats (shifted by ``offset``)."""
         start, frames = int(self.db.cand_start[candidate]), int(self.db.cand_frames[candidate])
-        m0, m1 = (float(v) for v in self._segments[segment])
+        m0, m1 = self._bounds[segment]
         lo, hi = np.searchsorted(self._keyframes, [start, start + frames])
         warp_t, warp_f = build_warp(m0, m1, frames, self._keyframes[lo:hi] - start, self._beats,
                                     self.settings, self._beat_period)
