@@ -165,6 +165,8 @@ def main() -> int:
                         help="with --baseline: count the decisions' instructions under callgrind instead of timing "
                              "them (slow: use --seconds 30)")
     args = parser.parse_args()
+    if args.instructions and not args.baseline:
+        parser.error("--instructions counts against another checkout: give it with --baseline DIR")
     data, work = data_dir(), Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     if args.baseline and args.instructions:
