@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _data import CALM, ENERGETIC, data_dir, passage_specs
+from _data import CALM, ENERGETIC, PASSAGES_KEY, data_dir, passage_specs
 
 LIBRARIES = {"salsa": "mocap/cmu_60_61_salsa", "modern": "mocap/cmu_005_modern_dance"}
 AUDIO = (".wav", ".ogg", ".mp3", ".flac")
@@ -169,7 +169,7 @@ def make_takes(data: Path, seconds: float, work: Path) -> tuple[str, str]:
 
     urls = []
     for name, order in (("calm_first", (CALM, ENERGETIC, CALM[::-1])), ("lively_first", (ENERGETIC, CALM, ENERGETIC[::-1]))):
-        out = work / f"take_{name}_{seconds:.1f}s.jsonl"
+        out = work / f"take_{name}_{seconds:.1f}s_{PASSAGES_KEY}.jsonl"
         if not out.exists():
             specs = (passage_specs(data, order[0], third) + passage_specs(data, order[1], third)
                      + passage_specs(data, order[2], seconds - 2 * third + 1.0))
