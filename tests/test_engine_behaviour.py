@@ -122,8 +122,9 @@ def test_a_switch_inside_a_segment_is_prepared_before_its_bar_and_plays_on_it(sa
 
     monkeypatch.setattr(DanceEngine, "_prepare", counted_prepare)
     monkeypatch.setattr(DanceEngine, "_decide", flagged_decide)
+    # Scheduled decisions only: a reaction to the visitor comes on the beat itself, not a lead before.
     engine, frames = run(salsa_db, 32.0, samples=alternating(32.0, every_s=1.0),   # the 16 s song twice
-                         settings=EngineSettings(switch_at="beat", switch_hysteresis=0.0))
+                         settings=EngineSettings(switch_at="beat", switch_hysteresis=0.0, react_change=0.0))
     beats, period = np.asarray(salsa_db.beats), float(salsa_db.segments[-1][1])
     switches = [d for d in engine.decisions if d["how"] == "switch" and d["kind"] == "beat"]
     assert len(switches) >= 3

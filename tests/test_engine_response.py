@@ -3,13 +3,16 @@
 Real material end to end: a database built from shared salsa clips, mirrored visitor takes made
 from captured dancers' right hands (calm salsa, energetic modern dance) written as WitMotion
 recordings and replayed through the box's own serial driver, the engine on a virtual clock. The
+passages are the benches' (bench/_data.py), every half second of each on its side of the step. The
 dance's motion intensity is the mean joint angular speed over a trailing beat, as in
 bench/bench_dance.py.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,13 +24,26 @@ from appliance.engine.user_intensity import UserIntensity
 from appliance.sensors import recording
 from engine_fixtures import real_database
 
+REPO = Path(__file__).resolve().parent.parent
+
 TEMPO = 120.0
 BAR_S = 4 * 60.0 / TEMPO
 SONG_S, STEP_S = 48.0, 16.0     # calm / energetic / calm (and its mirror), steps at 16 s and 32 s
 FPS = 30.0
-CALM = [("cmu_60_61_salsa/60_15_scaled.bvh", 20.0, 34.0), ("cmu_60_61_salsa/60_14_scaled.bvh", 8.0, 14.0)]
-ENERGETIC = [("cmu_005_modern_dance/005_06.bvh", 0.0, 7.3), ("cmu_005_modern_dance/005_19.bvh", 0.0, 7.1),
-             ("cmu_005_modern_dance/005_08.bvh", 0.0, 6.0)]
+
+
+def _bench_passages():
+    """The benches' calm and energetic passages (bench/_data.py), each clean on its side of the step."""
+    sys.path.insert(0, str(REPO / "bench"))
+    try:
+        import _data
+    finally:
+        sys.path.remove(str(REPO / "bench"))
+    strip = len("mocap/")
+    return ([(p[strip:], a, b) for p, a, b in _data.CALM], [(p[strip:], a, b) for p, a, b in _data.ENERGETIC])
+
+
+CALM, ENERGETIC = _bench_passages()
 
 
 def _passages(shared, pool, seconds):
@@ -61,17 +77,15 @@ def world(tmp_path_factory, shared_data):
     files = sorted((shared_data / "mocap" / "cmu_60_61_salsa").glob("*.bvh"))[:8]
     db = SongDatabase.load(real_database(tmp / "salsa.dbx", files, seconds=SONG_S, tempo=TEMPO,
                                          max_frames=2400, stride=10))
-    # Every calm third opens with the same calm passage: 60_14's first seconds hold a lively
-    # moment of the captured hand (the visitor is not calm yet), which would be no test of the engine.
-    takes = {"calm_first": _take(shared_data, tmp, "calm_first", (CALM, ENERGETIC, CALM)),
+    takes = {"calm_first": _take(shared_data, tmp, "calm_first", (CALM, ENERGETIC, CALM[::-1])),
              "lively_first": _take(shared_data, tmp, "lively_first", (ENERGETIC, CALM, ENERGETIC[::-1]))}
     levels = {name: _level(db, samples, EngineSettings()) for name, samples in takes.items()}
-    # Answering on the beat between bars is an installation's choice (off by default).
-    reacting = {name: _level(db, samples, REACTING) for name, samples in takes.items()}
-    return db, levels, reacting
+    # Bar decisions alone (no answer on the beat between them), to show what the answer is for.
+    at_bars = {name: _level(db, samples, AT_BARS) for name, samples in takes.items()}
+    return db, levels, at_bars
 
 
-REACTING = EngineSettings(react_change=0.45)
+AT_BARS = EngineSettings(react_change=0.0)
 
 
 def _level(db, samples: np.ndarray, settings: EngineSettings) -> np.ndarray:
@@ -109,9 +123,9 @@ def _median(level: np.ndarray, t0: float, t1: float) -> float:
 
 @pytest.mark.parametrize("take, step, direction", [
     ("calm_first", 1, "up"), ("calm_first", 2, "down"), ("lively_first", 1, "down"), ("lively_first", 2, "up")])
-def test_answering_on_the_beat_shows_a_step_of_the_visitor_half_way_within_a_bar(world, take, step, direction):
-    db, _, reacting = world
-    level = reacting[take]
+def test_a_step_of_the_visitor_shows_half_way_within_a_bar(world, take, step, direction):
+    db, levels, _ = world
+    level = levels[take]
     at = step * STEP_S
     old = _median(level, at - 0.75 * STEP_S, at)
     new = _median(level, at + 2.0 * BAR_S, min(at + STEP_S, SONG_S))
@@ -161,3 +175,21 @@ def test_the_meter_reads_neutral_until_the_visitor_has_been_heard():
     assert user.meter(0.0) == EngineSettings().neutral_intensity
     user.push(samples[1:60])
     assert user.meter(0.59) > 0.9
+
+
+def test_answering_on_the_beat_is_what_brings_the_steps_within_a_bar(world):
+    """The same takes with bar decisions alone: the steps come later (the answer on the beat is what
+    the within-a-bar figures above are owed to, not the takes)."""
+    _, levels, at_bars = world
+    bars = {}
+    for name, settings_levels in (("beat", levels), ("bar", at_bars)):
+        spent = []
+        for take, step in (("calm_first", 1), ("calm_first", 2), ("lively_first", 1), ("lively_first", 2)):
+            level, at = settings_levels[take], step * STEP_S
+            old = _median(level, at - 0.75 * STEP_S, at)
+            new = _median(level, at + 2.0 * BAR_S, min(at + STEP_S, SONG_S))
+            spent.append(_bars_to_half(level, at, old, new))
+        bars[name] = spent
+    # On this database a step just after a bar line waits that bar out (1.15 bars) without the answer.
+    assert max(bars["bar"]) > 1.0 >= max(bars["beat"]), bars
+    assert sum(bars["beat"]) < sum(bars["bar"]), bars

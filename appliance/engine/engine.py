@@ -13,9 +13,9 @@ bar and plays on it, as a segment end's does). Each decision also sets the targe
 displacement factor d (eq. 6), which is ramped in continuously. A switch aligns the incoming root
 on the shown one and blends the rest.
 The opening, chosen before anything was heard, is corrected once the visitor has been heard for
-``_OPENING_S``; with ``react_change`` set, the visitor is also looked at on every beat between
-decisions, and one who moved that far from the level the last decision acted on gets a decision on
-that beat (:meth:`DanceEngine._react`).
+``_OPENING_S``; and the visitor is looked at on every beat between decisions: one who moved
+``react_change`` or more from the level the last decision acted on gets a decision on that beat
+(:meth:`DanceEngine._react`; ``react_change = 0`` turns it off).
 
 State is a handful of small arrays; the decision log is a bounded deque: memory stays flat over
 weeks. Everything depends only on the database, the samples, the settings and the seed.

@@ -128,13 +128,17 @@ class EngineSettings:
         as before; the governor holds back 14.4 % of the frames instead of 13.7 %.
     react_change : float
         Between decisions (bars), answer on the next beat a visitor whose last half second is this
-        far (on the [0, 1] scale) from the level the last decision acted on; 0 (default) answers at
-        the decisions only. On six GTZAN clips x both libraries (bench_dance.py), 0.45 brought the
-        slowest step up from 3.7 to 1.15 bars and 11 of 12 steps up within a bar (7 of 12 off),
-        but lowered the intensity-change correlation from 0.70 to 0.57 on average (a reaction
-        moves the dance inside the window the visitor changed in) and barely moved the steps down,
-        which the visitor's own reading bounds; so it is off unless an installation wants the
-        quicker answer.
+        far (on the [0, 1] scale) from the level the last decision acted on; 0 answers at the
+        decisions only. A bar decision alone is late whichever way the visitor steps: a step just
+        after a bar line waits the whole bar, and one just before it is read by a window that is
+        still mostly the old visitor. On bench_dance.py's clean calm/energetic takes (every half
+        second of a passage on its side of the step) over its tuning set (ten GTZAN clips x both
+        libraries), 0.3, 0.45 and 0.6 all brought the steps within a bar from 7 up / 4 down of 20
+        to 17 / 12-14; 0.6 kept the most intensity-change correlation (0.52 against 0.58 off;
+        0.44 at 0.3) and the best worst pair; 0.75 lost steps (16 / 11). On the other 62 pairs it
+        brought the steps from 24 / 22 to 54 / 47 of 62, at a correlation of 0.55 instead of 0.60
+        (a reaction moves the dance a part of a bar window sooner, which a lag-1 correlation of bar
+        windows does not count as following) and 4.70x random real dance instead of 4.71x.
     warp_keys : str
         What the time warp puts on the beats: ``"kinematic"`` (default) the moments the joints'
         positions stop (minima of mean joint speed, computed from the pool when the engine
@@ -175,7 +179,7 @@ class EngineSettings:
     max_warp: float = 0.25
     beat_snap_fraction: float = 0.45
     beat_ease: float = 0.95
-    react_change: float = 0.0
+    react_change: float = 0.6
     warp_keys: str = "kinematic"
     foot_lock: bool = True
 
