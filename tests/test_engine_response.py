@@ -82,7 +82,7 @@ def world(tmp_path_factory, shared_data):
     levels = {name: _level(db, samples, EngineSettings()) for name, samples in takes.items()}
     # Bar decisions alone (no answer on the beat between them), to show what the answer is for.
     at_bars = {name: _level(db, samples, AT_BARS) for name, samples in takes.items()}
-    return db, levels, at_bars
+    return db, levels, at_bars, takes
 
 
 AT_BARS = EngineSettings(react_change=0.0)
@@ -124,7 +124,7 @@ def _median(level: np.ndarray, t0: float, t1: float) -> float:
 @pytest.mark.parametrize("take, step, direction", [
     ("calm_first", 1, "up"), ("calm_first", 2, "down"), ("lively_first", 1, "down"), ("lively_first", 2, "up")])
 def test_a_step_of_the_visitor_shows_half_way_within_a_bar(world, take, step, direction):
-    db, levels, _ = world
+    db, levels, _, _ = world
     level = levels[take]
     at = step * STEP_S
     old = _median(level, at - 0.75 * STEP_S, at)
@@ -138,7 +138,7 @@ def test_a_step_of_the_visitor_shows_half_way_within_a_bar(world, take, step, di
 
 
 def test_a_visitor_energetic_from_the_first_second_gets_energetic_dance_in_the_first_bar(world):
-    _, levels, _ = world
+    _, levels, _, _ = world
     calm = _median(levels["calm_first"], 0.25 * STEP_S, STEP_S)
     lively = _median(levels["lively_first"], 0.25 * STEP_S, STEP_S)
     assert lively > 1.2 * calm
@@ -180,7 +180,7 @@ def test_the_meter_reads_neutral_until_the_visitor_has_been_heard():
 def test_answering_on_the_beat_is_what_brings_the_steps_within_a_bar(world):
     """The same takes with bar decisions alone: the steps come later (the answer on the beat is what
     the within-a-bar figures above are owed to, not the takes)."""
-    _, levels, at_bars = world
+    _, levels, at_bars, _ = world
     bars = {}
     for name, settings_levels in (("beat", levels), ("bar", at_bars)):
         spent = []
@@ -193,3 +193,31 @@ def test_answering_on_the_beat_is_what_brings_the_steps_within_a_bar(world):
     # On this database a step just after a bar line waits that bar out (1.15 bars) without the answer.
     assert max(bars["bar"]) > 1.0 >= max(bars["beat"]), bars
     assert sum(bars["beat"]) < sum(bars["bar"]), bars
+
+
+def test_the_visitor_is_looked_at_on_every_beat_and_half_way_between(world):
+    """A visitor who stops is read late by the half-second look (the hand's last motion is in it):
+    the answer comes on the first beat or half-beat after the look can tell, not a beat later."""
+    db, _, _, takes = world
+    beats = np.asarray(db.beats)
+    halves = beats[:-1] + 0.5 * np.diff(beats)
+    answered = []
+    for samples in takes.values():
+        engine = DanceEngine(db, EngineSettings(), seed=0)
+        engine.set_sensor_present(True)
+        run = render_frames(engine, samples, 0.0, FPS, int(SONG_S * FPS))
+        answered += [d["t"] for d in run["decisions"] if d["kind"] == "beat"]
+    assert answered
+    # Each answer is on the first frame at or after a look.
+    looks = np.sort(np.concatenate([beats, halves]))
+    since = np.array([t - looks[looks <= t + 1e-9].max() for t in answered])
+    assert (since < 1.0 / FPS + 1e-6).all(), answered
+    assert any(np.abs(halves - t).min() < 1.0 / FPS + 1e-6 for t in answered), answered
+
+
+def test_looks_are_the_beats_and_the_points_half_way_not_across_a_pause():
+    from appliance.engine.engine import _look_times
+
+    beats = np.array([1.0, 1.5, 2.0, 2.5, 6.0, 6.5])
+    assert np.allclose(_look_times(beats, 0.5), [1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 6.0, 6.25, 6.5])
+    assert np.allclose(_look_times(np.array([3.0]), 0.5), [3.0])

@@ -13,9 +13,9 @@ bar and plays on it, as a segment end's does). Each decision also sets the targe
 displacement factor d (eq. 6), which is ramped in continuously. A switch aligns the incoming root
 on the shown one and blends the rest.
 The opening, chosen before anything was heard, is corrected once the visitor has been heard for
-``_OPENING_S``; and the visitor is looked at on every beat between decisions: one who moved
-``react_change`` or more from the level the last decision acted on gets a decision on that beat
-(:meth:`DanceEngine._react`; ``react_change = 0`` turns it off).
+``_OPENING_S``; and the visitor is looked at on every beat and half-beat between decisions: one
+who moved ``react_change`` or more from the level the last decision acted on gets a decision
+there (:meth:`DanceEngine._react`; ``react_change = 0`` turns it off).
 
 State is a handful of small arrays; the decision log is a bounded deque: memory stays flat over
 weeks. Everything depends only on the database, the samples, the settings and the seed.
@@ -179,6 +179,7 @@ class DanceEngine:
         self._period = float(self._segments[-1, 1])
         self._beats = np.asarray(db.beats, dtype=np.float64)
         self._beat_period = float(np.median(np.diff(self._beats))) if len(self._beats) > 1 else 0.5
+        self._looks = _look_times(self._beats, self._beat_period)
         # The dance's own clock, which eases into every beat: the warp, blends, d's ramp and the
         # facing turn all run on it, so the body's speed dips on the beats (timewarp.BeatClock).
         self._clock = BeatClock(self._beats, self.settings.beat_ease, self._period)
@@ -258,7 +259,7 @@ class DanceEngine:
             if self._last_t is not None:
                 self._seek_schedule(self._last_t)
         if new.react_change > 0.0 and not old.react_change > 0.0 and self._last_t is not None:
-            self._react_at = min(self._react_at, self._beat_after(self._last_t))   # looks resume
+            self._react_at = min(self._react_at, self._look_after(self._last_t))   # looks resume
 
     def restart(self, t: float = 0.0) -> None:
         """The song starts again (or jumps) at ``t``: pick up there, from the pose shown now."""
@@ -454,12 +455,16 @@ class DanceEngine:
 
     # ================================================================ decisions
     def _react(self, t: float) -> None:
-        """On a beat between decisions, answer a visitor who changed since the last one.
+        """On a beat or half-beat between decisions, answer a visitor who changed since the last one.
 
         Decisions come on bars; a visitor who livens up or calms down just after one would wait a
-        bar to be seen, and the dance a blend more to follow. So on each beat the visitor's last
-        ``_REACT_WINDOW_S`` is looked at (without learning) and, when it is ``react_change`` or
-        more from the level the last decision acted on, a decision is taken on that beat. The
+        bar to be seen, and the dance a blend more to follow. So on each beat and half-way between
+        two, the visitor's last ``_REACT_WINDOW_S`` is looked at (without learning) and, when it
+        is ``react_change`` or more from the level the last decision acted on, a decision is
+        taken there. The half-beats are for the step down: the half-second look reads a visitor
+        who stopped a half second or more late (the hand's last motion and gravity's re-reading
+        are in it), where one who livened up shows in a quarter, so a look on the beat alone
+        often came a beat after the look could tell. The
         decision reads eq. 2 over its own window (since the last decision, as every decision
         does), not the short look: the dance then follows the visitor's change window by window
         in proportion, which is what the intensity-change correlation measures (a decision acting
@@ -474,7 +479,7 @@ class DanceEngine:
         opening = self._opening
         s = self.settings
         # Off (react_change 0), only the opening is looked at again: no per-beat look after it.
-        self._react_at = self._beat_after(t) if opening or s.react_change > 0.0 else math.inf
+        self._react_at = self._look_after(t) if opening or s.react_change > 0.0 else math.inf
         gap = max(s.blend_s, 0.25)
         if s.switch_at == "segment" or self._pending is not None or not self.user.sensing(t):
             return
@@ -488,15 +493,16 @@ class DanceEngine:
         self._decide(t, _INSIDE, self._playing.segment, self._playing.offset, reaction=True)
         self.last_decision_seconds = time.perf_counter() - started
 
-    def _beat_after(self, t: float) -> float:
-        """The first beat after ``t`` (the song loops); infinity without beats."""
-        if len(self._beats) == 0 or self._period <= 0.0:
+    def _look_after(self, t: float) -> float:
+        """The first beat or half-beat after ``t`` (the song loops); infinity without beats."""
+        looks = self._looks
+        if len(looks) == 0 or self._period <= 0.0:
             return math.inf
         loop = max(math.floor(t / self._period), 0)
-        index = int(np.searchsorted(self._beats, t - loop * self._period, side="right"))
-        if index < len(self._beats):
-            return loop * self._period + float(self._beats[index])
-        return (loop + 1) * self._period + float(self._beats[0])
+        index = int(np.searchsorted(looks, t - loop * self._period, side="right"))
+        if index < len(looks):
+            return loop * self._period + float(looks[index])
+        return (loop + 1) * self._period + float(looks[0])
 
     def _decide(self, t: float, kind: int, segment: int, offset: float, reaction: bool = False,
                 at: float | None = None) -> None:
@@ -1107,6 +1113,16 @@ def stored_misfit(db: SongDatabase, pool: dict[str, np.ndarray]) -> tuple[dict, 
     if not isinstance(used, dict) or "cand_rhythm_misfit" not in pool:
         return None
     return used, np.asarray(pool["cand_rhythm_misfit"], dtype=np.float64)
+
+
+def _look_times(beats: np.ndarray, beat_period: float) -> np.ndarray:
+    """``(L,)`` sorted times of the looks at the visitor: every beat and the point half-way to the
+    next one (not across a gap of more than two beat periods, where the song has no pulse)."""
+    if len(beats) < 2:
+        return np.asarray(beats, dtype=np.float64)
+    gaps = np.diff(beats)
+    halves = (beats[:-1] + 0.5 * gaps)[gaps <= 2.0 * beat_period]
+    return np.sort(np.concatenate([beats, halves]))
 
 
 def _round6(value: float) -> float:

@@ -127,9 +127,9 @@ class EngineSettings:
         BPM), better on 79 of all 82, the intensity-change correlation 0.729 -> 0.727 and the steps
         as before; the governor holds back 14.4 % of the frames instead of 13.7 %.
     react_change : float
-        Between decisions (bars), answer on the next beat a visitor whose last half second is this
-        far (on the [0, 1] scale) from the level the last decision acted on; 0 answers at the
-        decisions only. A bar decision alone is late whichever way the visitor steps: a step just
+        Between decisions (bars), answer on the next beat or half-beat a visitor whose last half
+        second is this far (on the [0, 1] scale) from the level the last decision acted on; 0
+        answers at the decisions only. A bar decision alone is late whichever way the visitor steps: a step just
         after a bar line waits the whole bar, and one just before it is read by a window that is
         still mostly the old visitor. On bench_dance.py's clean calm/energetic takes (every half
         second of a passage on its side of the step) over its tuning set (ten GTZAN clips x both
@@ -138,7 +138,10 @@ class EngineSettings:
         0.44 at 0.3) and the best worst pair; 0.75 lost steps (16 / 11). On the other 62 pairs it
         brought the steps from 24 / 22 to 54 / 47 of 62, at a correlation of 0.55 instead of 0.60
         (a reaction moves the dance a part of a bar window sooner, which a lag-1 correlation of bar
-        windows does not count as following) and 4.70x random real dance instead of 4.71x.
+        windows does not count as following) and 4.70x random real dance instead of 4.71x. These
+        figures are for looks on the beats; looking half-way between them too (the step down shows
+        late in the half-second look) then took the tuning set's steps down from 12 to 15 of 20
+        at a correlation of 0.51, and the other 62 pairs' from 54 / 47 to 57 / 49 at 0.53.
     warp_keys : str
         What the time warp puts on the beats: ``"kinematic"`` (default) the moments the joints'
         positions stop (minima of mean joint speed, computed from the pool when the engine
