@@ -95,6 +95,20 @@ def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
     np.testing.assert_allclose(flat_root, root[0] + u[:, None] * (root[-1] - root[0]), atol=1e-12)
 
 
+def test_eq6_scales_the_roots_bounce_but_never_enlarges_its_travel_over_the_floor():
+    rng = np.random.default_rng(4)
+    frames = wobbly_motion(rng, 11, 6)
+    root = rng.normal(size=(11, 3))
+    line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
+    u = np.linspace(0, 1, 11)
+    straight = root[0] + u[:, None] * (root[-1] - root[0])
+    _, larger = displace(frames, root, u, line, 2.0)
+    np.testing.assert_allclose(larger[:, 1], straight[:, 1] + 2.0 * (root[:, 1] - straight[:, 1]), atol=1e-12)
+    np.testing.assert_allclose(larger[:, [0, 2]], root[:, [0, 2]], atol=1e-12)   # Y is up
+    _, calmer = displace(frames, root, u, line, 0.8)
+    np.testing.assert_allclose(calmer, straight + 0.8 * (root - straight), atol=1e-12)
+
+
 def test_eq6_keeps_the_segment_ends_and_scales_the_deviation():
     rng = np.random.default_rng(2)
     frames = wobbly_motion(rng, 9, 4, deviation=1.4)

@@ -5,7 +5,8 @@ first rotation ``q_s`` to the last ``q_e``: ``line(u) = q_s exp(u log(q_s^-1 q_e
 (eq. 5 with slerp in place of a per-channel lerp). The deviation of the motion from that line is a
 rotation vector ``log(line(u)^-1 m(u))``; eq. 6 scales it by ``d`` and maps it back with ``exp``.
 Working on quaternions (never Euler channels) keeps +-180 degree wraps from turning into wild
-swings. The root position is handled the same way with a linear line. Both ends of a segment are
+swings. The root position is handled the same way with a linear line (its travel over the floor is
+never enlarged: d above 1 scales the bounce only). Both ends of a segment are
 left where they are for any ``d``, so transitions chosen for their junction stay valid. The root
 joint's rotation (the whole body's orientation) is not scaled: exaggerating a spin would whirl
 every limb through space far faster than anything in the library.
@@ -163,7 +164,11 @@ def displace_pose(rotations: np.ndarray, root: np.ndarray, u: float, line: Segme
     rx, ry, rz = root.tolist()
     (sx, sy, sz), (ex, ey, ez) = line._root_start, line._root_step
     ax, ay, az = sx + u * ex, sy + u * ey, sz + u * ez    # the root's line at u
-    return out, np.array([ax + d * (rx - ax), ay + d * (ry - ay), az + d * (rz - az)])
+    # Travel over the floor is not enlarged: a dancer crossing the floor d times further slides
+    # the feet (the foot lock can only pin them) and outruns the library's own travel, where
+    # larger limbs and a deeper bounce read as more energy. A calmer d < 1 shrinks both.
+    dh = min(d, 1.0)
+    return out, np.array([ax + dh * (rx - ax), ay + d * (ry - ay), az + dh * (rz - az)])
 
 
 def target_d(change: float, settings: EngineSettings) -> float:
