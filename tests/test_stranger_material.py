@@ -32,6 +32,7 @@ import pytest
 import soundfile
 
 import variants as V
+from appliance.engine import EngineSettings
 from appliance.errors import AnalysisError, ConfigError
 from appliance.motion import figure_height, find_joint, load_bvh, save_bvh
 from appliance.sensors import Sample, SensorReader, SensorState, take_samples
@@ -497,7 +498,7 @@ def test_a_config_with_only_some_sections_takes_defaults_and_a_take_not_yet_ther
     path.write_text(f'[sensor]\nurl = "replay://{tmp_path / "later.jsonl"}?speed=2"\n')
     config = load_config(path)
     assert config["sensor.url"] == [f"replay://{tmp_path / 'later.jsonl'}?speed=2"]
-    assert config["engine.alpha"] == 1.5 and config["display.fps"] == 30.0
+    assert config["engine.alpha"] == EngineSettings().alpha and config["display.fps"] == 30.0
     assert load_config(tmp_path / "empty.toml", missing_ok=True)["audio.backend"] == "alsa"
 
 

@@ -28,12 +28,17 @@ class EngineSettings:
         are on [0, 1] and the motion's is forecast over the window it will be seen in (after the
         warp and displacement), so 1 means "as much more as the user"; much larger values
         saturate the target at the ends of the scale and lose the proportion eq. 4 is after. The
-        default 1.5 aims past the visitor's change because what is danced falls short of the aim
-        (the segment's candidates, d's caps and the blend's turn rarely reach it): chosen on ten
-        GTZAN clips against both libraries (1.2-1.7 all did better than 1; 1.5 sits in the
-        middle), it raised the held-out 62 pairs' intensity-change correlation from 0.68 to 0.72
-        (modern 0.62 to 0.67) and their steps within a bar from 73 to 78 of 124, at a beat
-        alignment of 4.53x random real dance instead of 4.59x (worst 2.56x instead of 2.75x).
+        default 1.8 aims past the visitor's change because what is danced falls short of the aim
+        (the segment's candidates, d's caps and the blend's turn rarely reach it). First 1.5,
+        chosen on ten GTZAN clips against both libraries with decisions on bars alone (1.2-1.7
+        all did better than 1; held out, the correlation 0.68 -> 0.72). Answering between bars
+        (react_change) reads a step part by part, and aiming further makes up for it: on
+        bench_dance's clean takes over the same ten clips, every alpha of 1.8-2.7 kept more
+        correlation than 1.5, and 1.8 the most (0.58 against 0.52, with the root's travel left
+        unscaled), with the best worst pair (2.49x against 2.30x) and 33 of 40 steps within a
+        bar (32). On the other 62 pairs it took the steps from 57 to 60 up (51 down against 52)
+        and the correlation from 0.53 to 0.54, at 4.78x random real dance instead of 4.79x
+        (worst 3.07x instead of 3.19x).
     anchor : float
         Pull of the target motion intensity towards the user's absolute level, per decision, in
         [0, 1]. 0 is the paper's pure eq. 4 (a random walk of the motion intensity over a long
@@ -152,7 +157,7 @@ class EngineSettings:
         otherwise make them slide more than the captured dancer's.
     """
 
-    alpha: float = 1.5
+    alpha: float = 1.8
     anchor: float = 0.2
     beta: float = 2.0
     threshold: float = 0.08
