@@ -78,12 +78,16 @@ def wobbly_motion(rng, frames: int, joints: int, deviation: float = 1.2) -> np.n
     return quat.qmul(line, quat.qexp(wander))
 
 
+def wobbly_segment(seed: int, frames: int = 11, joints: int = 6):
+    """A wobbly motion segment, a random root path ``(F, 3)``, its straight line and the fractions ``u``."""
+    rng = np.random.default_rng(seed)
+    motion = wobbly_motion(rng, frames, joints)
+    root = rng.normal(size=(frames, 3))
+    return motion, root, SegmentLine.between(motion[0], motion[-1], root[0], root[-1]), np.linspace(0, 1, frames)
+
+
 def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
-    rng = np.random.default_rng(1)
-    frames = wobbly_motion(rng, 11, 6)
-    root = rng.normal(size=(11, 3))
-    line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
-    u = np.linspace(0, 1, 11)
+    frames, root, line, u = wobbly_segment(1)
     same, same_root = displace(frames, root, u, line, 1.0)
     np.testing.assert_array_equal(same, frames)
     np.testing.assert_array_equal(same_root, root)
@@ -96,11 +100,7 @@ def test_eq6_d_one_returns_motion_unchanged_and_d_zero_the_straight_line():
 
 
 def test_eq6_scales_the_roots_bounce_but_never_enlarges_its_travel_over_the_floor():
-    rng = np.random.default_rng(4)
-    frames = wobbly_motion(rng, 11, 6)
-    root = rng.normal(size=(11, 3))
-    line = SegmentLine.between(frames[0], frames[-1], root[0], root[-1])
-    u = np.linspace(0, 1, 11)
+    frames, root, line, u = wobbly_segment(4)
     straight = root[0] + u[:, None] * (root[-1] - root[0])
     _, larger = displace(frames, root, u, line, 2.0)
     np.testing.assert_allclose(larger[:, 1], straight[:, 1] + 2.0 * (root[:, 1] - straight[:, 1]), atol=1e-12)
