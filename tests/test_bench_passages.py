@@ -8,23 +8,15 @@ measure the take's, not the engine's.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
+from bench_modules import bench_module
 
 
 @pytest.fixture(scope="module")
 def passages():
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        import _data
-    finally:
-        sys.path.remove(str(REPO / "bench"))
-    return _data
+    return bench_module("_data")
 
 
 def test_every_half_second_of_a_passage_is_on_its_side_of_the_step(passages, shared_data):
@@ -46,11 +38,7 @@ def test_the_passages_side_tells_a_lively_second_from_calm_salsa(passages, share
 
 def test_the_dance_bench_names_its_takes_by_the_passages(passages, shared_data, tmp_path):
     """A take cached by an earlier bench run from other passages is never read back as this one."""
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        import bench_dance
-    finally:
-        sys.path.remove(str(REPO / "bench"))
+    bench_dance = bench_module("bench_dance")
     stale = tmp_path / "take_calm_first_6.0s.jsonl"   # the name a take had before the key
     stale.write_text("not a take\n")
     urls = bench_dance.make_takes(shared_data, 6.0, tmp_path)

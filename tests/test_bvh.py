@@ -12,7 +12,6 @@ from appliance.motion import quaternions as quat
 from appliance.motion.bvh import FRAME_TIME_RANGE, parse_bvh
 from appliance.motion.skeleton import body_root, rooted_at_body, up_axis
 
-REPO = Path(__file__).resolve().parent.parent
 
 SIMPLE = """HIERARCHY
 ROOT Hips
@@ -292,14 +291,11 @@ def test_frame_times_at_the_ends_of_the_range_read_and_resample(tmp_path, value)
 def test_fuzzed_shared_files_raise_only_bvh_error(shared_data):
     """A few hundred inputs of bench/fuzz_bvh.py (mutated files of all three families, another seed
     than the bench's): every one reads and prepares, or raises BvhError."""
-    import sys
     import warnings
 
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        import fuzz_bvh
-    finally:
-        sys.path.remove(str(REPO / "bench"))
+    from bench_modules import bench_module
+
+    fuzz_bvh = bench_module("fuzz_bvh")
     with warnings.catch_warnings():
         found, examples, tried = fuzz_bvh.run_range((fuzz_bvh.seed_texts(shared_data), 12, 0, 300))
     readable = found.pop("ok", 0)

@@ -10,9 +10,7 @@ bench/bench_dance.py.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,9 +20,8 @@ from appliance.engine import DanceEngine, EngineSettings
 from appliance.engine.render import load_sensor, render_frames
 from appliance.engine.user_intensity import UserIntensity
 from appliance.sensors import recording
+from bench_modules import bench_module
 from engine_fixtures import real_database
-
-REPO = Path(__file__).resolve().parent.parent
 
 TEMPO = 120.0
 BAR_S = 4 * 60.0 / TEMPO
@@ -32,31 +29,8 @@ SONG_S, STEP_S = 48.0, 16.0     # calm / energetic / calm (and its mirror), step
 FPS = 30.0
 
 
-def _bench_passages():
-    """The benches' calm and energetic passages (bench/_data.py), each clean on its side of the step."""
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        import _data
-    finally:
-        sys.path.remove(str(REPO / "bench"))
-    strip = len("mocap/")
-    return ([(p[strip:], a, b) for p, a, b in _data.CALM], [(p[strip:], a, b) for p, a, b in _data.ENERGETIC])
-
-
-CALM, ENERGETIC = _bench_passages()
-
-
-def _passages(shared, pool, seconds):
-    from offline_tools.sensor_take import ClipSpec
-
-    specs, total, i = [], 0.0, 0
-    while total < seconds - 1e-9:
-        path, a, b = pool[i % len(pool)]
-        use = min(b - a, seconds - total)
-        specs.append(ClipSpec(str(shared / "mocap" / path), a, a + use))
-        total += use
-        i += 1
-    return specs
+# The benches' calm and energetic passages, each clean on its side of the step, and their spans.
+PASSAGES = bench_module("_data")
 
 
 def _take(shared, tmp, name, order) -> np.ndarray:
@@ -64,7 +38,7 @@ def _take(shared, tmp, name, order) -> np.ndarray:
     from offline_tools.sensor_take import make_take, simulate_force
 
     lengths = (STEP_S, STEP_S, SONG_S - 2 * STEP_S + 1.0)
-    specs = [spec for pool, seconds in zip(order, lengths) for spec in _passages(shared, pool, seconds)]
+    specs = [spec for pool, seconds in zip(order, lengths) for spec in PASSAGES.passage_specs(shared, pool, seconds)]
     header, records = make_take(simulate_force(specs, "right_hand", 100.0), "witmotion", 100.0)
     path = tmp / f"{name}.jsonl"
     recording.write_take(path, header, records)
@@ -77,33 +51,37 @@ def world(tmp_path_factory, shared_data):
     files = sorted((shared_data / "mocap" / "cmu_60_61_salsa").glob("*.bvh"))[:8]
     db = SongDatabase.load(real_database(tmp / "salsa.dbx", files, seconds=SONG_S, tempo=TEMPO,
                                          max_frames=2400, stride=10))
-    takes = {"calm_first": _take(shared_data, tmp, "calm_first", (CALM, ENERGETIC, CALM[::-1])),
-             "lively_first": _take(shared_data, tmp, "lively_first", (ENERGETIC, CALM, ENERGETIC[::-1]))}
-    levels = {name: _level(db, samples, EngineSettings()) for name, samples in takes.items()}
+    calm, energetic = PASSAGES.CALM, PASSAGES.ENERGETIC
+    takes = {"calm_first": _take(shared_data, tmp, "calm_first", (calm, energetic, calm[::-1])),
+             "lively_first": _take(shared_data, tmp, "lively_first", (energetic, calm, energetic[::-1]))}
+    runs = {name: _dance(db, samples, EngineSettings()) for name, samples in takes.items()}
+    levels = {name: level for name, (level, _) in runs.items()}
+    answers = [t for _, times in runs.values() for t in times]
     # Bar decisions alone (no answer on the beat between them), to show what the answer is for.
-    at_bars = {name: _level(db, samples, AT_BARS) for name, samples in takes.items()}
-    return db, levels, at_bars, takes
+    at_bars = {name: _dance(db, samples, AT_BARS)[0] for name, samples in takes.items()}
+    return db, levels, at_bars, answers
 
 
 AT_BARS = EngineSettings(react_change=0.0)
 
 
-def _level(db, samples: np.ndarray, settings: EngineSettings) -> np.ndarray:
-    """Per frame: mean joint angular speed of the rendered dance over a trailing beat."""
+def _dance(db, samples: np.ndarray, settings: EngineSettings) -> tuple[np.ndarray, list[float]]:
+    """Per frame ``(F,)``: mean joint angular speed of the rendered dance over a trailing beat; and
+    the times of the answers between decisions."""
     engine = DanceEngine(db, settings, seed=0)
     engine.set_sensor_present(True)
     run = render_frames(engine, samples, 0.0, FPS, int(SONG_S * FPS))
     # Reactions are logged as decisions of kind "beat" (the default schedule is "bar"); off, only
     # the opening's second look is one.
-    looks = sum(d["kind"] == "beat" for d in run["decisions"])
-    assert (looks > 1) == (settings.react_change > 0.0), looks
+    answers = [d["t"] for d in run["decisions"] if d["kind"] == "beat"]
+    assert (len(answers) > 1) == (settings.react_change > 0.0), answers
     dance = replace(db.skeleton(run["rotations"], run["root"]), frame_time=1.0 / FPS)
     speed = dance.angular_speed().mean(axis=1)
     beat = int(round(60.0 / TEMPO * FPS))
     sums = np.concatenate([[0.0], np.cumsum(speed)])
     index = np.arange(1, len(speed) + 1)
     low = np.maximum(index - beat, 0)
-    return (sums[index] - sums[low]) / (index - low)
+    return (sums[index] - sums[low]) / (index - low), answers
 
 
 def _bars_to_half(level: np.ndarray, step_t: float, old: float, new: float) -> float:
@@ -121,14 +99,18 @@ def _median(level: np.ndarray, t0: float, t1: float) -> float:
     return float(np.median(level[(t >= t0) & (t < t1)]))
 
 
+def _levels_around(level: np.ndarray, step: int) -> tuple[float, float, float]:
+    """The time of ``step`` (1 or 2), the dance's level before it and its level once settled after."""
+    at = step * STEP_S
+    return at, _median(level, at - 0.75 * STEP_S, at), _median(level, at + 2.0 * BAR_S, min(at + STEP_S, SONG_S))
+
+
 @pytest.mark.parametrize("take, step, direction", [
     ("calm_first", 1, "up"), ("calm_first", 2, "down"), ("lively_first", 1, "down"), ("lively_first", 2, "up")])
 def test_a_step_of_the_visitor_shows_half_way_within_a_bar(world, take, step, direction):
     db, levels, _, _ = world
     level = levels[take]
-    at = step * STEP_S
-    old = _median(level, at - 0.75 * STEP_S, at)
-    new = _median(level, at + 2.0 * BAR_S, min(at + STEP_S, SONG_S))
+    at, old, new = _levels_around(level, step)
     assert (new > old) == (direction == "up"), f"the dance did not follow the visitor {direction}: {old:.2f} -> {new:.2f}"
     # A step of the dance, not its noise. The calm-first take's first third dances at about 0.46
     # (0.38-0.41 in its last): the opening is chosen before the visitor is heard and eq. 4 follows
@@ -185,9 +167,8 @@ def test_answering_on_the_beat_is_what_brings_the_steps_within_a_bar(world):
     for name, settings_levels in (("beat", levels), ("bar", at_bars)):
         spent = []
         for take, step in (("calm_first", 1), ("calm_first", 2), ("lively_first", 1), ("lively_first", 2)):
-            level, at = settings_levels[take], step * STEP_S
-            old = _median(level, at - 0.75 * STEP_S, at)
-            new = _median(level, at + 2.0 * BAR_S, min(at + STEP_S, SONG_S))
+            level = settings_levels[take]
+            at, old, new = _levels_around(level, step)
             spent.append(_bars_to_half(level, at, old, new))
         bars[name] = spent
     # On this database a step just after a bar line waits that bar out (1.15 bars) without the answer.
@@ -198,15 +179,9 @@ def test_answering_on_the_beat_is_what_brings_the_steps_within_a_bar(world):
 def test_the_visitor_is_looked_at_on_every_beat_and_half_way_between(world):
     """A visitor who stops is read late by the half-second look (the hand's last motion is in it):
     the answer comes on the first beat or half-beat after the look can tell, not a beat later."""
-    db, _, _, takes = world
+    db, _, _, answered = world
     beats = np.asarray(db.beats)
     halves = beats[:-1] + 0.5 * np.diff(beats)
-    answered = []
-    for samples in takes.values():
-        engine = DanceEngine(db, EngineSettings(), seed=0)
-        engine.set_sensor_present(True)
-        run = render_frames(engine, samples, 0.0, FPS, int(SONG_S * FPS))
-        answered += [d["t"] for d in run["decisions"] if d["kind"] == "beat"]
     assert answered
     # Each answer is on the first frame at or after a look.
     looks = np.sort(np.concatenate([beats, halves]))
