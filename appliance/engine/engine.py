@@ -464,8 +464,9 @@ class DanceEngine:
         taken there. The half-beats are for the step down: the half-second look reads a visitor
         who stopped a half second or more late (the hand's last motion and gravity's re-reading
         are in it), where one who livened up shows in a quarter, so a look on the beat alone
-        often came a beat after the look could tell. The
-        decision reads eq. 2 over its own window (since the last decision, as every decision
+        often came a beat after the look could tell.
+
+        The decision reads eq. 2 over its own window (since the last decision, as every decision
         does), not the short look: the dance then follows the visitor's change window by window
         in proportion, which is what the intensity-change correlation measures (a decision acting
         on the last half second alone moved the dance by changes the windows did not show).
