@@ -217,6 +217,53 @@ def test_blend_starts_at_the_shown_pose_and_ends_at_the_incoming():
     assert weights[0] == 1.0 and weights[-1] == 0.0 and np.all(np.diff(weights) <= 0)
 
 
+def _root_yaw(rotations: np.ndarray) -> float:
+    return float(quat.yaw_of(rotations[0]))
+
+
+def test_a_large_turn_about_the_vertical_fades_at_the_turn_speed_the_rest_with_the_blend():
+    rng = np.random.default_rng(15)
+    incoming = random_rotations(rng, (5,))
+    incoming[0] = quat.from_axis_angle(np.array([1.0, 0, 0]), np.array(0.3))   # a tilted root, heading 0
+    shown = random_rotations(rng, (5,))
+    turn = np.radians(120.0)
+    shown[0] = quat.qmul(quat.yaw_quaternion(np.array(turn)), quat.from_axis_angle(np.array([0, 0, 1.0]), np.array(0.2)))
+    speed = np.radians(45.0)
+    blend = Blend.between(1.0, 0.4, shown, np.ones(3), incoming, np.zeros(3), turn_speed=speed)
+    start, _ = blend.apply(1.0, incoming, np.zeros(3))
+    assert np.allclose(np.abs(np.sum(start * shown, axis=-1)), 1.0, atol=1e-9)   # no pop at the switch
+    # The blend's end: every joint but the root's heading is the incoming pose's ...
+    after, root = blend.apply(1.4, incoming, np.zeros(3))
+    assert np.allclose(np.abs(np.sum(after[1:] * incoming[1:], axis=-1)), 1.0, atol=1e-9)
+    unturned = quat.qmul(quat.yaw_quaternion(np.array(-_root_yaw(after))), after[0])
+    assert abs(float(np.sum(unturned * incoming[0]))) == pytest.approx(1.0, abs=1e-9)
+    # ... and the heading is still on its way, at 45 deg/s on average (1.5x at the most).
+    # (the turn of the offset about the vertical: the heading's 120 deg, give or take the tilts')
+    assert abs(blend.yaw) == pytest.approx(turn, abs=np.radians(3.0))
+    duration = blend.turn_duration
+    assert duration == pytest.approx(abs(blend.yaw) / speed)
+    assert not blend.done(1.4) and blend.done(1.0 + duration)
+    times = np.linspace(1.0, 1.0 + duration, 401)
+    yaws = np.unwrap([_root_yaw(blend.apply(t, incoming, np.zeros(3))[0]) for t in times])
+    assert yaws[0] == pytest.approx(turn, abs=1e-9) and yaws[-1] == pytest.approx(0.0, abs=1e-9)
+    assert np.all(np.diff(yaws) <= 1e-12)
+    assert np.max(-np.diff(yaws) / np.diff(times)) <= 1.05 * 1.5 * speed
+    np.testing.assert_allclose(root, np.ones(3) * blend.weight(1.4, duration))   # the root's place goes with it
+    end, end_root = blend.apply(1.0 + duration + 0.01, incoming, np.zeros(3))
+    np.testing.assert_array_equal(end, incoming)
+    np.testing.assert_array_equal(end_root, np.zeros(3))
+
+
+def test_a_small_turn_fades_with_the_blend():
+    rng = np.random.default_rng(16)
+    incoming = random_rotations(rng, (4,))
+    shown = incoming.copy()
+    shown[0] = quat.qmul(quat.yaw_quaternion(np.array(np.radians(10.0))), incoming[0])
+    blend = Blend.between(0.0, 0.4, shown, np.zeros(3), incoming, np.zeros(3), turn_speed=np.radians(45.0))
+    assert blend.turn_duration == 0.0 and blend.done(0.4)
+    np.testing.assert_array_equal(blend.apply(0.41, incoming, np.zeros(3))[0], incoming)
+
+
 def test_root_alignment_carries_heading_and_floor_position_on():
     yaw = quat.yaw_quaternion(np.array(0.8))
     incoming_rot = quat.qmul(quat.yaw_quaternion(np.array(-1.1)), quat.from_axis_angle(np.array([1.0, 0, 0]), np.array(0.2)))

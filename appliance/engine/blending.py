@@ -11,6 +11,12 @@ Two parts, both fixed at the moment of a switch and cheap per frame:
   slerp from the outgoing pose carried along with the incoming motion to the incoming motion.
   The shown pose is continuous at the switch whatever the outgoing segment was doing (also when a
   switch comes in the middle of another blend), so there is no pop.
+
+  The root's turn about the vertical is the one part that may fade more slowly: the alignment
+  matches the heading, so what is left of it is the facing steer's turn towards the viewer
+  (``facing.py``, up to 150 degrees), and over ``blend_s`` that is a whip-round of up to 375
+  degrees a second whatever the dance is doing: a calm visitor saw the dancer spin at every
+  switch. It fades at ``turn_speed`` on average instead when that takes longer than the blend.
 """
 
 from __future__ import annotations
@@ -84,8 +90,10 @@ class Blend:
 
     t0: float
     duration: float
-    offset: np.ndarray        # (J, 3) rotation vectors of o = shown * incoming^-1
+    offset: np.ndarray        # (J, 3) rotation vectors of o = shown * incoming^-1 (root: without yaw's share)
     root_offset: np.ndarray   # (3,)
+    yaw: float = 0.0          # the root's turn about Y when it fades on its own (radians), else 0
+    turn_duration: float = 0.0   # over which that turn fades
 
     def __post_init__(self) -> None:
         # Per frame exp(w * offset) is (cos(w a / 2), sin(w a / 2) axis): keep a / 2 and the axis
@@ -97,29 +105,61 @@ class Blend:
 
     @classmethod
     def between(cls, t0: float, duration: float, shown: np.ndarray, shown_root: np.ndarray,
-                incoming: np.ndarray, incoming_root: np.ndarray) -> "Blend":
-        offset = _quat.qlog(_quat.qmul(shown, _quat.qconj(incoming)))
-        return cls(t0, duration, offset, np.asarray(shown_root) - np.asarray(incoming_root))
+                incoming: np.ndarray, incoming_root: np.ndarray, turn_speed: float = math.inf) -> "Blend":
+        """The blend from ``shown (J, 4)`` to ``incoming (J, 4)`` (local rotations, root first) and
+        their roots ``(3,)``, starting at ``t0``; the root's yaw fades at ``turn_speed`` (rad/s,
+        mean) when that takes longer than ``duration``."""
+        offset = _quat.qmul(shown, _quat.qconj(incoming))
+        yaw, turn_duration = _yaw_part(offset[0]), 0.0
+        if abs(yaw) > turn_speed * duration:
+            turn_duration = abs(yaw) / turn_speed
+            # o = Y(yaw) * rest: the rest fades with the other joints, the yaw over turn_duration.
+            offset[0] = _quat.qmul(_yaw_quaternion(-yaw)[None], offset[:1])[0]
+        else:
+            yaw = 0.0
+        return cls(t0, duration, _quat.qlog(offset), np.asarray(shown_root) - np.asarray(incoming_root),
+                   yaw, turn_duration)
 
-    def weight(self, t: float) -> float:
-        """Share of the offset still applied at ``t``: 1 at ``t0``, 0 after ``duration``."""
-        if self.duration <= 0.0:
+    def weight(self, t: float, duration: float | None = None) -> float:
+        """Share of the offset still applied at ``t``: 1 at ``t0``, 0 after ``duration`` (default
+        the blend's)."""
+        duration = self.duration if duration is None else duration
+        if duration <= 0.0:
             return 0.0 if t > self.t0 else 1.0
-        x = min(max((t - self.t0) / self.duration, 0.0), 1.0)
+        x = min(max((t - self.t0) / duration, 0.0), 1.0)
         return 1.0 - x * x * (3.0 - 2.0 * x)
 
     def done(self, t: float) -> bool:
-        return t >= self.t0 + self.duration
+        return t >= self.t0 + max(self.duration, self.turn_duration)
 
     def apply(self, t: float, rotations: np.ndarray, root: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The blended local rotations ``(J, 4)`` and root ``(3,)`` at ``t`` of the incoming pose."""
         w = self.weight(t)
-        if w <= 0.0:
+        turning = self.weight(t, self.turn_duration) if self.turn_duration > 0.0 else 0.0
+        if w <= 0.0 and turning <= 0.0:
             return rotations, root
-        half = w * self._half
-        fade = np.empty((len(half), 4))
-        fade[:, 0] = np.cos(half)
-        fade[:, 1:] = np.sin(half)[:, None] * self._axis
-        return _quat.qmul(fade, rotations), root + w * self.root_offset
+        if w > 0.0:
+            half = w * self._half
+            fade = np.empty((len(half), 4))
+            fade[:, 0] = np.cos(half)
+            fade[:, 1:] = np.sin(half)[:, None] * self._axis
+            out = _quat.qmul(fade, rotations)
+        else:
+            out = rotations.copy()
+        if turning > 0.0:
+            out[0] = _quat.qmul(_yaw_quaternion(turning * self.yaw)[None], out[:1])[0]
+        # The root's place goes with the slower of the two: a turn about a planted foot moved it.
+        return out, root + max(w, turning) * self.root_offset
+
+
+def _yaw_part(q: np.ndarray) -> float:
+    """The angle about Y (radians, -pi .. pi) of ``q``'s twist about the vertical: ``q = Y * rest``."""
+    angle = 2.0 * math.atan2(float(q[2]), float(q[0]))
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _yaw_quaternion(angle: float) -> np.ndarray:
+    return np.array([math.cos(0.5 * angle), 0.0, math.sin(0.5 * angle), 0.0])
 
 
 def _yaw(q: np.ndarray) -> float:

@@ -51,7 +51,7 @@ from ..motion import quaternions as quat
 from . import _quat
 from .blending import Blend, RootAlignment
 from .displacement import SegmentLine, displace_pose, target_d
-from .facing import FacingSteer
+from .facing import JOIN_TURN_SPEED, FacingSteer
 from .foot_contact import FootLock
 from .precompute import stored_arrays
 from .selection import Choice, Selector, Window
@@ -729,7 +729,7 @@ class DanceEngine:
         aligned_rot, aligned_root = playing.align.apply(raw_rot, raw_root)
         # The fade runs on the beat clock: it pauses on the beats, where the body's stop must show.
         playing.blend = Blend.between(self._clock(t), self.settings.blend_s, shown_rot, shown_root,
-                                      aligned_rot, aligned_root)
+                                      aligned_rot, aligned_root, turn_speed=JOIN_TURN_SPEED)
 
     def _segment_at(self, local: float) -> int:
         index = int(np.searchsorted(self._segments[:, 0], local, side="right")) - 1

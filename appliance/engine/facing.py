@@ -6,7 +6,8 @@ frames show a profile or the back. Here, each time a segment joins on the one sh
 turned by a small extra yaw so that, *averaged over the frames it will play*, the body faces the
 viewer (world +Z, where the display's camera starts, see ``renderer.Renderer``). The turn is
 folded into the segment's :class:`~.blending.RootAlignment`; the engine's blend then fades it in
-over ``blend_s``, so the dancer turns on the spot rather than snapping.
+over ``blend_s`` or, for a turn larger than ``JOIN_TURN_SPEED`` covers in that time, at that pace,
+so the dancer turns on the spot rather than snapping or spinning round.
 
 What the foot lock (:mod:`.foot_contact`) allows: the turn pivots about the planted foot, so that
 foot stays where it is; with both feet planted it pivots between them and is limited so that
@@ -49,6 +50,18 @@ MAX_TURN = math.radians(150.0)
 # 76 pairs by bench/bench_facing.py (all under 45 deg but jazz.00069 x salsa, 45.8); salsa's spins
 # and half turns outpace a slower one.
 DRIFT_SPEED = math.radians(90.0)
+# Radians per second (mean; a smoothstep peaks at 1.5 times it): the pace of a join's turn, which
+# the engine's blend fades in (blending.Blend) no faster than this, the slow drift's own speed. Over
+# the blend alone (0.4 s) a large turn was a whip-round at every switch, calm dance or not, and the
+# dance read as intense as the spin rather than as the motion chosen for the visitor. Chosen on
+# the tuning ten of bench_dance's clips (both libraries, both visitor takes) with bench_facing.py's
+# 45 degrees as the bound: 180 / 90 / 60 / 45 deg/s gave r 0.581 / 0.581 / 0.588 / 0.589 and
+# 4.61 / 4.64 / 4.64 / 4.65x random real dance (0.581 and 4.60x turning over the blend), but at
+# 90 / 60 / 45 the worst pair's mean facing angle (all 82 pairs) was 40.7 / 43.8 / 46.1 degrees
+# (40.3 over the blend, mean 23.6 / 24.4 / 25.6 against 23.7): 90 costs the facing nothing. On
+# the other 62 pairs: r 0.544 -> 0.555, 4.78 -> 4.81x, the response within a bar unchanged (60 up,
+# 51 down).
+JOIN_TURN_SPEED = DRIFT_SPEED
 DRIFT_LOOK_S = 1.5               # seconds of the segment ahead the slow turn looks at
 PIVOT_S = 0.2                    # seconds a planted foot's position is reused as the pivot
 LEASH_SHARE = 0.5                # share of the foot lock's leash a join's turn may move a planted foot
