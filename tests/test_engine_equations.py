@@ -397,6 +397,32 @@ def test_eq4_forecast_scores_the_window_as_played_and_trims_d_towards_the_target
     np.testing.assert_allclose(selector.motion_rank(np.array([low, 0.5 * (low + high), high])), [0.0, 0.5, 1.0])
 
 
+def test_a_segment_end_whose_own_candidates_cannot_reach_the_visitor_borrows_from_the_library(synthetic_db):
+    from appliance.engine.selection import Window
+
+    selector = Selector(synthetic_db, EngineSettings(), seed=0)
+    segment = 1
+    own = np.asarray(synthetic_db.segment_candidates(segment))
+    calm, lively = selector.effort_at_rank(0.0), selector.effort_at_rank(1.0)
+
+    def effort_of(cands):
+        # This segment's candidates are all calm over the window, the others lively; all of it the
+        # part displacement leaves alone, so no d can carry what a candidate lacks.
+        effort = np.where(np.isin(cands, own), calm, lively)
+        return effort, effort.copy()
+
+    starts = np.asarray(synthetic_db.cand_start)
+    shown = np.asarray(synthetic_db.pool_rotations[starts[own[0]]], dtype=np.float64)
+    window = Window(effort_of, d=1.0, seconds=2.0)
+    lively_choice = selector.free(segment, 1.0, shown, lambda c: starts[c], how="fallback", window=window)
+    assert lively_choice.candidate not in own
+    assert lively_choice.intensity == pytest.approx(1.0, abs=0.25)
+    # Borrowing costs the rate the segment's length forces on a foreign candidate: when the
+    # segment's own candidates fit, the choice stays among them.
+    calm_choice = selector.free(segment, 0.0, shown, lambda c: starts[c], how="fallback", window=window)
+    assert calm_choice.candidate in own
+
+
 def test_joint_weights_are_read_back_from_the_databases_weight_effort(synthetic_db):
     from appliance.engine.engine import unscaled_effort
 

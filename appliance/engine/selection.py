@@ -21,9 +21,9 @@ used in the last few choices (the dance never loops one clip), and a seeded, tin
 reproducible tie-breaking. When nothing is allowed (no transitions, a segment without candidates)
 the choice is free among a shortlist of the best by eq. 4, ranked by posture distance to the pose
 that is shown: the engine never freezes. The same free choice is tried when no allowed candidate
-fits the user (misses the target by more than a quarter of the scale), and inside a segment whose
-own candidates cannot reach the target, the library's nearest are borrowed at a cost for the rate
-their length forces on it.
+fits the user (misses the target by more than a quarter of the scale), and where a segment's own
+candidates cannot reach the target (inside it, or as the free choice at its start), the library's
+nearest are borrowed at a cost for the rate their length forces on it.
 """
 
 from __future__ import annotations
@@ -296,15 +296,7 @@ class Selector:
         eq4, ranks, d = self.forecast(pool, target, window)
         extra = None
         if window is not None and np.abs(ranks - target).min() > _FITS:
-            # Nothing of this segment fits the user: borrow from the whole library, at the cost
-            # of playing a foreign candidate at the rate this segment's length imposes.
-            borrowed = self._near_all(target)
-            borrowed = borrowed[(borrowed < self._offsets[segment]) | (borrowed >= self._offsets[segment + 1])]
-            if len(borrowed):
-                more = self.forecast(borrowed, target, window)
-                pool = np.concatenate([pool, borrowed])
-                eq4, ranks, d = (np.concatenate([a, b]) for a, b in zip((eq4, ranks, d), more))
-                extra = np.concatenate([np.zeros(len(pool) - len(borrowed)), self._rate_cost(borrowed, segment)])
+            pool, eq4, ranks, d, extra = self._borrow(pool, eq4, ranks, d, segment, target, window)
         keep = Choice(current, float(eq4[0]), "keep", float(ranks[0]), float(d[0]))
         if len(pool) == 1:
             return keep
@@ -328,9 +320,26 @@ class Selector:
             pool = np.arange(self.db.num_candidates)
             rate_cost = self._rate_cost(pool, segment)
         eq4, ranks, d = self.forecast(pool, target, window)
+        if window is not None and np.isscalar(rate_cost) and np.abs(ranks - target).min() > _FITS:
+            # As inside a segment: none of its own fits, so the library's nearest are offered too.
+            pool, eq4, ranks, d, rate_cost = self._borrow(pool, eq4, ranks, d, segment, target, window)
         recent = self._recent_cost(pool)
         return self._shortlist(pool, eq4 + recent + rate_cost, recent, ranks, d, shown, frame_of, how,
                                target if window is not None else None)
+
+    def _borrow(self, pool: np.ndarray, eq4: np.ndarray, ranks: np.ndarray, d: np.ndarray, segment: int,
+                target: float, window: Window):
+        """``pool (n,)`` and its forecast (``eq4``, ``ranks``, ``d``) with the library's candidates
+        nearest ``target`` from other segments appended, and the extra cost ``(n + m,)`` of each:
+        0 for the segment's own, for a borrowed one the rate this segment's length forces on it."""
+        borrowed = self._near_all(target)
+        borrowed = borrowed[(borrowed < self._offsets[segment]) | (borrowed >= self._offsets[segment + 1])]
+        if not len(borrowed):
+            return pool, eq4, ranks, d, np.zeros(len(pool))
+        more = self.forecast(borrowed, target, window)
+        eq4, ranks, d = (np.concatenate([a, b]) for a, b in zip((eq4, ranks, d), more))
+        extra = np.concatenate([np.zeros(len(pool)), self._rate_cost(borrowed, segment)])
+        return np.concatenate([pool, borrowed]), eq4, ranks, d, extra
 
     def _shortlist(self, pool: np.ndarray, cost: np.ndarray, recent: np.ndarray, ranks: np.ndarray,
                    d: np.ndarray, shown: np.ndarray, frame_of, how: str, target: float | None = None,
