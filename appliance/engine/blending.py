@@ -111,7 +111,7 @@ class Blend:
         mean) when that takes longer than ``duration``."""
         offset = _quat.qmul(shown, _quat.qconj(incoming))
         yaw, turn_duration = _yaw_part(offset[0]), 0.0
-        if abs(yaw) > turn_speed * duration:
+        if turn_speed > 0.0 and abs(yaw) > turn_speed * duration:
             turn_duration = abs(yaw) / turn_speed
             # o = Y(yaw) * rest: the rest fades with the other joints, the yaw over turn_duration.
             offset[0] = _quat.qmul(_yaw_quaternion(-yaw)[None], offset[:1])[0]
