@@ -63,8 +63,7 @@ class RootAlignment:
                  incoming_root_rotation: np.ndarray, incoming_root: np.ndarray) -> "RootAlignment":
         """The alignment that puts the incoming heading and floor position on the shown ones."""
         yaw = _yaw(shown_root_rotation) - _yaw(incoming_root_rotation)
-        turn = np.array([math.cos(0.5 * yaw), 0.0, math.sin(0.5 * yaw), 0.0])
-        return cls(turn, _floor(incoming_root), _floor(shown_root))
+        return cls(_yaw_quaternion(yaw), _floor(incoming_root), _floor(shown_root))
 
     @classmethod
     def centred(cls, root: np.ndarray) -> "RootAlignment":
@@ -159,6 +158,8 @@ def _yaw_part(q: np.ndarray) -> float:
 
 
 def _yaw_quaternion(angle: float) -> np.ndarray:
+    """The rotation ``(4,)`` about Y by ``angle`` radians, from one float (``quaternions.yaw_quaternion``
+    for arrays costs several numpy calls, and the blend's turn needs one every frame)."""
     return np.array([math.cos(0.5 * angle), 0.0, math.sin(0.5 * angle), 0.0])
 
 

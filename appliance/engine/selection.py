@@ -316,11 +316,12 @@ class Selector:
         rate_cost = 0.0
         if pool is None:
             pool = self._near(segment, target)
-        if len(pool) == 0:  # a segment without candidates: borrow any, penalizing a foreign rate
+        own = len(pool) > 0
+        if not own:  # a segment without candidates: borrow any, penalizing a foreign rate
             pool = np.arange(self.db.num_candidates)
             rate_cost = self._rate_cost(pool, segment)
         eq4, ranks, d = self.forecast(pool, target, window)
-        if window is not None and np.isscalar(rate_cost) and np.abs(ranks - target).min() > _FITS:
+        if own and window is not None and np.abs(ranks - target).min() > _FITS:
             # As inside a segment: none of its own fits, so the library's nearest are offered too.
             pool, eq4, ranks, d, rate_cost = self._borrow(pool, eq4, ranks, d, segment, target, window)
         recent = self._recent_cost(pool)
