@@ -55,6 +55,7 @@ name                   shape       meaning
 pool_motion_beats      (M,) f8     pool positions (fractional frames) where the body stops
 pool_fastest_step      (P,) f8     fastest joint step into each pool frame (library units)
 pool_step_limits       (2,) f8     p99.9 joint step: motion only; with the seams between clips
+                                   (the engine reads the first)
 pool_fixed_effort      (P,) f8     the part of each frame's W displacement mapping leaves alone
 joint_weights          (J,) f8     eq. 1's joint weights, read back from W by least squares
 pool_facing            (P,) f4     heading of each pool frame (radians, 0 = +Z); empty when

@@ -275,6 +275,34 @@ def test_a_live_max_warp_change_moves_the_speed_caps(salsa_db):
     np.testing.assert_array_equal(engine._d_cap, DanceEngine(salsa_db, EngineSettings(max_warp=0.5))._d_cap)
 
 
+def test_how_many_seams_the_pool_has_does_not_change_the_dance(salsa_db):
+    """Selection prices speed against the library's own motion, not against the seams between the
+    clips stored in its pool: a pool of a few long takes (whose steps with the seams read as the
+    motion's own limit) dances as this one of many short clips does."""
+    from dataclasses import replace
+
+    limits = np.asarray(salsa_db.pool_step_limits)
+    assert limits[1] > 1.2 * limits[0]   # the seams do raise this pool's percentile
+    seamless = replace(salsa_db, arrays={**salsa_db.arrays, "pool_step_limits": np.array([limits[0], limits[0]])})
+    samples = calm_energetic_calm(12.0)
+    engines = [DanceEngine(db) for db in (salsa_db, seamless)]
+    np.testing.assert_array_equal(engines[0]._d_cap, engines[1]._d_cap)
+    np.testing.assert_array_equal(engines[0].selector._static, engines[1].selector._static)
+    # A cap at the motion's limit itself would hold an energetic candidate's d near 1: these let d
+    # carry an energetic visitor on the fast candidates as on the others.
+    assert np.median(engines[0]._d_cap) > 2.0
+    fed = 0
+    for k in range(int(12.0 * 30)):
+        t = k / 30.0
+        upto = int(np.searchsorted(samples[:, 0], t, side="right"))
+        for engine in engines:
+            engine.push_samples(samples[fed:upto])
+        fed = upto
+        a, b = (engine.frame(t) for engine in engines)
+        np.testing.assert_array_equal(a.positions, b.positions)
+    assert list(engines[0].decisions) == list(engines[1].decisions)
+
+
 def test_no_displayed_joint_outruns_the_library_even_when_the_pose_asked_for_swaps_a_leg(salsa_db):
     """The last stage holds a frame back: a knee turned half round in one frame is shown gradually."""
     from appliance.motion import quaternions as quat

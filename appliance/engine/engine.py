@@ -72,6 +72,17 @@ _GOVERN_GAP_S = 0.1      # frames further apart than this (a stall, a seek) are 
 _GOVERN_STEPS = 6        # most poses tried for how far towards the wanted pose a held frame goes
 _GOVERN_CLOSE = 0.96     # a held frame whose largest step is this share of the cap is close enough
 _GOVERN_AIM = 0.99       # share of the cap a step of the share aims at (the step is not quite linear)
+# Selection (violent frames, d's caps, a blend's pop test) prices speed against this many times the
+# library's p99.9 joint step; what is displayed is held under the p99.9 itself by the governor. It
+# was the p99.9 of the pool's steps with the seams between its clips counted: 1.7-2.1 times the
+# limit on salsa, 7-11.6 times on modern, set by how many seams the pool has (16 in modern's 4102
+# frames), and the limit itself for a pool of a few long takes: there the energetic candidates
+# became last resorts and d could not carry a visitor (the intensity-change correlation 0.06 on
+# bench_dance's tuning set, 0.58 with the seams of the shared libraries). Chosen on the tuning set
+# among fixed multiples (2, 3, 6, 10, none: r 0.50, 0.53, 0.55, 0.55, 0.56, the last three within
+# the set's noise); 10 keeps the pop test and the violent frames for a glitch far beyond the
+# library's own speed (a limb flipped in one frame).
+_SELECT_HEADROOM = 10.0
 _OPENING_S = 0.5         # the blind opening is corrected once the visitor has been heard this long
 _REACT_WINDOW_S = 0.5    # what the visitor did over this long is what a reaction reads
 # A bar's decision is taken this long before its bar, so that a switch it makes is prepared on the
@@ -187,7 +198,8 @@ class DanceEngine:
         pool = stored_arrays(db)
         self._kinematic = np.asarray(pool["pool_motion_beats"], dtype=np.float64)
         self._fastest = np.asarray(pool["pool_fastest_step"], dtype=np.float64)
-        self._limit, self._select_limit = (float(v) for v in pool["pool_step_limits"])
+        self._limit = float(pool["pool_step_limits"][0])
+        self._select_limit = _SELECT_HEADROOM * self._limit   # not the seams' (see _SELECT_HEADROOM)
         self._peak = np.asarray(pool["cand_peak_step"], dtype=np.float64)
         self._stored_misfit = stored_misfit(db, pool)   # (rhythm settings, misfit) or None
         self._use_motion_beats()
@@ -902,12 +914,12 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0, chunk: int = 4096, ste
     """Motion beats, violent frames, fastest joint step per frame and its 99.9th percentile.
 
     Returns ``(K,)`` pool positions (fractional frames), ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
-    frame) and the percentile.
+    frame), the percentile and the same counting the seams between clips.
 
     Motion beats are the pool frames where the body is stillest: local minima of the mean joint
-    speed. Violent frames are those where some joint moves further in one frame than the library's
-    own 99.9th percentile of per-frame joint displacement (capture glitches, marker swaps, the
-    wildest kicks): candidates holding them are avoided.
+    speed. Violent frames are those where some joint moves further in one frame (played up to
+    ``max_warp`` faster) than ``_SELECT_HEADROOM`` times the library's own 99.9th percentile of
+    per-frame joint displacement (capture glitches, marker swaps): candidates holding them are avoided.
 
     The database's keyframes are minima of the Weight Effort (joint *angular* speeds, eq. 1); what
     a viewer (and the Bailando beat measure) sees as the motion's beat is where the joints'
@@ -960,13 +972,12 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0, chunk: int = 4096, ste
     beats = _stop_times(smooth, _clear_stops(smooth, np.array(kept, dtype=np.int64)))
     # The limit is the library's 99.9th percentile of per-frame joint displacement (any joint).
     limit = float(np.percentile(np.concatenate(samples), 99.9)) if samples else np.inf
-    # Selection prices switches, blends and d against a looser limit: the one counting the seams
-    # between clips. Against the motion-only limit (about 40 % lower on salsa) the fastest and
-    # most energetic candidates became last resorts, and an energetic visitor no longer got
-    # energetic dance (intensity-change correlation 0.80 -> 0.18 on blues x salsa). What is
-    # displayed is still held under the motion-only limit by the governor (_govern).
+    # The same counting the seams between clips, stored with the database (pool_step_limits[1]).
+    # The engine no longer selects against it: it measures how many seams the pool has more than
+    # how fast the library dances (see _SELECT_HEADROOM).
     select = float(np.percentile(np.concatenate(samples_all), 99.9)) if samples_all else np.inf
-    return beats, violent_frames(db, fastest, select, max_warp), fastest, float(limit), max(float(limit), select)
+    violent = violent_frames(db, fastest, _SELECT_HEADROOM * float(limit), max_warp)   # as the engine selects
+    return beats, violent, fastest, float(limit), max(float(limit), select)
 
 
 def violent_frames(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:

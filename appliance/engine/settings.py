@@ -87,8 +87,9 @@ class EngineSettings:
         leaves without a motion beat, 0..1, from the warp's own walk) next to eq. 4: the time
         warp can only align what is there.
     violent_penalty : float
-        Cost added to a candidate holding one of the library's 0.1 % most violent frames (by the
-        fastest joint's step): capture glitches and marker swaps are not danced.
+        Cost added to a candidate holding a violent frame, one whose fastest joint steps further
+        than ten times the library's p99.9 joint step (capture glitches, marker swaps): those are
+        not danced.
     recent_penalty : float
         Cost added to a candidate that replays frames used in the last ``recent_count`` choices.
     recent_count : int
