@@ -40,7 +40,13 @@ from .settings import EngineSettings
 from .timewarp import anchored_beats
 
 _FALLBACK_FLAG_COST = 0.3   # a transition kept only because nothing was under the threshold
-_RATE_PENALTY = 4.0         # per unit of |log rate| when a candidate plays in a foreign segment
+# Per unit of |log rate| when a candidate plays in a foreign segment (borrowed: warped to this
+# segment's length). Chosen on bench_dance's tuning set (ten GTZAN clips x both libraries): 4, 2,
+# 1, 0.5 and 0 gave an intensity-change correlation of 0.55, 0.58, 0.58, 0.60 and 0.60 (modern, where
+# segments lack energetic candidates: 0.51, 0.57, 0.57, 0.62, 0.62) and a worst pair of 2.52x,
+# 2.52x, 2.52x, 2.37x and 2.51x random real dance. 2 keeps the borrowed clips within 0.7-1.03 of
+# their own speed in those takes, where 1 played some at half of it for the same correlation.
+_RATE_PENALTY = 2.0
 _TIE_NOISE = 1e-6
 _FITS = 0.25               # an eq.-4 miss up to this much still "fits" (else a free choice is tried)
 _POP_COST = 1.0            # a switch whose blend would outrun the library's own joint speed
