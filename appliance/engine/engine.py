@@ -909,17 +909,14 @@ class ForwardKinematics:
         return out
 
 
-def analyse_pool(db: SongDatabase, max_warp: float = 0.0, chunk: int = 4096, steps: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """Motion beats, violent frames, fastest joint step per frame and its 99.9th percentile.
+def analyse_pool(db: SongDatabase, chunk: int = 4096, steps: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Motion beats, fastest joint step per frame and its 99.9th percentile.
 
-    Returns ``(K,)`` pool positions (fractional frames), ``(P,)`` bool, ``(P,)`` steps (the library's units per pool
-    frame), the percentile and the same counting the seams between clips.
-
-    Motion beats are the pool frames where the body is stillest: local minima of the mean joint
-    speed. Violent frames are those where some joint moves further in one frame (played up to
-    ``max_warp`` faster) than ``_SELECT_HEADROOM`` times the library's own 99.9th percentile of
-    per-frame joint displacement (capture glitches, marker swaps): candidates holding them are avoided.
+    Returns ``(K,)`` pool positions (fractional frames), ``(P,)`` steps (the library's units per pool
+    frame), the percentile and the same counting the seams between clips. Motion beats are the pool
+    frames where the body is stillest: local minima of the mean joint speed. (The violent frames
+    candidates are avoided for depend on ``max_warp``: :func:`violent_frames`, at engine start.)
 
     The database's keyframes are minima of the Weight Effort (joint *angular* speeds, eq. 1); what
     a viewer (and the Bailando beat measure) sees as the motion's beat is where the joints'
@@ -976,8 +973,7 @@ def analyse_pool(db: SongDatabase, max_warp: float = 0.0, chunk: int = 4096, ste
     # The engine no longer selects against it: it measures how many seams the pool has more than
     # how fast the library dances (see _SELECT_HEADROOM).
     select = float(np.percentile(np.concatenate(samples_all), 99.9)) if samples_all else np.inf
-    violent = violent_frames(db, fastest, _SELECT_HEADROOM * float(limit), max_warp)   # as the engine selects
-    return beats, violent, fastest, float(limit), max(float(limit), select)
+    return beats, fastest, float(limit), max(float(limit), select)
 
 
 def violent_frames(db: SongDatabase, fastest: np.ndarray, limit: float, max_warp: float) -> np.ndarray:

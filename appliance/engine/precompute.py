@@ -59,7 +59,7 @@ def engine_arrays(db, frames: "FrameKinematics | None" = None) -> dict[str, np.n
 
     if frames is not None:
         frames.check(len(db.pool_rotations), len(db.parents))
-    beats, _, fastest, limit, select = analyse_pool(db, steps=None if frames is None else frames.joint_steps)
+    beats, fastest, limit, select = analyse_pool(db, steps=None if frames is None else frames.joint_steps)
     selector = Selector(db, RHYTHM_DEFAULTS)
     selector.set_motion_beats(warp_keyframes(db, beats, RHYTHM_DEFAULTS))
     fixed, weights = unscaled_effort(db, speeds=None if frames is None else frames.joint_speeds)
