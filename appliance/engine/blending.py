@@ -62,7 +62,7 @@ class RootAlignment:
     def matching(cls, shown_root_rotation: np.ndarray, shown_root: np.ndarray,
                  incoming_root_rotation: np.ndarray, incoming_root: np.ndarray) -> "RootAlignment":
         """The alignment that puts the incoming heading and floor position on the shown ones."""
-        yaw = _yaw(shown_root_rotation) - _yaw(incoming_root_rotation)
+        yaw = heading(shown_root_rotation) - heading(incoming_root_rotation)
         return cls(_yaw_quaternion(yaw), _floor(incoming_root), _floor(shown_root))
 
     @classmethod
@@ -163,10 +163,10 @@ def _yaw_quaternion(angle: float) -> np.ndarray:
     return np.array([math.cos(0.5 * angle), 0.0, math.sin(0.5 * angle), 0.0])
 
 
-def _yaw(q: np.ndarray) -> float:
-    """Heading about Y of one rotation: the angle of its forward (+Z) axis on the floor.
+def heading(q: np.ndarray) -> float:
+    """Heading about Y of one rotation ``(4,)``: the angle of its forward (+Z) axis on the floor.
 
-    Same as ``quaternions.yaw_of`` for Y up, on four floats.
+    Same as ``quaternions.yaw_of`` for Y up, on four floats (the facing steer reads it too).
     """
     w, x, y, z = (float(v) for v in q)
     return math.atan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))

@@ -35,7 +35,7 @@ import math
 import numpy as np
 
 from ..motion.skeleton import find_joint
-from .blending import RootAlignment
+from .blending import RootAlignment, heading
 from .foot_contact import LEASH, JointChain
 
 DEAD_BAND = math.radians(15.0)   # heading error left alone
@@ -193,7 +193,7 @@ class FacingSteer:
         last = min(first + self._look, playing.start + playing.frames)
         # As wrap() and mean() of the headings, on Python floats: a dozen headings (every
         # _STRIDE-th frame of DRIFT_LOOK_S), where a dozen numpy calls cost 30 us every frame.
-        turn, viewer, full = _yaw(playing.align.turn), self.viewer_yaw, 2.0 * math.pi
+        turn, viewer, full = heading(playing.align.turn), self.viewer_yaw, 2.0 * math.pi
         headings = [(h + turn - viewer + math.pi) % full - math.pi
                     for h in self.pool_facing[first:last:_STRIDE].tolist()]
         count = len(headings)
@@ -232,7 +232,7 @@ class FacingSteer:
         """
         if not self.enabled or frames < 1:
             return align
-        played = self.pool_facing[start:start + frames:_STRIDE].astype(np.float64) + _yaw(align.turn) - self.viewer_yaw
+        played = self.pool_facing[start:start + frames:_STRIDE].astype(np.float64) + heading(align.turn) - self.viewer_yaw
         if float(np.abs(wrap(played)).mean()) <= DEAD_BAND:
             return align
         held = [np.asarray(f, dtype=np.float64) for f, p in zip(feet, planted) if p]
@@ -286,8 +286,3 @@ def turned(align: RootAlignment, angle: float, pivot: np.ndarray) -> RootAlignme
     dx, dz = dx - px, dz - pz
     target = np.array([px + c * dx + s * dz, dy, pz - s * dx + c * dz])
     return RootAlignment(turn, align.pivot, target)
-
-
-def _yaw(q: np.ndarray) -> float:
-    w, x, y, z = (float(v) for v in q)
-    return math.atan2(2.0 * (x * z + w * y), 1.0 - 2.0 * (x * x + y * y))
