@@ -11,8 +11,9 @@
 # What it does: Debian packages; a virtual environment in /opt/dancebox with dancebox and its
 # device extras (no librosa: databases are built on a workstation); the `dancebox` service user
 # (sysusers.d) and its state directories (tmpfiles.d); the udev rule for the Wii Remote and serial
-# IMUs; the default config in /etc/dancebox (kept if present); the systemd unit from this repo.
-# Running it again upgrades dancebox in place and keeps the config. See docs/installing.md.
+# IMUs; the default config in /etc/dancebox; the systemd unit from this repo. Running it again
+# upgrades dancebox in place and keeps an edited config (an unedited one of an earlier release is
+# replaced by this release's). See docs/installing.md.
 set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -46,7 +47,7 @@ for arg in "$@"; do
         --read-only-root) READ_ONLY_ROOT=1 ;;
         --writable-root) READ_ONLY_ROOT=0 ;;
         --data-device=*) DATA_DEVICE=${arg#*=} ;;
-        -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,16p' "$0"; exit 0 ;;
         *) echo "install.sh: unknown option '$arg' (try --help)" >&2; exit 2 ;;
     esac
 done
@@ -110,12 +111,11 @@ run "$PREFIX/bin/python" -m pip install -q --upgrade --no-build-isolation "${REP
 run ln -sf "$PREFIX/bin/dancebox" /usr/local/bin/dancebox
 run install -D -m 0644 "$REPO/docs/installing.md" "$PREFIX/share/doc/dancebox/installing.md"
 
-# Never overwrite a config someone edited; put the shipped one beside it for comparison.
-if [ -e "$CONFIG_DIR/config.toml" ]; then
-    run install -D -m 0644 "$REPO/deploy/config.toml" "$CONFIG_DIR/config.toml.dist"
-else
-    run install -D -m 0644 "$REPO/deploy/config.toml" "$CONFIG_DIR/config.toml"
-fi
+# The config: installed when there is none, upgraded when it is an earlier release's never edited,
+# kept (with this release's beside it) when someone edited it.
+# shellcheck disable=SC1091  # (shellcheck -x deploy/install.sh follows it)
+. "$REPO/deploy/install-config.sh"
+config_setup
 
 run install -D -m 0644 "$REPO/deploy/99-dancebox-wiimote.rules" /etc/udev/rules.d/99-dancebox-wiimote.rules
 run udevadm control --reload

@@ -289,3 +289,69 @@ def test_install_script_dry_run_installs_the_repo_files_in_order():
     pip = steps[index("pip install -q --upgrade --no-build-isolation " + str(REPO))]
     assert pip.endswith(f"{REPO}[device]") and "offline" not in pip  # no librosa on the box
     assert "usermod -aG dancebox pi" in steps
+
+
+# ----------------------------------------------------------------- install.sh's config step
+CONFIG_STEP = DEPLOY / "install-config.sh"
+SHIPPED_LIST = DEPLOY / "config-shipped.sha256"
+
+
+def _config_step(repo: Path, config_dir: Path) -> str:
+    """Run install-config.sh's config_setup for ``repo``'s deploy/ into ``config_dir``; its output."""
+    script = (f'set -euo pipefail; run() {{ echo "+ $*"; "$@"; }}; REPO="{repo}"; CONFIG_DIR="{config_dir}"; '
+              f'. "{CONFIG_STEP}"; config_setup')
+    proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def _release(folder: Path, config: str, earlier: list[str]) -> Path:
+    """A checkout whose deploy/ ships ``config`` and lists ``earlier`` configs as shipped before."""
+    import hashlib
+
+    (folder / "deploy").mkdir(parents=True)
+    (folder / "deploy" / "config.toml").write_text(config)
+    sums = [hashlib.sha256(text.encode()).hexdigest() + " earlier" for text in [config, *earlier]]
+    (folder / "deploy" / "config-shipped.sha256").write_text("\n".join(sums) + "\n")
+    return folder
+
+
+def test_an_upgrade_replaces_an_unedited_earlier_config_and_keeps_an_edited_one(tmp_path):
+    old, new = "[engine]\nalpha = 1.5\n", "[engine]\nalpha = 1.8\n"
+    repo = _release(tmp_path / "repo", new, [old])
+    etc = tmp_path / "etc"
+    # A first install writes the shipped config.
+    _config_step(repo, etc)
+    assert (etc / "config.toml").read_text() == new
+    # Installing the same release again touches nothing.
+    out = _config_step(repo, etc)
+    assert "this release's already" in out and not (etc / "config.toml.dist").exists()
+    # A box installed by the earlier release, never edited: it gets this release's values.
+    (etc / "config.toml").write_text(old)
+    out = _config_step(repo, etc)
+    assert (etc / "config.toml").read_text() == new and (etc / "config.toml.old").read_text() == old
+    assert "never edited: replaced" in out
+    # An edited config (the earlier alpha kept, the sensor changed) is never overwritten.
+    edited = old + "[sensor]\nurl = \"serial:///dev/dancebox-imu\"\n"
+    (etc / "config.toml").write_text(edited)
+    out = _config_step(repo, etc)
+    assert (etc / "config.toml").read_text() == edited and (etc / "config.toml.dist").read_text() == new
+    assert f"diff {etc / 'config.toml'} {etc / 'config.toml.dist'}" in out
+
+
+def test_every_config_a_release_shipped_is_known_to_the_upgrade():
+    import hashlib
+
+    listed = {line.split()[0] for line in SHIPPED_LIST.read_text().splitlines()
+              if line.strip() and not line.startswith("#")}
+    current = hashlib.sha256((DEPLOY / "config.toml").read_bytes()).hexdigest()
+    assert current in listed, (f"deploy/config.toml changed: add its SHA-256 to {SHIPPED_LIST.name} "
+                               f"({current}), so that an upgrade replaces it where it was not edited")
+    history = subprocess.run(["git", "-C", str(REPO), "log", "--format=%H", "--", "deploy/config.toml"],
+                             capture_output=True, text=True)
+    if history.returncode != 0 or not history.stdout.strip():
+        pytest.skip("not a git checkout: the shipped configs' history is not here")
+    for commit in history.stdout.split():
+        text = subprocess.run(["git", "-C", str(REPO), "show", f"{commit}:deploy/config.toml"],
+                              capture_output=True, check=True).stdout
+        assert hashlib.sha256(text).hexdigest() in listed, f"the config.toml of {commit[:7]} is not listed"

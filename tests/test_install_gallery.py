@@ -56,6 +56,7 @@ def test_writable_root_and_unknown_options():
 
 @pytest.mark.skipif(shutil.which("shellcheck") is None, reason="shellcheck not installed")
 def test_the_sourced_part_passes_shellcheck_with_install_sh():
-    proc = subprocess.run(["shellcheck", "-x", str(INSTALL), str(GALLERY)], capture_output=True, text=True,
+    sourced = [str(GALLERY), str(REPO / "deploy" / "install-config.sh")]
+    proc = subprocess.run(["shellcheck", "-x", str(INSTALL), *sourced], capture_output=True, text=True,
                           cwd=REPO / "deploy")
     assert proc.returncode == 0, proc.stdout
