@@ -28,6 +28,9 @@ on a virtual clock and print:
   from the calm-first take's level to its own (each the median over its first third, from a
   quarter of it on), measured like up / down;
 * **r**: intensity-change correlation (``eval``'s, per decision window, lag 1), the lower take;
+* **rU / rUbar**: the same correlation with the dance's intensity measured as the plain mean joint
+  angular speed (every joint alike, fingers included: what an outside scorer measures; ``r``
+  weighs joints as eq. 1 does), per decision window and per bar;
 * **meter**: the YOU meter's mean during the calm thirds (what the visitor sees as "calm");
 * **gov**: frames the engine's last stage held back to keep under the library's joint speed;
 * engine start seconds and decision / frame p99 (ms, wall) of the render.
@@ -290,6 +293,10 @@ def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path 
     t = np.arange(len(calm_first["meter"])) / fps
     calm = ((t >= 0.25 * third) & (t < third)) | (t >= 2.25 * third)
     rs = [r["report"]["response"]["pearson_lag1"] for r in runs]
+    # The same correlation by the plain mean joint angular speed (the issue's measure), over the
+    # decision windows and over bars.
+    rus = [r["report"]["response"]["pearson_lag1_mean_speed"] for r in runs]
+    rubs = [r["report"]["response"].get("pearson_lag1_bars_mean_speed") for r in runs]
     row = {
         "song": song.name, "beats": song.beats_kind, "seconds": round(seconds, 1), "joints": len(db.parents),
         "bas": round(bas, 3), "baseline": round(base, 3), "ratio": round(bas / base, 2) if base > 0 else None,
@@ -302,6 +309,8 @@ def score_pair(db, song: Song, takes: tuple[str, str], fps: float, figure: Path 
         "start_ratio": round(float(raw[1][:first_bar].mean() / max(raw[0][:first_bar].mean(), 1e-9)), 2),
         "start_bars": None if start_bars is None else round(start_bars, 2),
         "r": None if any(v is None for v in rs) else round(min(rs), 2),
+        "r_mean_speed": None if any(v is None for v in rus) else round(min(rus), 2),
+        "r_bars_mean_speed": None if any(v is None for v in rubs) else round(min(rubs), 2),
         "meter_calm": round(float(calm_first["meter"][calm].mean()), 2),
         "governed": int(sum(r["governed"] for r in runs)),
         "start_s": round(max(r["start_s"] for r in runs), 3),
@@ -424,7 +433,7 @@ def _settings(pairs: list[str]):
 
 def _header() -> str:
     return (f"{'song':44s} {'beats':7s} {'sec':>5s} {'lib':6s} {'BAS':>5s} {'base':>5s} {'ratio':>5s} "
-            f"{'jumps':>5s} {'up':>5s} {'down':>5s} {'u_up':>5s} {'u_dn':>5s} {'start':>5s} {'st_b':>5s} {'r':>5s} {'meter':>5s} "
+            f"{'jumps':>5s} {'up':>5s} {'down':>5s} {'u_up':>5s} {'u_dn':>5s} {'start':>5s} {'st_b':>5s} {'r':>5s} {'rU':>5s} {'rUbar':>5s} {'meter':>5s} "
             f"{'gov':>4s} {'start_s':>7s} {'dec99':>6s} {'frm99':>6s}")
 
 
@@ -436,7 +445,7 @@ def _line(row: dict) -> str:
     return (f"{row['song'][:44]:44s} {row['beats']:7s} {row['seconds']:5.0f} {row['library']:6s} {row['bas']:5.3f} "
             f"{row['baseline']:5.3f} {_fmt(row['ratio'], 5)} {row['jumps']:5d} {_fmt(row['up_bars'], 5)} "
             f"{_fmt(row['down_bars'], 5)} {_fmt(row['user_up_bars'], 5)} {_fmt(row['user_down_bars'], 5)} "
-            f"{_fmt(row['start_ratio'], 5)} {_fmt(row['start_bars'], 5)} {_fmt(row['r'], 5)} {row['meter_calm']:5.2f} "
+            f"{_fmt(row['start_ratio'], 5)} {_fmt(row['start_bars'], 5)} {_fmt(row['r'], 5)} {_fmt(row['r_mean_speed'], 5)} {_fmt(row['r_bars_mean_speed'], 5)} {row['meter_calm']:5.2f} "
             f"{row['governed']:4d} {row['start_s']:7.3f} {row['decision_ms_p99']:6.3f} {row['frame_ms_p99']:6.3f}")
 
 
@@ -449,7 +458,14 @@ def _summary(rows: list[dict]) -> str:
     return (f"{len(rows)} pairs: ratio mean {np.mean(ratios):.2f} (target {TARGETS['mean_ratio']}), "
             f"min {min(ratios):.2f} on {worst['song']} x {worst['library']} (target {TARGETS['ratio']}); "
             f"pairs with jumps {sum(r['jumps'] > 0 for r in rows)}; "
-            f"slowest response {max(slow) if slow else '-'} bars; r min {min(rs) if rs else '-'}")
+            f"slowest response {max(slow) if slow else '-'} bars; r min {min(rs) if rs else '-'}, "
+            f"mean {_mean(rs)} (rU {_mean([r['r_mean_speed'] for r in rows])}, "
+            f"rUbar {_mean([r['r_bars_mean_speed'] for r in rows])})")
+
+
+def _mean(values: list) -> str:
+    known = [v for v in values if v is not None]
+    return f"{np.mean(known):.3f}" if known else "-"
 
 
 if __name__ == "__main__":

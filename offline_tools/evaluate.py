@@ -289,22 +289,65 @@ def foot_skating(positions: np.ndarray, fps: float, feet: list[int], height: flo
 
 
 def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[dict] | None) -> dict:
-    """Pearson correlation of the user's and the dance's intensity changes per decision window."""
-    from appliance.engine import EngineSettings, UserIntensity
+    """Pearson correlation of the user's and the dance's intensity changes per window.
+
+    The dance's intensity is measured two ways: eq. 1's Weight Effort, as the database measures its
+    candidates (``pearson_lag1``, the engine's own view), and the plain mean joint angular speed over
+    every joint, fingers included (``pearson_lag1_mean_speed``), which is what an outside scorer
+    measures. Both over the decision windows (or bars without a log); the plain one over bars too
+    (``pearson_lag1_bars_mean_speed``): a window that does not depend on when the engine decided.
+    """
+    from appliance.engine import EngineSettings
+
+    from .motion_analysis import joint_weights
 
     settings = EngineSettings.from_mapping((log[0].get("settings") if log and "settings" in log[0] else {}) or {})
     end = start + dance.duration
+    beats, in_bar = np.asarray(db.beats), np.asarray(db.beat_in_bar)
+    bar_lines = beats[in_bar == 1] if (in_bar == 1).any() else beats[::4]
+    bars = _windows(bar_lines, start, end)
     if log:
-        edges = np.array(sorted({float(r["t"]) for r in log if start < float(r["t"]) < end}))
+        edges = _windows(np.array(sorted({float(r["t"]) for r in log})), start, end)
         source = "log"
     else:
-        beats, in_bar = np.asarray(db.beats), np.asarray(db.beat_in_bar)
-        edges = beats[in_bar == 1] if (in_bar == 1).any() else beats[::4]
-        edges = edges[(edges > start) & (edges < end)]
-        source = "bars"
-    edges = np.concatenate([[start], edges, [end]])
+        edges, source = bars, "bars"
     if len(edges) < 5:
         raise AnalysisError("eval --sensor: fewer than 4 decision windows in the dance; render longer")
+    speeds = dance.angular_speed()                 # (F, J) rad/s
+    effort = speeds @ joint_weights(dance)         # eq. 1's Weight Effort
+    plain = speeds.mean(axis=1)                    # mean joint angular speed
+    frame_t = start + np.arange(dance.num_frames) / dance.fps
+    level = _user_levels(settings, samples, edges)
+    motion = _window_means(effort, frame_t, edges)
+    du, dm = np.diff(level), np.diff(motion)
+    dp = np.diff(_window_means(plain, frame_t, edges))
+    result = {"windows": int(len(level)), "windows_from": source,
+              "pearson_lag1": _pearson(du[:-1], dm[1:]), "pearson_lag0": _pearson(du, dm),
+              "pearson_lag1_mean_speed": _pearson(du[:-1], dp[1:]),
+              "user_intensity": np.round(level, 4).tolist(), "motion_intensity": np.round(motion, 4).tolist()}
+    if len(bars) >= 5:
+        bar_du = np.diff(_user_levels(settings, samples, bars))
+        bar_dp = np.diff(_window_means(plain, frame_t, bars))
+        result["pearson_lag1_bars_mean_speed"] = _pearson(bar_du[:-1], bar_dp[1:])
+    if log:
+        claimed = [(r["dI_usr"], r["I_motion"]) for r in log if "dI_usr" in r]
+        if len(claimed) > 3:
+            d_user = np.array([c[0] for c in claimed[1:]])
+            d_motion = np.diff([c[1] for c in claimed])
+            result["pearson_engine"] = _pearson(d_user, d_motion)
+    return result
+
+
+def _windows(lines: np.ndarray, start: float, end: float) -> np.ndarray:
+    """Window edges ``(W + 1,)``: the dance's start, the ``lines`` inside it, its end."""
+    lines = np.asarray(lines, dtype=np.float64)
+    return np.concatenate([[start], lines[(lines > start) & (lines < end)], [end]])
+
+
+def _user_levels(settings, samples: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The visitor's intensity (eq. 2) per window ``(W,)``, as the engine reads it at each edge."""
+    from appliance.engine import UserIntensity
+
     user = UserIntensity(settings)
     # Fed as the engine is, window by window: its history holds a couple of minutes, so a whole
     # long take pushed at once would leave the early windows without samples (read as neutral).
@@ -314,25 +357,17 @@ def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[d
         user.push(samples[fed:upto])
         fed = max(fed, upto)
         level.append(user.window_intensity(b, b - a))
-    level = np.array(level)
-    from .motion_analysis import joint_weights
+    return np.array(level)
 
-    # The dance's intensity as the database measures its candidates: eq. 1's Weight Effort.
-    speed = dance.angular_speed() @ joint_weights(dance)
-    frame_t = start + np.arange(dance.num_frames) / dance.fps
-    motion = np.array([speed[(frame_t >= a) & (frame_t < b)].mean() if np.any((frame_t >= a) & (frame_t < b))
-                       else np.nan for a, b in zip(edges[:-1], edges[1:])])
-    du, dm = np.diff(level), np.diff(motion)
-    result = {"windows": int(len(level)), "windows_from": source,
-              "pearson_lag1": _pearson(du[:-1], dm[1:]), "pearson_lag0": _pearson(du, dm),
-              "user_intensity": np.round(level, 4).tolist(), "motion_intensity": np.round(motion, 4).tolist()}
-    if log:
-        claimed = [(r["dI_usr"], r["I_motion"]) for r in log if "dI_usr" in r]
-        if len(claimed) > 3:
-            d_user = np.array([c[0] for c in claimed[1:]])
-            d_motion = np.diff([c[1] for c in claimed])
-            result["pearson_engine"] = _pearson(d_user, d_motion)
-    return result
+
+def _window_means(values: np.ndarray, frame_t: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Mean of per-frame ``values`` ``(F,)`` over each window ``(W,)``; NaN for a window without frames."""
+    out = np.full(len(edges) - 1, np.nan)
+    for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        inside = (frame_t >= a) & (frame_t < b)
+        if inside.any():
+            out[k] = values[inside].mean()
+    return out
 
 
 def rendered_from(dance: str, log: list[dict] | None) -> tuple[dict | None, str]:
@@ -428,6 +463,9 @@ def format_report(report: dict) -> str:
                      f"dance's one window later ({fig(lag0)} in the same window), over {r['windows']} "
                      f"{r['windows_from']} windows (-1..1; 0.7 or more: the dance clearly follows)"
                      + _verdict(lag1 >= 0.7 if lag1 is not None else None))
+        plain, bars = r.get("pearson_lag1_mean_speed"), r.get("pearson_lag1_bars_mean_speed")
+        lines.append(f"                   measured as the plain mean joint angular speed (every joint counted alike): "
+                     f"{fig(plain)} over the same windows, {fig(bars)} bar by bar")
     return "\n".join(lines)
 
 

@@ -77,3 +77,45 @@ def test_eval_refuses_a_dance_of_another_skeleton(tmp_path, capsys, salsa_bvh):
     db = synthetic_database(tmp_path / "song.dbx")
     assert dancebox_build(["eval", "--db", str(db), "--dance", str(salsa_bvh)]) == 2
     assert "joints" in capsys.readouterr().err
+
+
+def test_the_response_is_measured_by_weight_effort_and_by_plain_mean_joint_speed():
+    """A dance whose only change with the visitor is in a finger: eq. 1 gives fingers no weight, so
+    its Weight Effort does not follow the visitor, while the plain mean joint angular speed (an
+    outside scorer's measure, every joint alike) follows a bar later."""
+    from types import SimpleNamespace
+
+    from appliance.motion import Motion
+    from appliance.motion import quaternions as quat
+    from engine_fixtures import BODY
+    from offline_tools.evaluate import intensity_response
+
+    rng = np.random.default_rng(3)
+    fps, bar_s, bars = 60.0, 2.0, 14
+    lively = rng.random(bars) < 0.5                       # the visitor, bar by bar
+    body_speed = rng.uniform(0.8, 1.2, bars)              # the body, on its own (rad/s)
+    finger_speed = np.concatenate([[0.0], np.where(lively[:-1], 12.0, 0.5)])   # a bar behind
+    t = np.arange(int(bars * bar_s * fps)) / fps
+    bar = np.minimum((t // bar_s).astype(int), bars - 1)
+    skeleton = BODY + [("left_index1", 9, (0.05, 0, 0))]
+    rotations = np.tile(np.array([1.0, 0, 0, 0]), (len(t), len(skeleton), 1))
+    body_angle = np.cumsum(body_speed[bar]) / fps          # a steady turn: its speed is exact
+    finger_angle = np.cumsum(finger_speed[bar]) / fps
+    for j in range(1, len(BODY)):
+        rotations[:, j] = quat.from_axis_angle(np.broadcast_to([0.0, 0.0, 1.0], (len(t), 3)), body_angle)
+    rotations[:, -1] = quat.from_axis_angle(np.broadcast_to([1.0, 0.0, 0.0], (len(t), 3)), finger_angle)
+    dance = Motion(joint_names=[n for n, _, _ in skeleton], parents=np.array([p for _, p, _ in skeleton]),
+                   offsets=np.array([o for _, _, o in skeleton], dtype=float), rotations=rotations,
+                   root_translation=np.tile([0.0, 0.95, 0.0], (len(t), 1)), frame_time=1.0 / fps,
+                   end_site_parents=np.array([len(skeleton) - 1]), end_site_offsets=np.array([[0.03, 0, 0]]))
+    beats = np.arange(0.0, bars * bar_s, bar_s / 4)
+    db = SimpleNamespace(beats=beats, beat_in_bar=np.tile([1, 2, 3, 4], bars))
+    ts = np.arange(int(bars * bar_s * 100)) / 100.0
+    sigma = np.where(lively[np.minimum((ts // bar_s).astype(int), bars - 1)], 1.0, 0.03)
+    samples = np.column_stack([ts, rng.normal(size=len(ts)) * sigma, 1.0 + rng.normal(size=len(ts)) * sigma,
+                               rng.normal(size=len(ts)) * sigma])
+    response = intensity_response(db, dance, 0.0, samples, None)
+    assert response["windows_from"] == "bars" and response["windows"] == bars
+    assert response["pearson_lag1_mean_speed"] > 0.9
+    assert response["pearson_lag1_bars_mean_speed"] == pytest.approx(response["pearson_lag1_mean_speed"])
+    assert abs(response["pearson_lag1"]) < 0.5
