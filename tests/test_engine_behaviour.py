@@ -243,7 +243,7 @@ def test_memory_stays_flat_over_a_long_run(synthetic_db):
 @pytest.mark.parametrize("changes", [
     {"max_warp": 0.1}, {"max_warp": 0.4, "beat_snap_fraction": 0.3},
     {"blend_s": 0.2, "window_min_s": 2.0}, {"range_low_pct": 30.0, "range_tau_s": 20.0, "switch_at": "beat"},
-    {"beat_ease": 0.3},
+    {"beat_ease": 0.3}, {"plain_share": 1.0}, {"plain_share": 0.4},
 ])
 def test_a_live_settings_change_leaves_the_engine_as_a_fresh_one(synthetic_db, changes):
     """update_settings re-derives all a fresh engine derives: same speed caps, costs, schedule, frames."""
@@ -318,3 +318,48 @@ def test_no_displayed_joint_outruns_the_library_even_when_the_pose_asked_for_swa
     assert steps.max() <= cap * 1.0001 and engine.governed_frames > 3
     wanted = engine.kinematics.positions(swapped, last.root)
     assert np.abs(shown[-1] - wanted).max() < 1e-6   # and it catches up
+
+
+def _dance_of(engine: DanceEngine, seconds: float = 6.0) -> tuple[list[np.ndarray], list[dict]]:
+    samples = calm_energetic_calm(seconds)
+    engine.push_samples(samples)
+    return [engine.frame(k / 30.0).positions for k in range(int(seconds * 30))], list(engine.decisions)
+
+
+def test_the_plain_measure_and_back_leaves_the_engine_as_a_fresh_one(synthetic_db):
+    """From the plain mean joint speed back to eq. 1's W, live: the same as an engine that never left."""
+    live = DanceEngine(synthetic_db, EngineSettings(plain_share=1.0))
+    live.update_settings(plain_share=0.0)
+    fresh = DanceEngine(synthetic_db)
+    np.testing.assert_array_equal(live.selector.intensity, fresh.selector.intensity)
+    np.testing.assert_array_equal(live.selector.effort_sum, fresh.selector.effort_sum)
+    a, b = _dance_of(live), _dance_of(fresh)
+    np.testing.assert_array_equal(np.array(a[0]), np.array(b[0]))
+    assert a[1] == b[1]
+
+
+def test_plain_speeds_are_the_mean_joint_speed_and_a_seam_is_no_motion():
+    """Two ranges side by side in the pool, a joint turning at 2 rad/s in both but 90 degrees apart
+    across the seam: every frame reads 2 rad/s over two joints (1 rad/s mean), the seam's too."""
+    from types import SimpleNamespace
+
+    from appliance.engine.engine import blended_effort, plain_speeds
+    from appliance.motion import quaternions as quat
+
+    fps, omega = 50.0, 2.0
+    frames = np.arange(8)
+    angle = omega * frames / fps + np.where(frames >= 4, np.pi / 2, 0.0)   # the seam after frame 3
+    rotations = np.tile(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32), (8, 2, 1))
+    rotations[:, 1] = quat.from_axis_angle(np.broadcast_to([0.0, 1.0, 0.0], (8, 3)), angle)
+    db = SimpleNamespace(pool_rotations=rotations, fps=fps, cand_start=np.array([0, 4, 5]),
+                         cand_frames=np.array([4, 4, 2]), parents=np.array([-1, 0]),
+                         pool_weight_effort=np.full(8, 3.0))
+    mean, root = plain_speeds(db)
+    np.testing.assert_allclose(mean, omega / 2, rtol=1e-5)
+    np.testing.assert_array_equal(root, 0.0)
+    pool = {"pool_mean_speed": mean, "pool_root_speed": root, "pool_fixed_effort": np.full(8, 0.5),
+            "joint_weights": np.array([0.2, 0.8])}
+    effort, fixed, weights = blended_effort(db, pool, 0.25)
+    np.testing.assert_allclose(effort, 0.75 * 3.0 + 0.25 * omega / 2, rtol=1e-5)
+    np.testing.assert_allclose(fixed, 0.75 * 0.5)
+    np.testing.assert_allclose(weights, [0.75 * 0.2 + 0.125, 0.75 * 0.8 + 0.125])

@@ -28,11 +28,13 @@ pool frame), ``frames``, ``scale``, ``I_usr`` and ``dI_usr`` (eq. 2 on [0, 1] an
 the motion's linear scale, see :mod:`.selection`), ``target`` (what eq. 4 aimed at), ``d`` (the
 displacement factor d ramps to: eq. 6's, capped and trimmed) and ``cost``.
 
-Eq. 4 scores what will be seen: each candidate's Weight Effort over the next window, read from
-the database's per-frame W through the frames the warp will play, displaced by its d (all but the
-root joint's share, which eq. 6 leaves alone; the joint weights are read back from the database by
-least squares at start) and, for a switch, with the blend's posture offset. So the motion's change
-per decision is what ``eval`` measures one window later.
+Eq. 4 scores what will be seen: each candidate's motion intensity over the next window, read
+from the database's per-frame measure through the frames the warp will play, displaced by its d
+(all but the root joint's share, which eq. 6 leaves alone) and, for a switch, with the blend's
+posture offset. The measure is eq. 1's Weight Effort by default (its joint weights read back
+from the database by least squares when it is built), the plain mean joint angular speed at
+``plain_share = 1``, or a blend (:func:`blended_effort`). So the motion's change per decision is
+what ``eval`` measures one window later.
 """
 
 from __future__ import annotations
@@ -206,10 +208,9 @@ class DanceEngine:
         self._use_speed_limits()
         rest = self.kinematics.positions(np.tile([1.0, 0.0, 0.0, 0.0], (len(db.parents), 1)), np.zeros(3))
         self.selector.set_swing(db.parents, rest, self._select_limit * db.fps)
-        self.selector.set_unscaled_effort(np.asarray(pool["pool_fixed_effort"], dtype=np.float64),
-                                          np.asarray(pool["joint_weights"], dtype=np.float64))
-        self._effort_sum = self.selector.effort_sum
-        self._fixed_sum = self.selector.fixed_sum
+        self._effort_arrays = {name: np.asarray(pool[name], dtype=np.float64) for name in
+                               ("pool_fixed_effort", "joint_weights")}
+        self._use_effort_measure()
         # Each candidate's last frame as an offset from its first.
         self._spans = self.selector._frames - 1
         self._clip_names = [c.get("name", str(i)) for i, c in enumerate(db.header.get("clips", []))]
@@ -266,12 +267,26 @@ class DanceEngine:
             self._use_speed_limits()   # the warp may play a piece faster: violent frames and d caps move
         if any(getattr(new, name) != getattr(old, name) for name in RHYTHM_SETTINGS):
             self._use_motion_beats()
+        if new.plain_share != old.plain_share:
+            self._use_effort_measure()
         if reschedule:
             self._schedule = self._build_schedule()
             if self._last_t is not None:
                 self._seek_schedule(self._last_t)
         if new.react_change > 0.0 and not old.react_change > 0.0 and self._last_t is not None:
             self._react_at = min(self._react_at, self._look_after(self._last_t))   # looks resume
+
+    def _use_effort_measure(self) -> None:
+        """Measure motion intensity as ``plain_share`` blends it (see :func:`blended_effort`)."""
+        arrays = self._effort_arrays
+        if self.settings.plain_share > 0.0:
+            if "pool_mean_speed" not in arrays:   # not stored: one pass over the pool, once
+                arrays["pool_mean_speed"], arrays["pool_root_speed"] = plain_speeds(self.db)
+            self.selector.set_effort(*blended_effort(self.db, arrays, self.settings.plain_share))
+        else:   # eq. 1's W as the database stores it, per frame and per candidate
+            self.selector.set_unscaled_effort(arrays["pool_fixed_effort"], arrays["joint_weights"])
+        self._effort_sum = self.selector.effort_sum
+        self._fixed_sum = self.selector.fixed_sum
 
     def restart(self, t: float = 0.0) -> None:
         """The song starts again (or jumps) at ``t``: pick up there, from the pose shown now."""
@@ -1064,6 +1079,59 @@ def unscaled_effort(db: SongDatabase, chunk: int = 4096, max_joint_speed: float 
     alpha = np.linalg.lstsq(normal + 1e-9 * np.eye(joints), rhs, rcond=None)[0]
     alpha = np.maximum(alpha, 0.0)
     return float(alpha[0]) * root_speed, alpha
+
+
+def plain_speeds(db: SongDatabase, chunk: int = 4096,
+                 speeds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Each pool frame's plain mean joint angular speed, and its root joint's speed ``(P,)``, rad/s.
+
+    Every joint counts alike (fingers too), each capped at the builder's 25 rad/s as in W. A
+    frame's speed is that of the step into it, or out of it where the step into it crosses a seam
+    between two ranges of the pool (no candidate holds both frames): that step is no motion
+    anyone captured. ``speeds`` ``(P - 1, J)``, when given, are :func:`joint_speeds` of each pool
+    frame to the next (the builder's per-clip cache).
+    """
+    rotations = db.pool_rotations
+    frames = len(rotations)
+    mean_step, root_step = np.zeros(max(frames - 1, 0)), np.zeros(max(frames - 1, 0))
+    for lo in range(0, frames - 1, chunk):
+        hi = min(lo + chunk, frames - 1)
+        speed = speeds[lo:hi] if speeds is not None else joint_speeds(rotations[lo:hi], rotations[lo + 1:hi + 1], db.fps)
+        mean_step[lo:hi], root_step[lo:hi] = speed.mean(axis=1), speed[:, 0]
+    inside = _steps_inside_candidates(db, frames)
+    frame = np.arange(frames)
+    step = np.where(np.concatenate([[False], inside]), frame - 1,
+                    np.where(np.concatenate([inside, [False]]), frame, -1))
+    known = step >= 0
+    mean, root = np.zeros(frames), np.zeros(frames)
+    mean[known], root[known] = mean_step[step[known]], root_step[step[known]]
+    return mean, root
+
+
+def _steps_inside_candidates(db: SongDatabase, frames: int) -> np.ndarray:
+    """``(P - 1,)`` bool: the step from pool frame i to i + 1 lies inside some candidate."""
+    starts = np.asarray(db.cand_start, dtype=np.int64)
+    stops = starts + np.maximum(np.asarray(db.cand_frames, dtype=np.int64) - 1, 0)   # steps [start, stop)
+    count = np.zeros(max(frames, 1), dtype=np.int64)
+    np.add.at(count, np.clip(starts, 0, frames - 1), 1)
+    np.add.at(count, np.clip(stops, 0, frames - 1), -1)
+    return np.cumsum(count)[:max(frames - 1, 0)] > 0
+
+
+def blended_effort(db: SongDatabase, pool: dict[str, np.ndarray],
+                   share: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The motion intensity the engine aims at, ``(1 - share) W + share U`` per pool frame ``(P,)``.
+
+    W is eq. 1's Weight Effort, U the plain mean joint angular speed (:func:`plain_speeds`).
+    Returns the blend, its part displacement mapping leaves alone (the root joint's term) ``(P,)``,
+    and the blend's joint weights ``(J,)``, from ``pool``: the stored ``pool_fixed_effort`` and
+    ``joint_weights`` and :func:`plain_speeds`' ``pool_mean_speed`` and ``pool_root_speed``.
+    """
+    joints = max(len(db.parents), 1)
+    keep = 1.0 - share
+    effort = keep * np.asarray(db.pool_weight_effort, dtype=np.float64) + share * pool["pool_mean_speed"]
+    fixed = keep * pool["pool_fixed_effort"] + (share / joints) * pool["pool_root_speed"]
+    return effort, fixed, keep * pool["joint_weights"] + share / joints
 
 
 def joint_speeds(a: np.ndarray, b: np.ndarray, fps: float, max_joint_speed: float = 25.0) -> np.ndarray:

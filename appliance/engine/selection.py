@@ -107,7 +107,6 @@ class Selector:
         self.rng = np.random.default_rng(seed)
         self._noise = _TIE_NOISE * self.rng.random(1 << 14)
         self._noise_at = 0
-        self.intensity = rank_intensity(np.asarray(db.cand_intensity, dtype=np.float64))
         costs = np.asarray(db.trans_cost, dtype=np.float64)
         positive = costs[costs > 0]
         self._trans_scale = float(np.median(positive)) if len(positive) else 1.0
@@ -124,28 +123,34 @@ class Selector:
         self.violent = np.zeros(db.num_candidates, dtype=bool)
         self.d_cap = np.full(db.num_candidates, np.inf)
         self._window: Window | None = None
-        self.effort_sum = np.concatenate([[0.0], np.cumsum(np.asarray(db.pool_weight_effort, dtype=np.float64))])
-        self.fixed_sum = np.zeros(len(self.effort_sum))
         self.joint_weights = np.full(len(db.parents), 1.0 / max(len(db.parents), 1))
         self._pricing: np.ndarray | None = None
         self._swing: np.ndarray | None = None
         self._speed_limit = np.inf
+        self._offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
+        self._stored_measure = True   # motion intensity is the stored W (see set_effort)
+        self._use_effort(np.asarray(db.pool_weight_effort, dtype=np.float64), np.zeros(len(db.pool_weight_effort)),
+                         np.asarray(db.cand_intensity, dtype=np.float64))
+        self._refresh_static()
+
+    def _use_effort(self, effort: np.ndarray, fixed: np.ndarray, cand_effort: np.ndarray) -> None:
+        """Measure motion intensity by ``effort`` per pool frame ``(P,)`` (of which displacement
+        leaves ``fixed`` alone), each candidate's mean of it being ``cand_effort`` ``(C,)``."""
+        db = self.db
+        self.effort_sum = np.concatenate([[0.0], np.cumsum(effort)])
+        self.fixed_sum = np.concatenate([[0.0], np.cumsum(fixed)])
+        self.intensity = rank_intensity(cand_effort)
         self._effort_range = window_effort_range(self.effort_sum, self._starts, self._frames, db.fps,
                                                  _bar_seconds(db))
-        self._refresh_static()
         # Each segment's candidates sorted by intensity: a free choice looks only at those near
         # the target (2 x _NEAR_WIDTH of them), so its cost does not grow with the library.
-        offsets = np.asarray(db.segment_cand_offsets, dtype=np.int64)
-        self._offsets = offsets
-        all_effort = np.asarray(db.cand_intensity, dtype=np.float64)
-        order = np.argsort(all_effort, kind="stable")
-        self._all_sorted = (order, all_effort[order])
+        order = np.argsort(cand_effort, kind="stable")
+        self._all_sorted = (order, cand_effort[order])
         self._sorted = []
         for s in range(db.num_segments):
-            cands = np.arange(offsets[s], offsets[s + 1])
-            mean_effort = np.asarray(db.cand_intensity, dtype=np.float64)[cands]
-            order = np.argsort(mean_effort, kind="stable")
-            self._sorted.append((cands[order], mean_effort[order]))
+            cands = np.arange(self._offsets[s], self._offsets[s + 1])
+            order = np.argsort(cand_effort[cands], kind="stable")
+            self._sorted.append((cands[order], cand_effort[cands][order]))
 
     def set_violent_frames(self, violent: np.ndarray) -> None:
         """Penalize candidates holding any of the pool's most violent frames ``(P,)`` bool."""
@@ -154,13 +159,30 @@ class Selector:
         self.violent = held > 0
         self._refresh_static()
 
-    def set_unscaled_effort(self, fixed: np.ndarray, joint_weights: np.ndarray | None = None) -> None:
-        """Per pool frame ``(P,)``: the part of W that displacement mapping does not scale; and
-        eq. 1's joint weights ``(J,)``, which price a blend's posture offset in W."""
+    def set_unscaled_effort(self, fixed: np.ndarray, joint_weights: np.ndarray) -> None:
+        """Measure motion intensity by the stored W: per pool frame ``(P,)`` the part of it that
+        displacement mapping does not scale, and eq. 1's joint weights ``(J,)``, which price a
+        blend's posture offset in W."""
+        if not self._stored_measure:
+            db = self.db
+            self._use_effort(np.asarray(db.pool_weight_effort, dtype=np.float64), fixed,
+                             np.asarray(db.cand_intensity, dtype=np.float64))
+            self._stored_measure = True
         self.fixed_sum = np.concatenate([[0.0], np.cumsum(np.asarray(fixed, dtype=np.float64))])
-        if joint_weights is not None:
-            self.joint_weights = np.asarray(joint_weights, dtype=np.float64)
-            self._pricing = None
+        self.joint_weights = np.asarray(joint_weights, dtype=np.float64)
+        self._pricing = None
+
+    def set_effort(self, effort: np.ndarray, fixed: np.ndarray, joint_weights: np.ndarray) -> None:
+        """Measure motion intensity by ``effort`` per pool frame ``(P,)`` instead (the engine's
+        blend, :func:`~appliance.engine.engine.blended_effort`): the part of it displacement does
+        not scale ``fixed`` ``(P,)`` and its joint weights ``(J,)``."""
+        effort = np.asarray(effort, dtype=np.float64)
+        sums = np.concatenate([[0.0], np.cumsum(effort)])
+        cand_effort = (sums[self._stops] - sums[self._starts]) / np.maximum(self._frames, 1)
+        self._use_effort(effort, np.asarray(fixed, dtype=np.float64), cand_effort)
+        self._stored_measure = False
+        self.joint_weights = np.asarray(joint_weights, dtype=np.float64)
+        self._pricing = None
 
     def set_speed_caps(self, caps: np.ndarray) -> None:
         """Largest d per candidate ``(C,)`` that keeps its fastest joint under the library's limit."""

@@ -156,6 +156,21 @@ class EngineSettings:
         Pin feet planted on the floor in the shown pose (contact detection, leg IK and a small
         shift of the body, :mod:`~appliance.engine.foot_contact`): blending and displacement would
         otherwise make them slide more than the captured dancer's.
+    plain_share : float
+        What the engine takes a motion's intensity to be, the thing eq. 4 aims at:
+        ``(1 - plain_share) W + plain_share U`` per frame, W eq. 1's Weight Effort (joints weighted
+        by the body they swing, fingers and twist bones left out), U the plain mean joint angular
+        speed over every joint, which is how an outside scorer measures it (computed from the pool
+        when the engine starts, when above 0). 0, the paper's eq. 1, is the default. On
+        bench_dance.py's tuning set (ten GTZAN clips x both libraries) 1 did best of 0, 0.25, 0.5,
+        0.75 and 1 by the mean of the correlations measured by U per decision window and per bar
+        (0.46, 0.47, 0.51, 0.53, 0.54; worst pair 2.52x -> 2.67x random real dance), and on the
+        other 62 pairs took them from 0.63 to 0.70 on salsa (per bar 0.46 -> 0.50) and 0.59 to 0.59
+        on modern (per bar 0.38 -> 0.43), at 4.91x random real dance instead of 4.72x, steps within
+        a bar up 61 / down 51 of 62 instead of 60 / 54. It is not the default yet: aiming at U, the
+        displacement factor d reaches 2.5 on slow candidates, which can deepen a dip until the hips
+        go below the feet (tests/test_unseen_variants.py's stance checks); d needs a limit on
+        posture first.
     """
 
     alpha: float = 1.8
@@ -191,6 +206,7 @@ class EngineSettings:
     react_change: float = 0.6
     warp_keys: str = "kinematic"
     foot_lock: bool = True
+    plain_share: float = 0.0
 
     def __post_init__(self) -> None:
         problems = [p for f in fields(self) if (p := _check(f.name, getattr(self, f.name)))]
@@ -230,6 +246,7 @@ class EngineSettings:
 # name -> (type, minimum, maximum) for numbers, (str, choices) for words.
 _BOUNDS: dict[str, tuple] = {
     "alpha": (float, 0.0, 10.0), "anchor": (float, 0.0, 1.0), "beta": (float, 0.0, 10.0),
+    "plain_share": (float, 0.0, 1.0),
     "threshold": (float, 0.0, 1.0), "d_min": (float, 0.0, 1.0), "d_max": (float, 1.0, 4.0),
     "d_trim": (float, 0.0, 1.0),
     "d_ramp_s": (float, 0.0, 10.0), "margin_s": (float, 0.05, 5.0), "blend_s": (float, 0.0, 3.0),
