@@ -176,8 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"   largest joint jump {scores['joint_jump_ratio']:.2f} x the library's 99.9th percentile step")
     print(f"   foot skating {scores['foot_skating_ratio']:.2f} x the library's own")
     if response:
-        corr = response.get("pearson_engine", response.get("pearson_lag0"))
-        print(f"   user-to-motion intensity change correlation {corr:.2f} over {response['windows']} decisions")
+        # Measured on the rendered dance, one window after the visitor's change; the engine's own
+        # forecast of it (pearson_engine) reads higher and is not a measurement.
+        print(f"   user-to-motion intensity change correlation {_figure(response.get('pearson_lag1'))} over "
+              f"{response['windows']} decision windows (by Weight Effort; by the plain mean joint speed "
+              f"{_figure(response.get('pearson_lag1_mean_speed'))}, bar by bar "
+              f"{_figure(response.get('pearson_lag1_bars_mean_speed'))})")
 
     print("\n== files")
     for label, path in (("database", database), ("take", take), ("dance (BVH)", dance),
@@ -188,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     for png in sorted(report.glob("*.png")):
         print(f"   {'report: ' + png.stem:36s} {png}")
     return 0
+
+
+def _figure(value: float | None) -> str:
+    """A correlation as the demo prints it ("n/a" when too few windows changed)."""
+    return "n/a" if value is None else f"{value:.2f}"
 
 
 if __name__ == "__main__":
