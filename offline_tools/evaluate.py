@@ -325,7 +325,9 @@ def intensity_response(db, dance, start: float, samples: np.ndarray, log: list[d
               "pearson_lag1": _pearson(du[:-1], dm[1:]), "pearson_lag0": _pearson(du, dm),
               "pearson_lag1_mean_speed": _pearson(du[:-1], dp[1:]),
               "user_intensity": np.round(level, 4).tolist(), "motion_intensity": np.round(motion, 4).tolist()}
-    if len(bars) >= 5:
+    if source == "bars":   # the windows are the bars already
+        result["pearson_lag1_bars_mean_speed"] = result["pearson_lag1_mean_speed"]
+    elif len(bars) >= 5:
         bar_du = np.diff(_user_levels(settings, samples, bars))
         bar_dp = np.diff(_window_means(plain, frame_t, bars))
         result["pearson_lag1_bars_mean_speed"] = _pearson(bar_du[:-1], bar_dp[1:])

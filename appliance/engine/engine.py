@@ -1098,24 +1098,13 @@ def plain_speeds(db: SongDatabase, chunk: int = 4096,
         hi = min(lo + chunk, frames - 1)
         speed = speeds[lo:hi] if speeds is not None else joint_speeds(rotations[lo:hi], rotations[lo + 1:hi + 1], db.fps)
         mean_step[lo:hi], root_step[lo:hi] = speed.mean(axis=1), speed[:, 0]
-    inside = _steps_inside_candidates(db, frames)
+    into = _covered(db, frames)   # the step into the frame lies inside a candidate
     frame = np.arange(frames)
-    step = np.where(np.concatenate([[False], inside]), frame - 1,
-                    np.where(np.concatenate([inside, [False]]), frame, -1))
+    step = np.where(into, frame - 1, np.where(np.append(into[1:], False), frame, -1))
     known = step >= 0
     mean, root = np.zeros(frames), np.zeros(frames)
     mean[known], root[known] = mean_step[step[known]], root_step[step[known]]
     return mean, root
-
-
-def _steps_inside_candidates(db: SongDatabase, frames: int) -> np.ndarray:
-    """``(P - 1,)`` bool: the step from pool frame i to i + 1 lies inside some candidate."""
-    starts = np.asarray(db.cand_start, dtype=np.int64)
-    stops = starts + np.maximum(np.asarray(db.cand_frames, dtype=np.int64) - 1, 0)   # steps [start, stop)
-    count = np.zeros(max(frames, 1), dtype=np.int64)
-    np.add.at(count, np.clip(starts, 0, frames - 1), 1)
-    np.add.at(count, np.clip(stops, 0, frames - 1), -1)
-    return np.cumsum(count)[:max(frames - 1, 0)] > 0
 
 
 def blended_effort(db: SongDatabase, pool: dict[str, np.ndarray],
