@@ -78,6 +78,8 @@ def test_a_good_file_gives_typed_values_and_defaults_for_the_rest():
     ("[sensor]\nurl = [\"hid://057e:0306\", 3]\n", "entry 2"),
     ("[sensor]\nurl = \"\"\n", "must not be empty"),
     ("[engine]\nd_min = 1.5\n", "outside [0.0, 1.0]"),
+    ("[engine]\nplain_share = 1.5\n", "outside [0.0, 1.0]"),
+    ("[engine]\nplain_share = \"all\"\n", "expected a number in [0.0, 1.0]"),
     ("[engine]\ngravity = \"on\"\n", "not one of track, magnitude, keep"),
 ])
 def test_types_and_ranges(text, why):
